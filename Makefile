@@ -1,0 +1,44 @@
+# Two entry points on a fresh machine: `make serve` and `make test`. Each creates .venv when missing.
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+HOST ?= 127.0.0.1
+PORT ?= 8000
+
+.PHONY: serve test model experiment bench loadtest clean
+
+$(BIN)/python:
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+
+# Serving install: no torch. The stamp files make re-runs instant while tracking pyproject changes.
+$(VENV)/.serve-installed: pyproject.toml | $(BIN)/python
+	$(BIN)/pip install --quiet -e .
+	touch $@
+
+# Everything the tests need: training (torch==2.13.0, CPU build from local disk) and dev tools.
+$(VENV)/.dev-installed: pyproject.toml | $(BIN)/python
+	$(BIN)/pip install --quiet -e '.[dev]'
+	touch $@ $(VENV)/.serve-installed
+
+serve: $(VENV)/.serve-installed
+	$(BIN)/kneecast serve --host $(HOST) --port $(PORT)
+
+test: $(VENV)/.dev-installed
+	$(BIN)/python -m pytest
+
+# Rebuild the bundled default model bit-for-bit (see README "The bundled model").
+model: $(VENV)/.dev-installed
+	$(BIN)/kneecast model --out models/focalgatednet/1
+
+experiment: $(VENV)/.dev-installed
+	$(BIN)/kneecast experiment --out reports/synthetic
+
+bench: $(VENV)/.dev-installed
+	$(BIN)/kneecast bench --runs 1000 --out reports/bench
+
+loadtest: $(VENV)/.dev-installed
+	$(BIN)/kneecast loadtest --sessions 8 --duration 30 --out reports/loadtest
+
+clean:
+	rm -rf $(VENV) build *.egg-info .pytest_cache

@@ -1,0 +1,55 @@
+"""The model zoo: one name per architecture, one interface for all of them.
+
+Every model maps a NORMALISED input window [B, seq_len, C] to the NORMALISED future of the target
+channel [B, pred_len]. Models that need a decoder input build it from the window themselves (its last
+label_len frames followed by pred_len zeros), so training, evaluation and ONNX export treat every
+architecture alike. Builders are imported lazily so listing the zoo stays cheap.
+"""
+
+from __future__ import annotations
+
+import importlib
+from dataclasses import dataclass
+
+from gait.windows import WindowSpec
+
+# name -> "module:builder". A builder is `build(spec, n_channels, target_index, preset="compact",
+# **overrides) -> torch.nn.Module` and returns a module exposing `.config` (a dataclass).
+ARCHITECTURES: dict[str, str] = {
+    # FocalGatedNet and its ablations (the paper's Table: GLU+DCF, DCF only, GLU only, neither).
+    "focalgatednet": "training.models.focalgatednet:build_focalgatednet",
+    "focalgatednet-dcf-only": "training.models.focalgatednet:build_dcf_only",
+    "focalgatednet-glu-only": "training.models.focalgatednet:build_glu_only",
+    "transformer": "training.models.focalgatednet:build_transformer",
+    # The paper's comparison set.
+    "informer": "training.models.informer:build_informer",
+    "autoformer": "training.models.autoformer:build_autoformer",
+    "lstm": "training.models.recurrent:build_lstm",
+    "gru": "training.models.recurrent:build_gru",
+    "dlinear": "training.models.linear:build_dlinear",
+    "nlinear": "training.models.linear:build_nlinear",
+    # Floors every model must beat; no parameters.
+    "persistence": "training.models.floors:build_persistence",
+    "constant-velocity": "training.models.floors:build_constant_velocity",
+}
+ABLATIONS = ("focalgatednet", "focalgatednet-dcf-only", "focalgatednet-glu-only", "transformer")
+FLOORS = ("persistence", "constant-velocity")
+
+
+@dataclass(frozen=True)
+class ModelShape:
+    """What a model must know about the data: window lengths and which channel is the target."""
+
+    spec: WindowSpec
+    n_channels: int
+    target_index: int
+
+
+def build(name: str, shape: ModelShape, preset: str = "compact", **overrides):
+    """Construct architecture `name` for windows of `shape` (a torch.nn.Module)."""
+    try:
+        module_name, builder_name = ARCHITECTURES[name].split(":")
+    except KeyError:
+        raise ValueError(f"unknown architecture {name!r}; known: {', '.join(ARCHITECTURES)}") from None
+    builder = getattr(importlib.import_module(module_name), builder_name)
+    return builder(shape, preset=preset, **overrides)
