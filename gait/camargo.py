@@ -61,7 +61,7 @@ def read_table(path: str | Path) -> tuple[list[str], np.ndarray]:
     return names, values
 
 
-def _check_stream(header: np.ndarray, values: np.ndarray, names: list[str], where: str) -> None:
+def check_stream(header: np.ndarray, values: np.ndarray, names: list[str], where: str) -> None:
     """Refuse a stream whose clock goes backwards or whose channels have NaN runs, naming where."""
     if len(header) < 2:
         raise ValueError(f"{where}: only {len(header)} samples")
@@ -96,7 +96,7 @@ def align_streams(streams: dict, schema: ChannelSchema, where: str = "trial", so
             raise ValueError(f"{where}: no {group!r} sensor data, but schema {schema.name!r} needs "
                              f"{[c.name for c in schema.by_group(group)]}")
         header, values, names = streams[group]
-        _check_stream(np.asarray(header), np.asarray(values), list(names), sources.get(group, f"{where} [{group}]"))
+        check_stream(np.asarray(header), np.asarray(values), list(names), sources.get(group, f"{where} [{group}]"))
     start = max(float(streams[g][0][0]) for g in needed)
     stop = min(float(streams[g][0][-1]) for g in needed)
     if stop <= start:

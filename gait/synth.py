@@ -207,6 +207,7 @@ class RawTrial:
     mode: str
     name: str
     streams: dict  # sensor -> (header [n] float64 seconds, values [n, c] float64) in COLUMNS order
+    truth: dict  # generator ground truth tests can check against, e.g. {"emg_delay_s": 0.065}
 
 
 def _simulate(subject: Subject, mode: str, name: str, plan, rng: np.random.Generator) -> RawTrial:
@@ -319,7 +320,8 @@ def _simulate(subject: Subject, mode: str, name: str, plan, rng: np.random.Gener
     n_imu = int((n - 1) / FS * IMU_FS - IMU_CLOCK_OFFSET_S * IMU_FS) + 1
     imu_header = t0 + IMU_CLOCK_OFFSET_S + np.arange(n_imu) / IMU_FS
     imu_values = np.stack([np.interp(imu_header, header, row) for row in imu], 1)
-    return RawTrial(subject.name, mode, name, {"emg": (header, emg.T), "gon": (header, gon.T), "imu": (imu_header, imu_values)})
+    return RawTrial(subject.name, mode, name, {"emg": (header, emg.T), "gon": (header, gon.T), "imu": (imu_header, imu_values)},
+                    truth={"emg_delay_s": subject.delay_s})
 
 
 def simulate(subjects: int = 2, minutes: float = 2.0, seed: int = 0, modes: tuple[str, ...] = MODES):
@@ -343,7 +345,7 @@ def generate_trials(subjects: int = 2, minutes: float = 2.0, seed: int = 0, sche
     for raw in simulate(subjects, minutes, seed, modes):
         streams = {sensor: (h, v, COLUMNS[sensor]) for sensor, (h, v) in raw.streams.items()}
         data = align_streams(streams, schema, where=f"synthetic {raw.subject}/{raw.name}")
-        trials.append(Trial(data, schema, raw.subject, raw.mode, raw.name, schema.sample_rate_hz))
+        trials.append(Trial(data, schema, raw.subject, raw.mode, raw.name, schema.sample_rate_hz, notes=dict(raw.truth)))
     return trials
 
 
