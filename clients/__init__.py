@@ -1,0 +1,20 @@
+"""Clients for the kneecast service: an async streaming client, a sync /predict helper, `replay`.
+
+numpy, websockets and httpx only (plus gait/ for recordings): never torch, never training/.
+Names load lazily so that `kneecast --help` (which imports `clients.cli`) stays instant.
+"""
+
+import importlib
+
+_EXPORTS = {
+    "KneecastError": "clients.stream", "Notice": "clients.stream", "Prediction": "clients.stream",
+    "Ready": "clients.stream", "StreamClient": "clients.stream",
+    "PredictResult": "clients.http", "predict": "clients.http",
+}
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name not in _EXPORTS:
+        raise AttributeError(f"module 'clients' has no attribute {name!r}")
+    return getattr(importlib.import_module(_EXPORTS[name]), name)

@@ -1,0 +1,96 @@
+"""Sync helper for batch requests: `POST /predict` over httpx.
+
+For scripts and notebooks that have whole windows already (no streaming session needed).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+import httpx
+import numpy as np
+
+from clients.stream import KneecastError
+
+
+@dataclass(frozen=True)
+class PredictResult:
+    """The answer to one /predict call: one row of knee angles (degrees) per window."""
+
+    model: str
+    version: int
+    variant: str
+    horizons_ms: list[float]
+    predictions: list[list[float]]  # [B][len(horizons_ms)]
+    latency_ms: dict
+    trajectory: list[list[float]] | None = None  # [B][pred_len] when asked for
+    raw: dict = field(default_factory=dict, repr=False)
+
+
+def error_from_response(response: httpx.Response) -> KneecastError:
+    """The server's error body as a KneecastError.
+
+    FastAPI validation errors (`{"detail": [{"loc", "msg", "type"}]}`) give their first `type` as the
+    code and every `msg` as the message; plain `{"detail": "..."}` and KServe's `{"error": "..."}`
+    bodies give `http_<status>` (`unauthorized` for 401).
+    """
+    try:
+        body = response.json()
+    except ValueError:
+        body = {"detail": response.text}
+    code = "unauthorized" if response.status_code == 401 else f"http_{response.status_code}"
+    detail = body.get("detail", body.get("error")) if isinstance(body, dict) else body
+    if isinstance(detail, list) and detail and all(isinstance(d, dict) for d in detail):
+        code = str(detail[0].get("type", code))
+        message = "; ".join(str(d.get("msg", d)) for d in detail)
+    else:
+        message = str(detail)
+    return KneecastError(code, message, status=response.status_code, raw=body)
+
+
+def predict(url: str, windows: np.ndarray | Sequence, horizons_ms: Sequence[float] | None = None, *,
+            trajectory: bool = False, token: str | None = None, timeout: float = 30.0) -> PredictResult:
+    """Forecast a batch of raw-sensor windows [B, seq_len, N] (channel order of `GET /v1/models`).
+
+    `url` is any URL of the server (`http://127.0.0.1:8000`, `.../predict`, `ws://.../v1/stream`). Raises
+    `KneecastError` carrying the server's code on any non-2xx answer.
+    """
+    endpoint = f"{http_base(url)}/predict"
+    body: dict[str, Any] = {"windows": np.asarray(windows, dtype=np.float32).tolist()}
+    if horizons_ms is not None:
+        body["horizons_ms"] = list(horizons_ms)
+    if trajectory:
+        body["trajectory"] = True
+    headers = {"Authorization": f"Bearer {token}"} if token else {}
+    try:
+        response = httpx.post(endpoint, json=body, headers=headers, timeout=timeout)
+    except httpx.HTTPError as error:
+        raise KneecastError("connection_failed", f"POST {endpoint}: {error}") from error
+    if response.status_code >= 400:
+        raise error_from_response(response)
+    data = response.json()
+    return PredictResult(model=data.get("model", ""), version=int(data.get("version", 0)),
+                         variant=data.get("variant", ""), horizons_ms=list(data["horizons_ms"]),
+                         predictions=data["predictions"], latency_ms=dict(data.get("latency_ms") or {}),
+                         trajectory=data.get("trajectory"), raw=data)
+
+
+def models(url: str, *, token: str | None = None, timeout: float = 10.0) -> list[dict]:
+    """`GET /v1/models`: each served model with its `manifest` (channels, seq_len, horizons, ...)."""
+    headers = {"Authorization": f"Bearer {token}"} if token else {}
+    try:
+        response = httpx.get(f"{http_base(url)}/v1/models", headers=headers, timeout=timeout)
+    except httpx.HTTPError as error:
+        raise KneecastError("connection_failed", f"GET {http_base(url)}/v1/models: {error}") from error
+    if response.status_code >= 400:
+        raise error_from_response(response)
+    return response.json()["models"]
+
+
+def http_base(url: str) -> str:
+    """`http://host:port` of a server given any of its URLs (ws://host:port/v1/stream included)."""
+    parts = httpx.URL(url)
+    scheme = {"ws": "http", "wss": "https"}.get(parts.scheme, parts.scheme)
+    port = f":{parts.port}" if parts.port else ""
+    return f"{scheme}://{parts.host}{port}"

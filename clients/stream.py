@@ -1,0 +1,272 @@
+"""Async client for the streaming endpoint `/v1/stream` (see docs/PROTOCOL.md).
+
+A session is: connect, `start()` (the server answers `ready`), send frames (JSON or binary), read
+forecasts as they come, close. Sending and receiving are independent, so a controller can push
+frames on its own clock and consume the freshest forecast whenever it wants.
+
+Server error messages become `KneecastError` exceptions carrying the server's stable `code`.
+Recoverable errors are raised by `recv()` and the session goes on: catch, log, keep iterating.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import struct
+import time
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+import numpy as np
+from websockets.asyncio.client import ClientConnection, connect
+from websockets.exceptions import ConnectionClosed
+
+# Binary frame message: little-endian uint64 first_seq, uint32 n_frames, then n_frames x N float32.
+BINARY_HEADER = struct.Struct("<QI")
+# WebSocket close codes that mean "the session ended normally" rather than "something broke".
+NORMAL_CLOSE_CODES = (1000, 1001)
+
+
+class KneecastError(Exception):
+    """An error reported by the server (or the connection), with the server's stable code.
+
+    `code` is the protocol's error code (e.g. "unknown_channel", "non_finite"), `seq` the frame it
+    concerns when the server says so, `status` the HTTP status for /predict errors, `close_code`
+    the WebSocket close code when the server ended the session.
+    """
+
+    def __init__(self, code: str, message: str, *, seq: int | None = None, status: int | None = None,
+                 close_code: int | None = None, raw: Any = None):
+        super().__init__(f"[{code}] {message}")
+        self.code = code
+        self.message = message
+        self.seq = seq
+        self.status = status
+        self.close_code = close_code
+        self.raw = raw
+
+
+@dataclass(frozen=True)
+class Ready:
+    """The server's answer to `start`: the session's id and what it will do."""
+
+    session: str
+    model: str
+    version: int
+    variant: str
+    channels: list[str]  # the order the server expects values in
+    sample_rate_hz: float
+    seq_len: int
+    pred_len: int
+    stride: int
+    horizons_ms: list[float]
+    limits: dict  # max_message_bytes, max_frames_per_message, idle_timeout_s, max_gap_frames, ...
+    raw: dict = field(repr=False)
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """One forecast: knee angles (degrees, flexion positive) at `horizons_ms` after frame `seq`.
+
+    The forecast for horizon h is the knee angle at frame `seq + h * sample_rate_hz / 1000`.
+    `received_at` is `time.perf_counter()` when the message arrived, so callers can measure latency
+    against their own send clock. `stale_replaced` counts this session's windows that the server's
+    freshest-window-wins policy dropped since the previous prediction.
+    """
+
+    seq: int
+    horizons_ms: list[float]
+    knee_angle_deg: list[float]
+    latency_ms: dict  # queue, inference, total (server side)
+    received_at: float
+    batch_size: int = 1
+    stale_replaced: int = 0
+    trajectory: list[float] | None = None
+    raw: dict = field(default_factory=dict, repr=False)
+
+
+@dataclass(frozen=True)
+class Notice:
+    """Any other server message (`warming`, `gap`, ...): its type and the message as sent."""
+
+    type: str
+    raw: dict
+
+
+Message = Prediction | Notice
+
+
+def encode_binary(first_seq: int, frames: np.ndarray) -> bytes:
+    """Frames [n, C] as one binary frames message."""
+    frames = np.ascontiguousarray(frames, dtype="<f4")
+    return BINARY_HEADER.pack(first_seq, frames.shape[0]) + frames.tobytes()
+
+
+def encode_json(first_seq: int, frames: np.ndarray) -> str:
+    """Frames [n, C] as one JSON frames message."""
+    return json.dumps({"type": "frames", "seq": first_seq, "data": np.asarray(frames, dtype=np.float32).tolist()})
+
+
+def error_from_message(message: dict) -> KneecastError:
+    return KneecastError(str(message.get("code", "unknown")), str(message.get("message", "")),
+                         seq=message.get("seq"), raw=message)
+
+
+def parse_message(message: dict, received_at: float) -> Message:
+    """A decoded server message as a typed object; error messages raise `KneecastError`."""
+    kind = message.get("type")
+    if kind == "error":
+        raise error_from_message(message)
+    if kind == "prediction":
+        return Prediction(
+            seq=int(message["seq"]),
+            horizons_ms=list(message["horizons_ms"]),
+            knee_angle_deg=list(message["knee_angle_deg"]),
+            latency_ms=dict(message.get("latency_ms") or {}),
+            received_at=received_at,
+            batch_size=int(message.get("batch_size", 1)),
+            stale_replaced=int(message.get("stale_replaced", 0)),
+            trajectory=message.get("trajectory"),
+            raw=message,
+        )
+    return Notice(type=str(kind), raw=message)
+
+
+class StreamClient:
+    """One streaming session.
+
+        async with StreamClient("ws://127.0.0.1:8000/v1/stream") as client:
+            ready = await client.start(horizons_ms=[20, 60, 100], encoding="binary")
+            await client.send_frames(frames)          # [n, C] float32, channel order of `ready`
+            async for message in client:              # Prediction or Notice; errors raise
+                ...
+
+    Sequence numbers are tracked for you (`send_frames` continues where the last call ended) unless
+    you pass `seq` explicitly, e.g. to replay a gap on purpose.
+    """
+
+    def __init__(self, url: str, *, token: str | None = None, open_timeout: float = 10.0,
+                 max_size: int | None = 2**22):
+        self.url = url
+        self.token = token
+        self.open_timeout = open_timeout
+        self.max_size = max_size
+        self.ready: Ready | None = None
+        self.encoding = "json"
+        self.next_seq = 0
+        self._ws: ClientConnection | None = None
+
+    async def __aenter__(self) -> "StreamClient":
+        await self.connect()
+        return self
+
+    async def __aexit__(self, *exc_info) -> None:
+        await self.close()
+
+    async def connect(self) -> None:
+        headers = {"Authorization": f"Bearer {self.token}"} if self.token else None
+        try:
+            self._ws = await connect(self.url, additional_headers=headers, open_timeout=self.open_timeout,
+                                     max_size=self.max_size, compression=None)
+        except OSError as error:
+            raise KneecastError("connection_failed", f"cannot connect to {self.url}: {error}") from error
+
+    @property
+    def ws(self) -> ClientConnection:
+        if self._ws is None:
+            raise RuntimeError("StreamClient is not connected; call connect() or use `async with`")
+        return self._ws
+
+    async def start(self, channels: Sequence[str] | None = None, *, stride: int | None = None,
+                    horizons_ms: Sequence[float] | None = None, trajectory: bool = False,
+                    encoding: str = "json", model: str | None = None, version: int | None = None,
+                    **extra: Any) -> Ready:
+        """Open the session; returns the server's `ready`. Unset options take the server's defaults."""
+        if encoding not in ("json", "binary"):
+            raise ValueError(f"encoding must be 'json' or 'binary', got {encoding!r}")
+        request: dict[str, Any] = {"type": "start", "encoding": encoding}
+        optional = {"channels": list(channels) if channels is not None else None, "stride": stride,
+                    "horizons_ms": list(horizons_ms) if horizons_ms is not None else None,
+                    "model": model, "version": version, **extra}
+        request.update({k: v for k, v in optional.items() if v is not None})
+        if trajectory:
+            request["trajectory"] = True
+        await self.ws.send(json.dumps(request))
+        while True:
+            message = await self._recv_json()
+            if message.get("type") == "error":
+                raise error_from_message(message)
+            if message.get("type") == "ready":
+                break
+        self.encoding = encoding
+        self.ready = Ready(
+            session=str(message.get("session")),
+            model=str(message.get("model", "")),
+            version=int(message.get("version", 0)),
+            variant=str(message.get("variant", "")),
+            channels=list(message.get("channels", [])),
+            sample_rate_hz=float(message.get("sample_rate_hz", 0.0)),
+            seq_len=int(message.get("seq_len", 0)),
+            pred_len=int(message.get("pred_len", 0)),
+            stride=int(message.get("stride", 0)),
+            horizons_ms=list(message.get("horizons_ms", [])),
+            limits=dict(message.get("limits") or {}),
+            raw=message,
+        )
+        return self.ready
+
+    async def send_frames(self, frames: np.ndarray, seq: int | None = None) -> int:
+        """Send frames [n, C] (or one frame [C]) in the session's encoding; returns their first seq."""
+        frames = np.asarray(frames, dtype=np.float32)
+        if frames.ndim == 1:
+            frames = frames[None, :]
+        first = self.next_seq if seq is None else int(seq)
+        await self.send_raw(encode_binary(first, frames) if self.encoding == "binary" else encode_json(first, frames))
+        self.next_seq = first + len(frames)
+        return first
+
+    async def send_raw(self, message: str | bytes) -> None:
+        """Send a message as is (for tools and tests that exercise the protocol directly)."""
+        try:
+            await self.ws.send(message)
+        except ConnectionClosed as error:
+            raise self._closed_error(error) from error
+
+    async def recv(self, timeout: float | None = None) -> Message:
+        """The next server message. Raises `KneecastError` for server errors (the session usually
+        survives them) and when the server closed the connection abnormally; `StopAsyncIteration`
+        after a normal close."""
+        message = await self._recv_json(timeout)
+        return parse_message(message, time.perf_counter())
+
+    def __aiter__(self) -> "StreamClient":
+        return self
+
+    async def __anext__(self) -> Message:
+        return await self.recv()
+
+    async def close(self) -> None:
+        if self._ws is not None:
+            await self._ws.close()
+            self._ws = None
+
+    async def _recv_json(self, timeout: float | None = None) -> dict:
+        try:
+            data = await asyncio.wait_for(self.ws.recv(), timeout) if timeout else await self.ws.recv()
+        except ConnectionClosed as error:
+            if error.rcvd is not None and error.rcvd.code in NORMAL_CLOSE_CODES:
+                raise StopAsyncIteration from error
+            raise self._closed_error(error) from error
+        try:
+            message = json.loads(data)
+        except (TypeError, ValueError) as error:
+            raise KneecastError("bad_server_message", f"server sent a non-JSON message: {data[:80]!r}") from error
+        if not isinstance(message, dict):
+            raise KneecastError("bad_server_message", f"server sent a non-object message: {data[:80]!r}")
+        return message
+
+    def _closed_error(self, error: ConnectionClosed) -> KneecastError:
+        code = error.rcvd.code if error.rcvd is not None else None
+        reason = error.rcvd.reason if error.rcvd is not None else "no close frame"
+        return KneecastError("connection_closed", f"server closed the session (code {code}): {reason}",
+                             close_code=code)
