@@ -1,0 +1,105 @@
+"""`kneecast loadtest`: one measured run, or a sweep over session counts, with reports.
+
+A measured run = scrape /metrics, start the server CPU meter, run the open-loop load
+(`loadtest.run`), scrape again; the report holds the client's histogram, the server's histograms
+and counters over exactly that interval, and the server's CPU use.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import dataclasses
+from pathlib import Path
+
+from clients.http import http_base, models
+from loadtest import metrics, report
+from loadtest.run import LoadConfig, frame_data, run_load
+from loadtest.server import CpuMeter, ServerProcess
+
+# A sweep level "holds" only if it also delivers nearly every forecast: a server that drops most
+# windows as stale would otherwise look fast.
+MIN_DELIVERED = 0.99
+
+
+def measure(config: LoadConfig, frames, server_pid: int | None) -> dict:
+    """One run against `config.url`; `server_pid` (when local) adds its CPU use."""
+    base = http_base(config.url)
+    before = metrics.scrape(base, config.token)
+    meter = CpuMeter(server_pid) if server_pid else None
+    if meter:
+        meter.start()
+    result = asyncio.run(run_load(config, frames))
+    cpu = meter.stop() if meter else None
+    after = metrics.scrape(base, config.token)
+    result["server_metrics"] = metrics.difference(before, after)
+    result["server_cpu"] = cpu
+    result["machine"] = report.machine()
+    return result
+
+
+@contextlib.contextmanager
+def target(url: str | None, out_dir: Path, server_args: list[str]):
+    """(ws url, server pid or None): the given URL, or a fresh server subprocess on 127.0.0.1."""
+    if url:
+        yield url, None
+        return
+    with ServerProcess(extra_args=server_args, log_path=out_dir / "server.log") as server:
+        yield server.ws_url, server.pid
+
+
+def stream_frames(url: str, token: str | None):
+    """Synthetic frames with the served model's channel count."""
+    manifest = models(url, token=token)[0]["manifest"]
+    return frame_data(len(manifest["channels"]))
+
+
+def write_run(result: dict, out_dir: Path, name: str = "loadtest") -> dict:
+    """JSON + Markdown + PNG of one run; returns the JSON-able report."""
+    histogram = result.pop("_histogram")
+    report.write_json(result, out_dir / f"{name}.json")
+    (out_dir / f"{name}.md").write_text(report.run_markdown(result))
+    c = result["config"]
+    report.latency_plot([(f"{c['sessions']} session(s)", histogram)], out_dir / f"{name}.png",
+                        f"kneecast load test: {c['sessions']} x {c['rate_hz']:g} Hz, stride {c['stride']}, {c['encoding']}")
+    return result
+
+
+def loadtest(config: LoadConfig, out_dir: Path, url: str | None, server_args: list[str]) -> dict:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with target(url, out_dir, server_args) as (ws_url, pid):
+        config = dataclasses.replace(config, url=ws_url)
+        result = measure(config, stream_frames(ws_url, config.token), pid)
+    return write_run(result, out_dir)
+
+
+def sweep(config: LoadConfig, out_dir: Path, url: str | None, server_args: list[str], budget_ms: float,
+          max_sessions: int) -> dict:
+    """Sessions 1, 2, 4, ... (at most `max_sessions`) on one server until a level fails the budget."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    levels, histograms = [], []
+    with target(url, out_dir, server_args) as (ws_url, pid):
+        frames = stream_frames(ws_url, config.token)
+        sessions = 1
+        while sessions <= max_sessions:
+            level_config = dataclasses.replace(config, url=ws_url, sessions=sessions)
+            result = measure(level_config, frames, pid)
+            histograms.append((f"{sessions} session(s)", result.pop("_histogram")))
+            p99 = result["latency_ms"]["p99"]
+            delivered = result["forecasts"] / max(1, result["expected_forecasts"])
+            result["holds"] = bool(p99 is not None and p99 <= budget_ms and delivered >= MIN_DELIVERED
+                                   and not result["errors"])
+            levels.append(result)
+            print(f"sweep: {sessions:3d} sessions  p50 {report.fmt(result['latency_ms']['p50'])} ms  "
+                  f"p99 {report.fmt(p99)} ms  delivered {delivered:.1%}  {'holds' if result['holds'] else 'FAILS'}",
+                  flush=True)
+            if not result["holds"]:
+                break
+            sessions *= 2
+    held = [level["config"]["sessions"] for level in levels if level["holds"]]
+    result = {"budget_ms": budget_ms, "min_delivered": MIN_DELIVERED, "max_sessions_tried": max_sessions,
+              "max_sessions_within_budget": max(held) if held else 0, "machine": report.machine(), "levels": levels}
+    report.write_json(result, out_dir / "sweep.json")
+    (out_dir / "sweep.md").write_text(report.sweep_markdown(result))
+    report.latency_plot(histograms, out_dir / "sweep.png", f"kneecast sweep: p99 budget {budget_ms:g} ms")
+    return result

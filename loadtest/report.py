@@ -1,0 +1,121 @@
+"""Load-test and sweep reports: JSON (for machines), Markdown (for the README), PNG (for people)."""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+from pathlib import Path
+
+PERCENTILE_KEYS = ("p50", "p90", "p99", "p99.9", "max")
+
+
+def machine() -> dict:
+    """Where the figures were measured: CPU model, cores visible, OS."""
+    model = platform.processor() or "unknown"
+    try:
+        with open("/proc/cpuinfo") as f:
+            model = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), model)
+    except OSError:
+        pass
+    return {"cpu_model": model, "cores": os.cpu_count(), "platform": platform.platform(),
+            "python": platform.python_version()}
+
+
+def fmt(value, digits: int = 2) -> str:
+    return "n/a" if value is None else f"{value:.{digits}f}"
+
+
+def run_markdown(report: dict) -> str:
+    c = report["config"]
+    lines = [
+        f"Load test: {c['sessions']} session(s) x {c['rate_hz']:g} Hz, {c['chunk']} frames/message, "
+        f"stride {c['stride']}, {c['encoding']}, {c['duration_s']:g} s, on {report['machine']['cpu_model']} "
+        f"({report['machine']['cores']} cores)",
+        "",
+        "| sessions | p50 ms | p90 ms | p99 ms | p99.9 ms | max ms | forecasts/s | stale replaced | missing | errors | server CPU (cores) |",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        row_markdown(report),
+        "",
+        "Server's own histograms over the run (from /metrics, histogram_quantile-style):",
+        "",
+        "| metric | count | mean | p50 | p90 | p99 |",
+        "|---|---:|---:|---:|---:|---:|",
+    ]
+    for name, h in (report.get("server_metrics") or {}).get("histograms", {}).items():
+        lines.append(f"| `{name}` ({h['unit']}) | {h['count']:.0f} | {fmt(h['mean'])} | {fmt(h['p50'])} | "
+                     f"{fmt(h['p90'])} | {fmt(h['p99'])} |")
+    counters = (report.get("server_metrics") or {}).get("counters", {})
+    if counters:
+        lines += ["", "Server counters (increase over the run): " +
+                  ", ".join(f"`{k}` {v:g}" for k, v in sorted(counters.items()))]
+    return "\n".join(lines) + "\n"
+
+
+def row_markdown(report: dict) -> str:
+    lat = report["latency_ms"]
+    cpu = (report.get("server_cpu") or {}).get("cores_used")
+    errors = sum(report["errors"].values())
+    return (f"| {report['config']['sessions']} | " + " | ".join(fmt(lat[k]) for k in PERCENTILE_KEYS) +
+            f" | {report['forecasts_per_s']:.0f} | {report['stale_replaced']} | {report['missing_forecasts']} "
+            f"({report['missing_forecasts'] / max(1, report['expected_forecasts']):.1%}) | {errors} | {fmt(cpu)} |")
+
+
+def sweep_markdown(sweep: dict) -> str:
+    lines = [
+        f"Sweep: sessions doubling until p99 > {sweep['budget_ms']:g} ms (a level holds when p99 <= budget, "
+        f">= {sweep['min_delivered']:.0%} of forecasts delivered and no errors); on "
+        f"{sweep['machine']['cpu_model']} ({sweep['machine']['cores']} cores)",
+        "",
+        "| sessions | p50 ms | p90 ms | p99 ms | p99.9 ms | max ms | forecasts/s | stale replaced | missing | errors | server CPU (cores) | holds |",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|:---:|",
+    ]
+    for level in sweep["levels"]:
+        lines.append(row_markdown(level) + (" yes |" if level["holds"] else " no |"))
+    lines += ["", f"Maximum sessions holding the budget: **{sweep['max_sessions_within_budget']}**"]
+    return "\n".join(lines) + "\n"
+
+
+def latency_plot(histograms: list[tuple[str, object]], path: Path, title: str) -> None:
+    """Two panels: the latency distribution, and the HDR percentile spectrum (log scale in 1/(1-p))."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig, (dist, spectrum) = plt.subplots(1, 2, figsize=(12, 4.5))
+    for label, hist in histograms:
+        if hist.get_total_count() == 0:
+            continue
+        values, counts = [], []
+        for item in hist.get_recorded_iterator():
+            values.append(item.value_iterated_to / 1000.0)
+            counts.append(item.count_added_in_this_iter_step)
+        values, counts = np.asarray(values), np.asarray(counts, dtype=float)
+        bins = np.geomspace(max(values.min(), 0.01), values.max() * 1.01 + 0.01, 60)
+        dist.hist(values, bins=bins, weights=counts / counts.sum(), histtype="step", label=label)
+        percentiles = np.array([0, 50, 75, 90, 95, 99, 99.5, 99.9, 99.95, 99.99])
+        spectrum.plot(1.0 / (1.0 - percentiles / 100.0),
+                      [hist.get_value_at_percentile(float(p)) / 1000.0 for p in percentiles], marker="o", label=label)
+    dist.set_xscale("log")
+    dist.set_xlabel("latency, ms (scheduled send of the window's last frame -> forecast received)")
+    dist.set_ylabel("fraction of forecasts")
+    dist.set_title("distribution")
+    spectrum.set_xscale("log")
+    ticks = [1, 2, 10, 100, 1000, 10000]
+    spectrum.set_xticks(ticks, ["0%", "50%", "90%", "99%", "99.9%", "99.99%"])
+    spectrum.set_xlabel("percentile")
+    spectrum.set_ylabel("latency, ms")
+    spectrum.set_title("percentile spectrum")
+    for axis in (dist, spectrum):
+        axis.grid(True, alpha=0.3)
+        axis.legend(fontsize=8)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write_json(data: dict, path: Path) -> None:
+    path.write_text(json.dumps(data, indent=2, default=float) + "\n")

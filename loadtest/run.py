@@ -1,0 +1,219 @@
+"""The open-loop load test: N sessions streaming on a fixed clock, latency from the schedule.
+
+Open loop, so no coordinated omission: each session's sender sends message k at its SCHEDULED time
+`t0 + k * chunk / rate` whether or not the server has kept up; when the sender itself falls behind
+it sends at once, and the lateness counts against the latency. A forecast for frame `seq` is timed
+from the scheduled send time of the message that carried frame `seq` (the frame that completed the
+window) to the forecast's arrival here. Sessions are phase-shifted evenly over one message period,
+as independent devices would be, rather than all sending in the same millisecond.
+
+Bounded: every session sends exactly `duration * rate / chunk` messages, then waits at most `drain_s`
+for the forecasts still due; the whole run has a hard deadline on top of that.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import time
+from collections import Counter
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+from hdrh.histogram import HdrHistogram
+
+from clients.stream import BINARY_HEADER, KneecastError, Prediction, StreamClient
+
+# HDR histogram range: 1 us .. 60 s at 3 significant digits.
+HIST_MIN_US, HIST_MAX_US, HIST_DIGITS = 1, 60_000_000, 3
+PERCENTILES = (50.0, 90.0, 99.0, 99.9)
+
+
+@dataclass(frozen=True)
+class LoadConfig:
+    url: str
+    sessions: int = 1
+    duration_s: float = 10.0
+    chunk: int = 10  # frames per message
+    rate_hz: float = 1000.0  # frames per second per session
+    stride: int = 10  # frames between forecasts
+    encoding: str = "binary"
+    horizons_ms: tuple[float, ...] | None = None
+    drain_s: float = 2.0
+    token: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.sessions < 1 or self.duration_s <= 0 or self.chunk < 1 or self.rate_hz <= 0 or self.stride < 1:
+            raise ValueError(f"invalid load-test configuration {self}")
+        if self.encoding not in ("json", "binary"):
+            raise ValueError(f"encoding must be json or binary, got {self.encoding!r}")
+
+    @property
+    def messages_per_session(self) -> int:
+        return max(1, int(self.duration_s * self.rate_hz / self.chunk))
+
+    @property
+    def period_s(self) -> float:
+        return self.chunk / self.rate_hz
+
+
+def new_histogram() -> HdrHistogram:
+    return HdrHistogram(HIST_MIN_US, HIST_MAX_US, HIST_DIGITS)
+
+
+def summarise(hist: HdrHistogram) -> dict:
+    """Percentiles of a microsecond histogram, in ms."""
+    if hist.get_total_count() == 0:
+        return {"count": 0, **{f"p{p:g}": None for p in PERCENTILES}, "max": None, "mean": None}
+    return {"count": hist.get_total_count(),
+            **{f"p{p:g}": hist.get_value_at_percentile(p) / 1000.0 for p in PERCENTILES},
+            "max": hist.get_max_value() / 1000.0, "mean": hist.get_mean_value() / 1000.0}
+
+
+class FramePayloads:
+    """Frame data, pre-encoded per message slot, so the sender's hot loop only adds a header/seq."""
+
+    def __init__(self, frames: np.ndarray, chunk: int, encoding: str):
+        frames = np.ascontiguousarray(frames, dtype="<f4")
+        n_slots = len(frames) // chunk
+        if n_slots < 1:
+            raise ValueError(f"need at least {chunk} frames of data, got {len(frames)}")
+        blocks = [frames[i * chunk:(i + 1) * chunk] for i in range(n_slots)]
+        self.chunk, self.encoding = chunk, encoding
+        if encoding == "binary":
+            self.blocks = [b.tobytes() for b in blocks]
+        else:
+            self.blocks = [json.dumps(b.tolist()) for b in blocks]
+
+    def message(self, k: int) -> bytes | str:
+        block = self.blocks[k % len(self.blocks)]
+        seq = k * self.chunk
+        if self.encoding == "binary":
+            return BINARY_HEADER.pack(seq, self.chunk) + block
+        return '{"type":"frames","seq":%d,"data":%s}' % (seq, block)
+
+
+@dataclass
+class SessionResult:
+    messages_sent: int = 0
+    frames_sent: int = 0
+    forecasts: int = 0
+    expected_forecasts: int = 0
+    stale_replaced: int = 0  # as the server reports them in each prediction
+    errors: Counter = field(default_factory=Counter)
+    max_send_lag_ms: float = 0.0  # how far behind its own schedule the sender ever was
+
+
+async def run_session(config: LoadConfig, payloads: FramePayloads, t0: float, latency: HdrHistogram,
+                      server_latency: HdrHistogram) -> SessionResult:
+    """One session: start, send on schedule, receive concurrently, drain, close."""
+    result = SessionResult()
+    period = config.period_s
+    n_messages = config.messages_per_session
+    client = StreamClient(config.url, token=config.token)
+    try:
+        await client.connect()
+        ready = await client.start(stride=config.stride, encoding=config.encoding,
+                                   horizons_ms=list(config.horizons_ms) if config.horizons_ms else None)
+    except KneecastError as error:
+        result.errors[error.code] += 1
+        return result
+    seq_len = ready.seq_len
+    last_seq = n_messages * config.chunk - 1
+    n_frames = n_messages * config.chunk
+    result.expected_forecasts = max(0, (n_frames - seq_len) // config.stride + 1)
+    sending_done = asyncio.Event()
+
+    async def sender() -> None:
+        try:
+            for k in range(n_messages):
+                delay = t0 + k * period - time.perf_counter()
+                if delay > 0:
+                    await asyncio.sleep(delay)
+                else:
+                    result.max_send_lag_ms = max(result.max_send_lag_ms, -delay * 1000.0)
+                await client.send_raw(payloads.message(k))
+                result.messages_sent += 1
+                result.frames_sent += config.chunk
+        except KneecastError as error:
+            result.errors[error.code] += 1
+        finally:
+            sending_done.set()
+
+    async def receiver() -> None:
+        while True:
+            try:
+                message = await client.recv()
+            except StopAsyncIteration:
+                return
+            except KneecastError as error:
+                result.errors[error.code] += 1
+                if error.code == "connection_closed":
+                    return
+                continue
+            if isinstance(message, Prediction):
+                scheduled = t0 + (message.seq // config.chunk) * period
+                latency.record_value(max(HIST_MIN_US, int((message.received_at - scheduled) * 1e6)))
+                total = message.latency_ms.get("total")
+                if total is not None:
+                    server_latency.record_value(max(HIST_MIN_US, int(total * 1000.0)))
+                result.forecasts += 1
+                result.stale_replaced += message.stale_replaced
+                if message.seq + config.stride > last_seq:
+                    return  # the last forecast this session can produce
+
+    receive_task = asyncio.create_task(receiver())
+    await sender()
+    try:
+        await asyncio.wait_for(asyncio.shield(receive_task), config.drain_s)
+    except asyncio.TimeoutError:
+        receive_task.cancel()
+    await asyncio.gather(receive_task, return_exceptions=True)
+    await client.close()
+    return result
+
+
+async def run_load(config: LoadConfig, frames: np.ndarray) -> dict:
+    """Run all sessions at once; returns the client-side figures (no server metrics here)."""
+    payloads = FramePayloads(frames, config.chunk, config.encoding)
+    latency, server_latency = new_histogram(), new_histogram()
+    start_at = time.perf_counter() + 0.5  # time for every session to connect before the clock starts
+    offsets = [start_at + i * config.period_s / config.sessions for i in range(config.sessions)]
+    deadline = config.duration_s + config.drain_s + 30.0
+    wall0 = time.perf_counter()
+    results = await asyncio.wait_for(
+        asyncio.gather(*(run_session(config, payloads, t0, latency, server_latency) for t0 in offsets)), deadline)
+    wall = time.perf_counter() - wall0
+    errors: Counter = Counter()
+    for r in results:
+        errors.update(r.errors)
+    forecasts = sum(r.forecasts for r in results)
+    expected = sum(r.expected_forecasts for r in results)
+    return {
+        "config": {k: v for k, v in asdict(config).items() if k != "token"},
+        "latency_ms": summarise(latency),
+        "server_reported_total_ms": summarise(server_latency),
+        "frames_sent": sum(r.frames_sent for r in results),
+        "messages_sent": sum(r.messages_sent for r in results),
+        "forecasts": forecasts,
+        "expected_forecasts": expected,
+        "missing_forecasts": expected - forecasts,
+        "stale_replaced": sum(r.stale_replaced for r in results),
+        "forecasts_per_s": forecasts / config.duration_s,
+        "errors": dict(errors),
+        "max_send_lag_ms": max((r.max_send_lag_ms for r in results), default=0.0),
+        "wall_s": wall,
+        "_histogram": latency,
+    }
+
+
+def frame_data(n_channels: int, seconds: float = 5.0, seed: int = 0) -> np.ndarray:
+    """Realistic frames to stream: a synthetic gait trial (the values do not change the timing, but
+    real-looking ones keep the server's validation honest)."""
+    from gait.synth import generate_trials
+
+    trial = generate_trials(subjects=1, minutes=max(seconds, 1.0) / 60.0, seed=seed, modes=("levelground",))[0]
+    if trial.data.shape[1] != n_channels:
+        raise ValueError(f"synthetic trial has {trial.data.shape[1]} channels, the model expects {n_channels}")
+    return trial.data
+
