@@ -52,16 +52,21 @@ def read_table(path: str | Path) -> tuple[list[str], np.ndarray]:
         return names, values
     with open(path) as f:
         names = [n.strip().strip('"') for n in f.readline().strip().split(",")]
+        body = f.read().splitlines()
+    try:
+        values = np.loadtxt(body, delimiter=",", dtype=np.float64, ndmin=2)
+    except ValueError:
+        # writetable writes NaN as an empty field: parse those as NaN so the NaN check can name the run.
         try:
-            values = np.loadtxt(f, delimiter=",", dtype=np.float64, ndmin=2)
+            values = np.genfromtxt(body, delimiter=",", dtype=np.float64, ndmin=2)
         except ValueError as error:
-            raise ValueError(f"{path}: malformed CSV row ({error})") from error
+            raise ValueError(f"{path}: malformed CSV ({error})") from None
     if values.size and values.shape[1] != len(names):
         raise ValueError(f"{path}: header names {len(names)} columns but rows have {values.shape[1]}")
     return names, values
 
 
-def check_stream(header: np.ndarray, values: np.ndarray, names: list[str], where: str) -> None:
+def check_stream(header: np.ndarray, values: np.ndarray, names: list[str], where: str, time_name: str = TIME_COLUMN) -> None:
     """Refuse a stream whose clock goes backwards or whose channels have NaN runs, naming where."""
     if len(header) < 2:
         raise ValueError(f"{where}: only {len(header)} samples")
@@ -69,7 +74,7 @@ def check_stream(header: np.ndarray, values: np.ndarray, names: list[str], where
     bad = np.flatnonzero(~(steps > 0))
     if bad.size:
         i = int(bad[0])
-        raise ValueError(f"{where}: {TIME_COLUMN} is not strictly increasing at row {i + 1} "
+        raise ValueError(f"{where}: {time_name} is not strictly increasing at row {i + 1} "
                          f"({header[i]!r} -> {header[i + 1]!r}; {bad.size} such rows)")
     nan = np.isnan(values)
     if nan.any():
@@ -207,9 +212,10 @@ def load_camargo(root: str | Path, schema: ChannelSchema | None = None, subjects
                             np.save(cached, data)
                     trials.append(Trial(data, schema, subject_dir.name, mode, name, schema.sample_rate_hz,
                                         notes={"files": {g: str(p) for g, p in files.items()}}))
-    if wanted_subjects and not {t.subject.lower() for t in trials} >= wanted_subjects:
-        missing = wanted_subjects - {t.subject.lower() for t in trials}
-        raise FileNotFoundError(f"{root}: no trials for subjects {sorted(missing)}")
+    found = {t.subject.lower() for t in trials}
+    missing = [s for s in subjects or [] if s.lower() not in found]
+    if missing:
+        raise FileNotFoundError(f"{root}: no trials for subjects {missing}")
     if not trials:
         raise FileNotFoundError(f"{root}: no Camargo trials found (expected ABxx/<date>/<mode>/<sensor>/<trial>.mat|csv)")
     log.info("loaded %d trials from %s", len(trials), root)

@@ -111,7 +111,7 @@ def load_text(path: str | Path, fmt: TextFormat | str | Path, subject: str | Non
         t = table[:, column(fmt.time_column)] * fmt.time_scale_s
     else:
         t = np.arange(len(table)) / fmt.sample_rate_hz
-    check_stream(t, values, schema.names, str(path))
+    check_stream(t, values, schema.names, str(path), time_name=repr(fmt.time_column or "time"))
     if fmt.sample_rate_hz != schema.sample_rate_hz:  # resample onto the schema clock
         clock = t[0] + np.arange(int((t[-1] - t[0]) * schema.sample_rate_hz) + 1) / schema.sample_rate_hz
         values = np.stack([np.interp(clock, t, v) for v in values.T], 1)

@@ -1,0 +1,105 @@
+"""Generic delimited-text recordings: the real UCI file, user formats, and clear errors."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gait.generic import TextFormat, load_text, load_uci_lowerlimb
+from gait.schema import ChannelSchema
+
+UCI = Path(__file__).parents[1] / ".." / "shared" / "data" / "real" / "uci_lowerlimb_1Nmar.txt"
+
+SCHEMA2 = {
+    "name": "two",
+    "sample_rate_hz": 1000,
+    "target": {"channel": "knee_sagittal", "knee_flexion": "positive"},
+    "channels": [
+        {"name": "vastuslateralis", "group": "emg", "unit": "mV", "rate_hz": 1000},
+        {"name": "knee_sagittal", "group": "gon", "unit": "deg", "rate_hz": 500},
+    ],
+}
+
+
+@pytest.mark.skipif(not UCI.exists(), reason="real data ../shared/data/real/ not present")
+def test_real_uci_recording_loads_with_channels_identified_and_ragged_rows_counted(caplog):
+    with caplog.at_level("WARNING"):
+        trial = load_uci_lowerlimb(UCI)
+    assert trial.schema.names == ["rectusfemoris", "bicepsfemoris", "vastusmedialis", "semitendinosus", "knee_sagittal"]
+    assert trial.schema.target == "knee_sagittal" and trial.sample_rate_hz == 1000.0
+    assert trial.data.shape == (5681, 5)  # the header says 5681 EMG values
+    assert trial.notes["dropped_rows"] == 20  # 19 knee-only rows and one empty row at the end
+    assert "dropped 20 incomplete trailing rows" in caplog.text
+    assert trial.target[0] == pytest.approx(57.6) and 0.0 < trial.target.min() and trial.target.max() < 90.0
+    emg = trial.data[:, :4]
+    assert np.abs(emg.mean(0)).max() < 0.01 and (emg.std(0) > 1e-3).all()  # zero-mean raw EMG, all live
+
+
+def _user_files(tmp_path, rows, knee_flexion="negative"):
+    (tmp_path / "two.json").write_text(json.dumps(SCHEMA2))
+    fmt = {
+        "schema": str(tmp_path / "two.json"),
+        "delimiter": ";",
+        "header_lines": 2,
+        "names_line": 1,
+        "time_column": "t_ms",
+        "time_scale_s": 0.001,
+        "channels": {"vastuslateralis": "VL", "knee_sagittal": "Knee"},
+        "knee_flexion": knee_flexion,
+    }
+    (tmp_path / "fmt.json").write_text(json.dumps(fmt))
+    path = tmp_path / "rec.txt"
+    path.write_text("exported by someone's logger\nt_ms;Knee;VL\n" + "\n".join(rows) + "\n")
+    return path, tmp_path / "fmt.json"
+
+
+def test_user_format_with_time_column_resamples_and_flips_a_negative_knee(tmp_path):
+    rows = [f"{2 * i};{-0.5 * i};{0.01 * (-1) ** i}" for i in range(50)]  # 500 Hz, knee flexion negative
+    path, fmt = _user_files(tmp_path, rows + ["100;-25.0"])
+    trial = load_text(path, fmt)
+    assert trial.data.shape == (99, 2)  # 0..98 ms at 1 kHz
+    np.testing.assert_allclose(trial.target, 0.25 * np.arange(99), atol=1e-5)  # flexion now positive
+    assert trial.notes["dropped_rows"] == 1
+
+
+def test_ragged_row_inside_the_data_is_an_error_naming_the_line(tmp_path):
+    rows = [f"{2 * i};{i};0.0" for i in range(10)]
+    rows[4] = "8;4"
+    path, fmt = _user_files(tmp_path, rows)
+    with pytest.raises(ValueError, match=r"rec\.txt: line 7 has not 3 values"):
+        load_text(path, fmt)
+
+
+def test_user_format_errors_are_specific(tmp_path):
+    rows = [f"{2 * i};{i};0.0" for i in range(10)]
+    path, fmt = _user_files(tmp_path, rows)
+    config = json.loads(fmt.read_text())
+    with pytest.raises(ValueError, match=r"rec\.txt: missing column 'VM'"):
+        load_text(path, TextFormat(**{**config, "channels": {"vastuslateralis": "VM", "knee_sagittal": "Knee"}}))
+    with pytest.raises(ValueError, match=r"channels \['vastuslateralis'\] are not mapped"):
+        load_text(path, TextFormat(**{**config, "channels": {"knee_sagittal": "Knee"}}))
+    with pytest.raises(TypeError, match="knee_flexion"):  # the sign is stated, never defaulted
+        TextFormat(**{k: v for k, v in config.items() if k != "knee_flexion"})
+    with pytest.raises(ValueError, match="exactly one of time_column or sample_rate_hz"):
+        TextFormat(**{**config, "sample_rate_hz": 1000.0})
+    fmt.write_text(json.dumps({**config, "knee_sign": "positive"}))
+    with pytest.raises(ValueError, match=r"unknown format keys \['knee_sign'\]"):
+        TextFormat.load(fmt)
+
+
+def test_non_monotonic_time_and_nan_runs_are_named(tmp_path):
+    rows = [f"{2 * i};{i};0.0" for i in range(10)]
+    rows[6] = "4;6;0.0"
+    path, fmt = _user_files(tmp_path, rows)
+    with pytest.raises(ValueError, match=r"rec\.txt: 't_ms' is not strictly increasing at row 6"):
+        load_text(path, fmt)
+    rows = [f"{2 * i};{'nan' if 3 <= i < 6 else i};0.0" for i in range(10)]
+    path, fmt = _user_files(tmp_path, rows)
+    with pytest.raises(ValueError, match=r"rec\.txt: column 'knee_sagittal' has a NaN run at rows 3\.\.5"):
+        load_text(path, fmt)
+
+
+def test_bundled_uci_schema_is_a_valid_schema():
+    schema = ChannelSchema.load("uci4emg")
+    assert schema.knee_flexion == "positive" and [c.group for c in schema.channels] == ["emg"] * 4 + ["gon"]
