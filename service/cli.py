@@ -1,0 +1,70 @@
+"""`kneecast serve` (the service) and `kneecast service-bench` (hot-path and latency figures).
+
+Every Settings field is also a flag (`--max-batch 16` = `KNEECAST_MAX_BATCH=16`); a flag wins over
+the environment. Heavy imports stay inside the handlers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def add_settings_flags(parser: argparse.ArgumentParser) -> None:
+    from .settings import Settings
+
+    for name, field in Settings.model_fields.items():
+        flag = "--" + name.replace("_", "-")
+        help_text = f"{field.description + '; ' if field.description else ''}env KNEECAST_{name.upper()}, default {field.default}"
+        if field.annotation is bool:
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=argparse.SUPPRESS, help=help_text)
+        else:
+            parser.add_argument(flag, dest=name, default=argparse.SUPPRESS, metavar=name.split("_")[-1].upper(), help=help_text)
+
+
+def register(subparsers) -> None:
+    serve = subparsers.add_parser("serve", help="serve a model over WebSocket, /predict and KServe v2 (docs/PROTOCOL.md)")
+    add_settings_flags(serve)
+    serve.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"])
+    serve.set_defaults(handler=serve_command)
+
+    bench = subparsers.add_parser("service-bench", help="measure the service: per-frame CPU cost, streaming latency")
+    kinds = bench.add_subparsers(dest="kind", required=True)
+    frames = kinds.add_parser("frames", help="CPU time of the per-frame path per 1000 frames, JSON and binary")
+    frames.add_argument("--frames", type=int, default=200_000, help="frames per encoding")
+    frames.add_argument("--frames-per-message", type=int, default=10)
+    frames.set_defaults(handler=lambda args: _bench("frames_command", args))
+    latency = kinds.add_parser("latency", help="end-to-end latency of N real-time 1 kHz sessions against a server subprocess")
+    latency.add_argument("--sessions", default="1,8", help="comma-separated session counts")
+    latency.add_argument("--duration", type=float, default=10.0, help="seconds per run")
+    latency.add_argument("--stride", type=int, default=10)
+    latency.add_argument("--encoding", choices=["json", "binary"], default="binary")
+    latency.add_argument("--server-args", default="", help="extra `kneecast serve` flags, e.g. '--max-batch 8'")
+    latency.set_defaults(handler=lambda args: _bench("latency_command", args))
+
+
+def serve_command(args: argparse.Namespace) -> int:
+    from pydantic import ValidationError
+
+    from .repository import ModelArtifactError
+    from .server import build_server
+    from .settings import Settings
+
+    overrides = {k: v for k, v in vars(args).items() if k in Settings.model_fields}
+    try:
+        settings = Settings(**overrides)
+        server = build_server(settings, args.log_level)
+    except ValidationError as error:
+        print(f"kneecast serve: bad settings:\n{error}", file=sys.stderr)
+        return 2
+    except ModelArtifactError as error:
+        print(f"kneecast serve: refusing to start, the model cannot be served: {error}", file=sys.stderr)
+        return 2
+    server.run()
+    return 0 if server.started else 1
+
+
+def _bench(name: str, args: argparse.Namespace) -> int:
+    from . import bench
+
+    return getattr(bench, name)(args)

@@ -1,0 +1,50 @@
+"""The service's one settings object: every knob, from `KNEECAST_*` environment variables or CLI flags.
+
+Defaults are for the bundled model on a 2-core machine; the batching defaults come from the
+measurement in README "Serving" (`kneecast service-bench latency`).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="KNEECAST_", protected_namespaces=())
+
+    host: str = "127.0.0.1"
+    port: int = Field(8000, ge=0, le=65535)
+
+    # The model repository and what to serve from it.
+    model_repository: Path = Path("models")
+    model_name: str = "focalgatednet"
+    model_version: int | None = Field(None, ge=1, description="None: the highest version")
+    variant: Literal["fp32", "int8"] = "fp32"
+
+    # onnxruntime: two cores shared with the event loop, so no spinning by default (a spinning
+    # intra-op pool burns the core the event loop needs between batches).
+    intra_op_threads: int = Field(2, ge=1)
+    inter_op_threads: int = Field(1, ge=1)
+    spinning: bool = False
+    graph_optimization: Literal["disable", "basic", "extended", "all"] = "all"
+    warmup_runs: int = Field(20, ge=1)
+
+    # Dynamic batcher (Triton-like).
+    max_batch: int = Field(16, ge=1)
+    max_queue_delay_ms: float = Field(0.0, ge=0)
+
+    # Limits.
+    max_sessions: int = Field(64, ge=1)
+    max_message_bytes: int = Field(1 << 20, ge=64)
+    max_frames_per_message: int = Field(1000, ge=1)
+    max_gap_frames: int = Field(100, ge=0)
+    idle_timeout_s: float = Field(30.0, gt=0)
+    predict_max_batch: int = Field(256, ge=1)
+    auth_token: str | None = Field(None, description="when set, `Authorization: Bearer <token>` on every route but health")
+
+    # How long shutdown waits for in-flight predictions before closing sessions.
+    shutdown_grace_s: float = Field(5.0, ge=0)

@@ -1,0 +1,251 @@
+"""`/v1/stream`: one Session per WebSocket, implementing docs/PROTOCOL.md §1.
+
+The receive loop never waits for inference: a completed window is handed to the engine (or replaces
+the session's still-waiting one) and a delivery task sends the prediction when its future resolves.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import secrets
+import time
+
+from fastapi import WebSocket
+from pydantic import ValidationError
+
+from .frames import FrameBuffer, check_finite, decode_binary_frames, decode_json_frames
+from .protocol import Error, Frames, Gap, Latency, Prediction, ProtocolError, Ready, Start, Warming
+from .runtime import Runtime
+
+log = logging.getLogger("kneecast.stream")
+
+
+def validation_message(error: ValidationError) -> str:
+    first = error.errors()[0]
+    where = ".".join(str(part) for part in first["loc"]) or "message"
+    return f"{where}: {first['msg']}"
+
+
+def bearer_ok(headers, token: str | None) -> bool:
+    return token is None or secrets.compare_digest(headers.get("authorization", ""), f"Bearer {token}")
+
+
+class Session:
+    def __init__(self, ws: WebSocket, runtime: Runtime):
+        self.id = secrets.token_hex(4)
+        self.ws, self.rt = ws, runtime
+        self.metrics, self.engine = runtime.metrics, runtime.engine
+        self.buffer: FrameBuffer | None = None
+        self.start: Start | None = None
+        self.pending = None  # the engine WorkItem still waiting for a batch, if any
+        self.stale = 0  # windows replaced since the last prediction
+        self.deliveries: set[asyncio.Task] = set()
+        self.send_lock = asyncio.Lock()
+        self.closed = False
+
+    # --- sending ---------------------------------------------------------------------------------
+
+    async def send(self, text: str) -> None:
+        async with self.send_lock:
+            if self.closed:
+                return
+            try:
+                await self.ws.send_text(text)
+            except Exception:  # the client went away mid-send; the receive loop sees the disconnect
+                self.closed = True
+
+    async def report(self, error: ProtocolError) -> None:
+        """Send an error message; close the socket if the code is a closing one."""
+        self.metrics.error(error.code)
+        await self.send(Error(code=error.code, message=error.message, seq=error.seq).model_dump_json())
+        if error.close_code is not None:
+            async with self.send_lock:
+                if not self.closed:
+                    self.closed = True
+                    try:
+                        await self.ws.close(error.close_code)
+                    except Exception:  # already gone
+                        pass
+
+    # --- the receive loop ------------------------------------------------------------------------
+
+    async def run(self) -> None:
+        idle = self.rt.settings.idle_timeout_s
+        while not self.closed:
+            try:
+                async with asyncio.timeout(idle):
+                    message = await self.ws.receive()
+            except TimeoutError:
+                await self.report(ProtocolError("idle_timeout", f"no message for {idle:g} s"))
+                return
+            received = time.perf_counter()
+            if message["type"] == "websocket.disconnect":
+                return
+            try:
+                if message.get("text") is not None:
+                    await self.on_text(message["text"], received)
+                else:
+                    await self.on_binary(message["bytes"], received)
+            except ProtocolError as error:
+                await self.report(error)
+
+    def check_size(self, size: int) -> None:
+        limit = self.rt.settings.max_message_bytes
+        if size > limit:
+            raise ProtocolError("message_too_large", f"message of {size} bytes exceeds the limit of {limit} bytes")
+
+    async def on_text(self, text: str, received: float) -> None:
+        if len(text) * 4 > self.rt.settings.max_message_bytes:  # only then is the UTF-8 size worth computing
+            self.check_size(len(text.encode()))
+        try:
+            obj = json.loads(text)
+        except json.JSONDecodeError as error:
+            raise ProtocolError("invalid_json", f"message is not JSON: {error}") from None
+        kind = obj.get("type") if isinstance(obj, dict) else None
+        if kind == "frames":
+            try:
+                frames = Frames.model_validate(obj)
+            except ValidationError as error:
+                raise ProtocolError("invalid_message", validation_message(error), obj.get("seq")) from None
+            self.require("json", frames.seq)
+            data = decode_json_frames(frames.data, frames.seq, self.buffer.data.shape[1], self.rt.settings.max_frames_per_message)
+            await self.on_frames(frames.seq, data, received)
+        elif kind == "start":
+            await self.on_start(obj)
+        elif isinstance(obj, dict) and "type" in obj:
+            raise ProtocolError("unknown_message_type", f"unknown message type {kind!r}; expected 'start' or 'frames'")
+        else:
+            raise ProtocolError("invalid_message", "a message must be a JSON object with a 'type' field")
+
+    async def on_binary(self, payload: bytes, received: float) -> None:
+        self.check_size(len(payload))
+        self.require("binary", None)
+        seq, frames = decode_binary_frames(payload, self.buffer.data.shape[1], self.rt.settings.max_frames_per_message)
+        await self.on_frames(seq, frames, received)
+
+    def require(self, encoding: str, seq: int | None) -> None:
+        if self.start is None:
+            raise ProtocolError("not_started", "send a 'start' message before frames", seq)
+        if self.start.encoding != encoding:
+            raise ProtocolError(
+                "wrong_encoding", f"{encoding} frames in a session started with encoding {self.start.encoding!r}", seq
+            )
+
+    async def on_start(self, obj: dict) -> None:
+        try:
+            start = Start.model_validate(obj)
+        except ValidationError as error:
+            raise ProtocolError("invalid_message", validation_message(error)) from None
+        if self.start is not None:
+            raise ProtocolError("already_started", f"session {self.id} is already started; the second start is ignored")
+        model, settings = self.rt.model, self.rt.settings
+        if start.model not in (None, model.name) or start.version not in (None, model.version):
+            raise ProtocolError(
+                "unknown_model", f"model {start.model!r} version {start.version} is not served; this server serves {model.name!r} version {model.version}"
+            )
+        order = self.rt.channel_order(start.channels)
+        self.horizons_ms, self.horizon_index = self.rt.horizon_indices(start.horizons_ms)
+        self.channels = start.channels or model.channel_names
+        self.buffer = FrameBuffer(
+            model.seq_len, model.n_channels, start.stride, settings.max_frames_per_message, settings.max_gap_frames, order
+        )
+        self.start = start
+        ready = Ready(
+            session=self.id, model=model.name, version=model.version, variant=model.variant, channels=self.channels,
+            sample_rate_hz=model.sample_rate_hz, seq_len=model.seq_len, pred_len=model.pred_len, stride=start.stride,
+            horizons_ms=self.horizons_ms, trajectory=start.trajectory, encoding=start.encoding, limits=self.rt.limits,
+        )  # fmt: skip
+        await self.send(ready.model_dump_json())
+
+    async def on_frames(self, seq: int, frames, received: float) -> None:
+        check_finite(frames, seq, self.channels)
+        self.metrics.frames_m.inc(len(frames))
+        result = self.buffer.append(seq, frames)
+        if result.gap is not None:
+            action, expected, count = result.gap
+            await self.send(Gap(seq=seq, expected_seq=expected, frames=count, action=action).model_dump_json())
+        if result.window is None:
+            if result.frames_needed:
+                await self.send(Warming(seq=result.last_seq, frames_needed=result.frames_needed).model_dump_json())
+            return
+        if self.rt.draining:  # shutting down: what is in flight is answered, nothing new starts
+            return
+        replaced = result.windows - 1
+        windows, context = result.window[None], (result.window_seq, received)
+        if self.pending is not None and self.engine.replace(self.pending, windows, context):
+            replaced += 1
+        else:
+            self.pending = self.engine.submit(windows, context)
+            task = asyncio.create_task(self.deliver(self.pending))
+            self.deliveries.add(task)
+            task.add_done_callback(self.deliveries.discard)
+        if replaced:
+            self.stale += replaced
+            self.metrics.stale_m.inc(replaced)
+
+    async def deliver(self, item) -> None:
+        try:
+            await item.future
+        except Exception as error:
+            seq = item.context[0]
+            log.exception("inference failed for session %s", self.id)
+            await self.report(ProtocolError("inference_failed", f"inference failed for the window ending at seq {seq}: {error}", seq))
+            return
+        finally:
+            if self.pending is item:
+                self.pending = None
+        seq, received = item.context
+        outputs = item.outputs[0]
+        stale, self.stale = self.stale, 0
+        total = time.perf_counter() - received
+        prediction = Prediction(
+            seq=seq, horizons_ms=self.horizons_ms, knee_angle_deg=outputs[self.horizon_index].tolist(),
+            trajectory=outputs.tolist() if self.start.trajectory else None,
+            latency_ms=Latency(queue=item.queue_s * 1e3, inference=item.inference_s * 1e3, total=total * 1e3),
+            batch_size=item.batch_size, stale_replaced=stale,
+        )  # fmt: skip
+        await self.send(prediction.model_dump_json(exclude_none=True))
+        self.metrics.end_to_end_m.observe(total)
+        self.metrics.stream_predictions_m.inc()
+
+    # --- shutdown --------------------------------------------------------------------------------
+
+    async def close_going_away(self, grace_s: float) -> None:
+        """Let in-flight predictions go out (up to grace_s), then close with 1001."""
+        if self.deliveries:
+            await asyncio.wait(list(self.deliveries), timeout=grace_s)
+        await self.report(ProtocolError("shutting_down", "the server is shutting down"))
+
+    def cleanup(self) -> None:
+        for task in self.deliveries:
+            task.cancel()
+        self.closed = True
+
+
+async def stream_endpoint(ws: WebSocket) -> None:
+    runtime: Runtime = ws.app.state.runtime
+    await ws.accept()
+    session = Session(ws, runtime)
+    if not bearer_ok(ws.headers, runtime.settings.auth_token):
+        await session.report(ProtocolError("unauthorized", "missing or wrong bearer token (Authorization: Bearer <token>)"))
+        return
+    if runtime.draining:
+        await session.report(ProtocolError("shutting_down", "the server is shutting down"))
+        return
+    if len(runtime.sessions) >= runtime.settings.max_sessions:
+        limit = runtime.settings.max_sessions
+        await session.report(ProtocolError("too_many_sessions", f"{limit} sessions are open, the limit is {limit}; retry later"))
+        return
+    runtime.sessions.add(session)
+    runtime.metrics.sessions_m.inc()
+    try:
+        await session.run()
+    except Exception:
+        log.exception("session %s failed", session.id)
+        await session.report(ProtocolError("internal_error", "internal server error; see the server log"))
+    finally:
+        session.cleanup()
+        runtime.sessions.discard(session)
+        runtime.metrics.sessions_m.dec()
