@@ -17,7 +17,7 @@ from training.zoo import ABLATIONS, ModelShape, build
 
 SHAPE = ModelShape(WindowSpec(seq_len=24, label_len=8, pred_len=12), n_channels=3, target_index=1)
 TINY = dict(d_model=16, n_heads=2, d_ff=32)
-MODELS = ABLATIONS
+MODELS = (*ABLATIONS, "informer", "autoformer")
 
 
 def tiny(name: str, **overrides) -> torch.nn.Module:
@@ -122,6 +122,37 @@ def test_dcf_follows_the_equations(cross, causal):
         w = torch.softmax(c, dim=-1)
         outs.append(torch.cat([w, c if cross else v[b]], dim=-1) @ dcf.out.weight.T + dcf.out.bias)
     torch.testing.assert_close(dcf(x_q, x_kv, causal=causal), torch.stack(outs))
+
+
+def test_informer_is_deterministic_in_eval():
+    model = tiny("informer").eval()
+    x = window(3)
+    with torch.no_grad():
+        torch.testing.assert_close(model(x), model(x), atol=0, rtol=0)
+        torch.manual_seed(123)
+        first = model(x)
+        torch.manual_seed(456)
+        torch.testing.assert_close(model(x), first, atol=0, rtol=0)
+
+
+def test_informer_samples_keys_at_random_only_in_training():
+    model = tiny("informer", dropout=0.0).train()
+    x = window(3)
+    with torch.no_grad():
+        torch.manual_seed(1)
+        first = model(x)
+        torch.manual_seed(2)
+        assert (model(x) - first).abs().max() > 0
+
+
+def test_autocorrelation_dft_matches_fft():
+    from training.models.autoformer import AutoCorrelation
+
+    for length in (24, 25):
+        q, k = torch.randn(2, 3, length, 4), torch.randn(2, 3, length, 4)
+        spectrum = torch.fft.rfft(q, dim=2) * torch.conj(torch.fft.rfft(k, dim=2))
+        expected = torch.fft.irfft(spectrum, n=length, dim=2).mean(dim=(1, 3))
+        torch.testing.assert_close(AutoCorrelation(1, length).mean_correlation(q, k), expected, atol=1e-4, rtol=1e-4)
 
 
 @pytest.mark.parametrize("name", MODELS)
