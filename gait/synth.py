@@ -108,7 +108,7 @@ DRIVE_SCALE = 4000.0  # deg/s^2 of knee acceleration that means full activation
 def _trial_plans(mode: str, seconds: float, rng: np.random.Generator) -> list[tuple[str, list[tuple[str, float, str]]]]:
     """Camargo-like trial names and their activity timelines [(activity, seconds, speed)] for one mode."""
     plans, total, number = [], 0.0, 0
-    while total < seconds - 1.0:
+    while not plans or total < seconds - 1.0:  # at least one trial, however short the request
         number += 1
         remaining = seconds - total
         if mode == "levelground":
@@ -296,6 +296,13 @@ def _simulate(subject: Subject, mode: str, name: str, plan, rng: np.random.Gener
         imu.append(np.stack([ax, ay, az]) + subject.accel_bias[i][:, None])
         imu.append(np.stack(gyro) + subject.gyro_bias[i][:, None])
     imu = np.concatenate(imu)  # [24, n] on the 1 kHz clock, in IMU column order
+    # Heel-strike impact: a damped ~30 Hz ring along the long axis, strongest at the foot.
+    strikes = np.zeros(n)
+    strikes[1:][(np.diff(np.floor(phase)) > 0) & (walking[1:] > 0.5)] = 1.0
+    ring = np.arange(80) / FS
+    impact = np.convolve(strikes, np.exp(-ring / 0.012) * np.sin(2 * np.pi * 30.0 * ring))[:n]
+    for row, scale in ((0, 1.5), (1, 0.8), (6, 0.9), (7, 0.4), (12, 0.3), (18, 0.15)):
+        imu[row] += scale * rng.uniform(0.7, 1.3) * impact
     imu[[0, 1, 2, 6, 7, 8, 12, 13, 14, 18, 19, 20]] += rng.normal(0.0, 0.015, (12, n))  # accel noise, g
     imu[[3, 4, 5, 9, 10, 11, 15, 16, 17, 21, 22, 23]] += rng.normal(0.0, 0.02, (12, n))  # gyro noise
 
