@@ -89,7 +89,8 @@ def windows_array(rt: Runtime, windows: list) -> np.ndarray:
     seq_len, n = rt.model.seq_len, rt.model.n_channels
     check_batch(rt, len(windows))
     try:
-        array = np.asarray(windows, dtype=np.float32)
+        with np.errstate(over="ignore"):  # overflow becomes Inf, refused as non_finite
+            array = np.asarray(windows, dtype=np.float32)
     except ValueError:
         array = None
     if array is None or array.shape[1:] != (seq_len, n):

@@ -33,7 +33,8 @@ def decode_json_frames(data: object, seq: int, n_channels: int, max_frames: int)
     if len(data) > max_frames:
         raise ProtocolError("too_many_frames", f"{len(data)} frames in one message, the limit is {max_frames}", seq)
     try:
-        frames = np.asarray(data, dtype=np.float32)
+        with np.errstate(over="ignore"):  # overflow becomes Inf, refused as non_finite below
+            frames = np.asarray(data, dtype=np.float32)
     except (ValueError, TypeError):
         frames = None
     if frames is None or frames.ndim != 2 or frames.shape[1] != n_channels:
