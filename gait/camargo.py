@@ -96,37 +96,36 @@ def align_streams(streams: dict, schema: ChannelSchema, where: str = "trial", so
     """
     sources = sources or {}
     needed = list(dict.fromkeys(c.group for c in schema.channels))
+    missing = [g for g in needed if g not in streams]
+    if missing:
+        raise ValueError(f"{where}: no {missing} sensor data, but schema {schema.name!r} needs "
+                         f"{[c.name for c in schema.channels if c.group in missing]}")
+    arrays = {}
     for group in needed:
-        if group not in streams:
-            raise ValueError(f"{where}: no {group!r} sensor data, but schema {schema.name!r} needs "
-                             f"{[c.name for c in schema.by_group(group)]}")
         header, values, names = streams[group]
-        check_stream(np.asarray(header), np.asarray(values), list(names), sources.get(group, f"{where} [{group}]"))
-    start = max(float(streams[g][0][0]) for g in needed)
-    stop = min(float(streams[g][0][-1]) for g in needed)
+        arrays[group] = header, values, names = np.asarray(header), np.asarray(values), list(names)
+        check_stream(header, values, names, sources.get(group, f"{where} [{group}]"))
+    start = max(h[0] for h, _, _ in arrays.values())
+    stop = min(h[-1] for h, _, _ in arrays.values())
     if stop <= start:
-        raise ValueError(f"{where}: sensor clocks do not overlap ({ {g: (streams[g][0][0], streams[g][0][-1]) for g in needed} })")
+        spans = {g: (float(h[0]), float(h[-1])) for g, (h, _, _) in arrays.items()}
+        raise ValueError(f"{where}: sensor clocks do not overlap {spans}")
     clock_group = next((c.group for c in schema.channels if c.rate_hz == schema.sample_rate_hz), None)
     if clock_group is None:
         clock = np.arange(start, stop, 1.0 / schema.sample_rate_hz)
     else:
-        header = np.asarray(streams[clock_group][0])
-        clock = header[(header >= start) & (header <= stop)]
+        header = arrays[clock_group][0]
+        first, last = np.searchsorted(header, start), np.searchsorted(header, stop, side="right")
+        clock = header[first:last]
     out = np.empty((len(clock), schema.n_channels), np.float32)
-    for group in needed:
-        header, values, names = streams[group]
-        header, values, names = np.asarray(header), np.asarray(values), list(names)
-        index = {n.lower(): i for i, n in enumerate(names)}
-        same_clock = group == clock_group
-        if same_clock:
-            rows = slice(int(np.searchsorted(header, clock[0])), int(np.searchsorted(header, clock[0])) + len(clock))
-        for k, channel in enumerate(schema.channels):
-            if channel.group != group:
-                continue
-            column = index.get(channel.name.lower())
-            if column is None:
-                raise ValueError(f"{sources.get(group, f'{where} [{group}]')}: missing column {channel.name!r} (has {names})")
-            out[:, k] = values[rows, column] if same_clock else np.interp(clock, header, values[:, column])
+    for k, channel in enumerate(schema.channels):
+        header, values, names = arrays[channel.group]
+        lowered = [n.lower() for n in names]
+        if channel.name.lower() not in lowered:
+            raise ValueError(f"{sources.get(channel.group, f'{where} [{channel.group}]')}: missing column "
+                             f"{channel.name!r} (has {names})")
+        column = values[:, lowered.index(channel.name.lower())]
+        out[:, k] = column[first:last] if channel.group == clock_group else np.interp(clock, header, column)
     return out
 
 
@@ -220,3 +219,28 @@ def load_camargo(root: str | Path, schema: ChannelSchema | None = None, subjects
         raise FileNotFoundError(f"{root}: no Camargo trials found (expected ABxx/<date>/<mode>/<sensor>/<trial>.mat|csv)")
     log.info("loaded %d trials from %s", len(trials), root)
     return trials
+
+
+def load_gait_signals(path: str | Path, side: str = "r", subject: str | None = None,
+                      max_jump_deg: float = 20.0) -> list[Trial]:
+    """The Camargo `gaitSignals.mat` excerpt (plain arrays `rknee`/`lknee`, 200 Hz IK knee angle,
+    FLEXION NEGATIVE): concatenated swing segments, split where the angle jumps, one Trial each, on
+    the `knee200` schema with flexion positive."""
+    import re
+
+    import scipy.io  # lazy: only this plain-array file needs it
+
+    path = Path(path)
+    contents = scipy.io.loadmat(str(path))
+    key = f"{side}knee"
+    if key not in contents:
+        raise ValueError(f"{path}: no variable {key!r} (has {sorted(k for k in contents if not k.startswith('__'))})")
+    knee = -np.asarray(contents[key], np.float64).ravel()  # IK flexion negative -> kneecast's positive
+    check_stream(np.arange(len(knee), dtype=np.float64), knee[:, None], [key], str(path))
+    schema = ChannelSchema.load("knee200")
+    cuts = np.flatnonzero(np.abs(np.diff(knee)) > max_jump_deg) + 1
+    found = re.search(r"AB\d\d", path.name)
+    subject = subject or (found.group(0) if found else path.stem)
+    return [Trial(part[:, None].astype(np.float32), schema, subject, "swing",
+                  f"{path.stem}_{side}_{i:02d}", schema.sample_rate_hz, notes={"source": str(path), "segment": i})
+            for i, part in enumerate(np.split(knee, cuts))]

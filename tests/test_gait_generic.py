@@ -103,3 +103,18 @@ def test_non_monotonic_time_and_nan_runs_are_named(tmp_path):
 def test_bundled_uci_schema_is_a_valid_schema():
     schema = ChannelSchema.load("uci4emg")
     assert schema.knee_flexion == "positive" and [c.group for c in schema.channels] == ["emg"] * 4 + ["gon"]
+
+
+CAMARGO_SWINGS = UCI.with_name("camargo_AB16_levelground_ccw_normal_gaitSignals.mat")
+
+
+@pytest.mark.skipif(not CAMARGO_SWINGS.exists(), reason="real data ../shared/data/real/ not present")
+def test_real_camargo_swing_segments_load_flexion_positive():
+    from gait.camargo import load_gait_signals
+
+    swings = load_gait_signals(CAMARGO_SWINGS)
+    assert len(swings) == 63 and sum(len(s) for s in swings) == 4840  # PROVENANCE: 63 segments, 4840 samples
+    assert all(s.subject == "AB16" and s.sample_rate_hz == 200.0 and 50 < len(s) < 100 for s in swings)
+    peaks = np.array([s.target.max() for s in swings])
+    assert 50.0 < np.median(peaks) < 80.0  # swing flexion peak, now positive (IK stores it negative)
+    assert all(np.abs(np.diff(s.target)).max() < 20.0 for s in swings)  # cut exactly at the joins
