@@ -84,7 +84,10 @@ def latency_plot(histograms: list[tuple[str, object]], path: Path, title: str) -
     import matplotlib.pyplot as plt
     import numpy as np
 
+    from matplotlib.ticker import FixedLocator, NullFormatter
+
     fig, (dist, spectrum) = plt.subplots(1, 2, figsize=(12, 4.5))
+    lowest, highest = np.inf, 0.0
     for label, hist in histograms:
         if hist.get_total_count() == 0:
             continue
@@ -93,18 +96,24 @@ def latency_plot(histograms: list[tuple[str, object]], path: Path, title: str) -
             values.append(item.value_iterated_to / 1000.0)
             counts.append(item.count_added_in_this_iter_step)
         values, counts = np.asarray(values), np.asarray(counts, dtype=float)
+        lowest, highest = min(lowest, values.min()), max(highest, values.max())
         bins = np.geomspace(max(values.min(), 0.01), values.max() * 1.01 + 0.01, 60)
         dist.hist(values, bins=bins, weights=counts / counts.sum(), histtype="step", label=label)
         percentiles = np.array([0, 50, 75, 90, 95, 99, 99.5, 99.9, 99.95, 99.99])
         spectrum.plot(1.0 / (1.0 - percentiles / 100.0),
                       [hist.get_value_at_percentile(float(p)) / 1000.0 for p in percentiles], marker="o", label=label)
     dist.set_xscale("log")
+    ticks = [t for t in (0.1, 0.2, 0.5, 1, 2, 3, 5, 10, 20, 30, 50, 100, 200, 500, 1000, 2000, 5000)
+             if lowest / 2 <= t <= highest * 2]
+    dist.xaxis.set_major_locator(FixedLocator(ticks))
+    dist.set_xticks(ticks, [f"{t:g}" for t in ticks])
+    dist.xaxis.set_minor_formatter(NullFormatter())
     dist.set_xlabel("latency, ms (scheduled send of the window's last frame -> forecast received)")
     dist.set_ylabel("fraction of forecasts")
     dist.set_title("distribution")
     spectrum.set_xscale("log")
-    ticks = [1, 2, 10, 100, 1000, 10000]
-    spectrum.set_xticks(ticks, ["0%", "50%", "90%", "99%", "99.9%", "99.99%"])
+    spectrum.set_xticks([1, 2, 10, 100, 1000, 10000], ["0%", "50%", "90%", "99%", "99.9%", "99.99%"])
+    spectrum.xaxis.set_minor_formatter(NullFormatter())
     spectrum.set_xlabel("percentile")
     spectrum.set_ylabel("latency, ms")
     spectrum.set_title("percentile spectrum")
