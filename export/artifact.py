@@ -1,0 +1,145 @@
+"""One checkpoint -> one model-repository folder: model.onnx, model.int8.onnx, manifest.json.
+
+Nothing is written that was not checked: the fp32 graph must match PyTorch eager on real evaluation
+windows within `tolerance_deg` or the export fails; the int8 variant's accuracy cost is measured on the
+same windows against the true future and recorded; the manifest is validated by the service's own
+loader code before it is written.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+
+from export.manifest import REPORT_HORIZONS_MS, build_manifest, write_manifest
+from export.onnx_export import DEFAULT_OPSET, RawUnitsModel, eager_forecast, export_onnx, onnx_forecast
+from export.quantize import accuracy_delta, quantize_int8
+
+FP32_FILE = "model.onnx"
+INT8_FILE = "model.int8.onnx"
+MIN_PARITY_WINDOWS = 256
+PARITY_TOLERANCE_DEG = 1e-3
+
+
+class ExportError(RuntimeError):
+    """The exported graph is not faithful to the checkpoint (or cannot be checked)."""
+
+
+@dataclass
+class ExportWindows:
+    """Raw-unit windows the export is checked on (float32 [N, seq_len, C]) and their true futures (deg)."""
+
+    eval_windows: np.ndarray
+    eval_future_deg: np.ndarray
+    calibration: np.ndarray | None = None  # training windows, for static int8 calibration
+    split: str = "test"
+
+
+def windows_from_dataset(dataset, max_eval: int = 1024, max_calibration: int = 256) -> ExportWindows:
+    """Evenly spaced raw windows of a training.data.Dataset's test split (and calibration windows from
+    its training split). The dataset stores normalised windows; undoing the normaliser recovers the
+    raw units a client sends."""
+    mean, std = (np.asarray(v, np.float32) for v in (dataset.normalizer.mean, dataset.normalizer.std))
+
+    def raw(windows, limit):
+        index = np.unique(np.linspace(0, len(windows) - 1, min(limit, len(windows))).astype(int))
+        x, y = windows.batch(index)
+        return (x * std + mean).astype(np.float32), dataset.to_degrees(y).astype(np.float32)
+
+    eval_x, eval_y = raw(dataset.test, max_eval)
+    calib_x, _ = raw(dataset.train, max_calibration)
+    return ExportWindows(eval_x, eval_y, calib_x, "test")
+
+
+def count_parameters(model) -> int:
+    return int(sum(p.numel() for p in model.parameters()))
+
+
+def export_checkpoint(
+    checkpoint,
+    out_dir: str | Path,
+    windows: ExportWindows,
+    *,
+    name: str | None = None,
+    version: int | None = None,
+    int8: bool = True,
+    int8_method: str = "dynamic",
+    exporter: str = "dynamo",
+    opset: int = DEFAULT_OPSET,
+    tolerance_deg: float = PARITY_TOLERANCE_DEG,
+    min_parity_windows: int = MIN_PARITY_WINDOWS,
+    recipe: dict | None = None,
+) -> dict:
+    """Export `checkpoint` (training.checkpoint.Checkpoint) into `out_dir`; returns the manifest.
+
+    `version` defaults to `out_dir`'s name (models/<name>/<version>/), `name` to the architecture;
+    `recipe` (how to rebuild this artifact) is recorded in the manifest when given."""
+    out_dir = Path(out_dir)
+    if version is None:
+        if not out_dir.name.isdigit():
+            raise ExportError(f"{out_dir}: give --version or export into a numbered folder models/<name>/<version>/")
+        version = int(out_dir.name)
+    name = name or checkpoint.arch
+    if len(windows.eval_windows) < min_parity_windows:
+        raise ExportError(f"parity needs at least {min_parity_windows} evaluation windows, got {len(windows.eval_windows)}")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    spec, schema = checkpoint.spec, checkpoint.schema
+
+    model = checkpoint.build_model()
+    graph = RawUnitsModel(model, checkpoint.normalizer, schema.target_index)
+    fp32_path = out_dir / FP32_FILE
+    exporter_info = export_onnx(graph, fp32_path, spec.seq_len, schema.n_channels, opset=opset, exporter=exporter)
+    exporter_info["onnxruntime"] = ort.__version__
+
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = 2
+    fp32_session = ort.InferenceSession(str(fp32_path), options, providers=["CPUExecutionProvider"])
+    reference = eager_forecast(model, checkpoint.normalizer, schema.target_index, windows.eval_windows)
+    fp32 = onnx_forecast(fp32_session, windows.eval_windows)
+    diff = np.abs(fp32.astype(np.float64) - reference)
+    parity = {
+        "windows": int(len(diff)),
+        "split": windows.split,
+        "reference": "PyTorch eager (float32, normalisation in numpy)",
+        "max_abs_diff_deg": float(diff.max()),
+        "mean_abs_diff_deg": float(diff.mean()),
+        "tolerance_deg": tolerance_deg,
+    }
+    if not diff.max() <= tolerance_deg:
+        raise ExportError(
+            f"{fp32_path}: onnxruntime differs from PyTorch by up to {diff.max():.3g} deg on {len(diff)} "
+            f"{windows.split} windows (tolerance {tolerance_deg} deg)"
+        )
+
+    files = {"fp32": fp32_path}
+    quantization = None
+    if int8:
+        int8_path = out_dir / INT8_FILE
+        quantization = quantize_int8(fp32_path, int8_path, int8_method, windows.calibration)
+        int8_session = ort.InferenceSession(str(int8_path), options, providers=["CPUExecutionProvider"])
+        horizons = [(k + 1) * 1000.0 / schema.sample_rate_hz for k in range(spec.pred_len)]
+        report = [h for h in REPORT_HORIZONS_MS if h <= horizons[-1] + 1e-9]
+        quantization["accuracy"] = accuracy_delta(fp32, onnx_forecast(int8_session, windows.eval_windows),
+                                                  windows.eval_future_deg, horizons, report)
+        quantization["accuracy"]["split"] = windows.split
+        files["int8"] = int8_path
+
+    manifest = build_manifest(
+        name=name, version=version, checkpoint=checkpoint, parameters=count_parameters(model),
+        config=jsonable(asdict(model.config)) if hasattr(model, "config") else {}, files=files, folder=out_dir,
+        parity=parity, exporter=exporter_info, quantization=quantization, recipe=recipe,
+    )
+    write_manifest(manifest, out_dir)
+    return manifest
+
+
+def jsonable(value):
+    """Config dataclasses may hold tuples; JSON wants lists."""
+    if isinstance(value, dict):
+        return {k: jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [jsonable(v) for v in value]
+    return value

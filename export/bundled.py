@@ -1,0 +1,70 @@
+"""The bundled default model `models/focalgatednet/1/`: one fixed recipe, rebuilt bit-for-bit.
+
+FocalGatedNet's compact preset on the fixed-seed synthetic benchmark (the paper's 40 channels in
+schema order, 128 samples in, 100 steps of the 1 kHz knee angle out), trained by the paper's protocol
+with the training budget reduced to minutes on 2 CPU cores, then exported fp32 + int8. Everything that
+could vary between runs is pinned: the data seed, the training seed, and torch's thread count (float
+sums are only reproducible for a fixed thread count; one thread also trains fastest on a shared
+2-core machine). A demonstration model: retrain on real recordings before relying on it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+
+@dataclass(frozen=True)
+class Recipe:
+    arch: str = "focalgatednet"
+    preset: str = "compact"
+    data: str = "synthetic"
+    subjects: int = 2
+    minutes: float = 2.0
+    data_seed: int = 0
+    protocol: str = "paper"
+    train_stride: int = 1
+    eval_stride: int = 10
+    epochs: int = 10
+    max_train_windows: int | None = 4096
+    max_val_windows: int | None = 1024
+    seed: int = 0
+    runs: int = 1
+    int8_method: str = "dynamic"
+    torch_threads: int = 1
+
+
+def build_bundled(out_dir: str | Path, recipe: Recipe = Recipe(), checkpoint_path: str | Path | None = None,
+                  progress: bool = True) -> dict:
+    """Train by `recipe` and export into `out_dir` (keeping the checkpoint when a path is given)."""
+    import tempfile
+
+    import torch
+
+    from export.artifact import export_checkpoint, windows_from_dataset
+    from gait.windows import WindowSpec
+    from training.data import DataConfig, build_dataset, load_trials
+    from training.train import TrainConfig, train_model
+
+    out_dir = Path(out_dir)
+    torch.set_num_threads(recipe.torch_threads)
+    trials = load_trials(recipe.data, recipe.subjects, recipe.minutes, recipe.data_seed)
+    spec = WindowSpec()  # the paper's contract: 128 in, label 64, 100 out
+    data = DataConfig(protocol=recipe.protocol, train_stride=recipe.train_stride, eval_stride=recipe.eval_stride)
+    train = TrainConfig(epochs=recipe.epochs, runs=recipe.runs, seed=recipe.seed, max_train_windows=recipe.max_train_windows,
+                        max_val_windows=recipe.max_val_windows, device="cpu", progress=progress)
+    source = f"{recipe.data} (subjects={recipe.subjects}, minutes={recipe.minutes}, seed={recipe.data_seed})"
+    with tempfile.TemporaryDirectory() as tmp:
+        checkpoint = train_model(recipe.arch, trials, spec, recipe.preset, train, data,
+                                 out_checkpoint=checkpoint_path or Path(tmp) / "checkpoint.pt", source=source)
+    dataset = build_dataset(trials, spec, data, source=source)
+    return export_checkpoint(
+        checkpoint, out_dir, windows_from_dataset(dataset), name=recipe.arch, int8_method=recipe.int8_method,
+        recipe={"command": f"kneecast model --out {out_dir.as_posix()}", **asdict(recipe)},
+    )
+
+
+def recipe_from_args(args) -> Recipe:
+    """The default recipe with any command-line overrides (a quick build for development)."""
+    changes = {k: getattr(args, k) for k in ("epochs", "max_train_windows") if getattr(args, k) is not None}
+    return replace(Recipe(), **changes)

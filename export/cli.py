@@ -1,0 +1,82 @@
+"""`kneecast export` (checkpoint -> model-repository folder) and `kneecast model` (the bundled model)."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("export", help="export a checkpoint to ONNX (fp32 + int8) with its manifest",
+                              description="Write model.onnx, model.int8.onnx and manifest.json into OUT "
+                                          "(models/<name>/<version>/), checked for parity on evaluation windows.")
+    p.add_argument("checkpoint", help="checkpoint written by `kneecast train`")
+    p.add_argument("--out", required=True, help="models/<name>/<version>/ folder to write")
+    p.add_argument("--name", default=None, help="model name (default: the architecture)")
+    p.add_argument("--version", type=int, default=None, help="version number (default: OUT's folder name)")
+    p.add_argument("--int8", action=argparse.BooleanOptionalAction, default=True, help="also write the int8 variant")
+    p.add_argument("--int8-method", choices=("dynamic", "static"), default="dynamic",
+                   help="dynamic (weights only) or static (activations calibrated on training windows)")
+    p.add_argument("--exporter", choices=("dynamo", "torchscript"), default="dynamo")
+    p.add_argument("--opset", type=int, default=18)
+    p.add_argument("--data", default=None,
+                   help="data the checkpoint was trained on, to rebuild its evaluation split: 'synthetic', a "
+                        "Camargo-layout directory or a recording file (default: the checkpoint's source)")
+    p.add_argument("--subjects", type=int, default=2, help="synthetic: subjects (as at training)")
+    p.add_argument("--minutes", type=float, default=2.0, help="synthetic: minutes of every mode (as at training)")
+    p.add_argument("--data-seed", type=int, default=0, help="synthetic: generator seed (as at training)")
+    p.set_defaults(handler=_export)
+
+    m = subparsers.add_parser("model", help="rebuild the bundled default model bit-for-bit",
+                              description="Train FocalGatedNet (compact) on the fixed-seed synthetic benchmark "
+                                          "and export it (fp32 + int8) with its manifest. Same output every run.")
+    m.add_argument("--out", default="models/focalgatednet/1", help="folder to write (default models/focalgatednet/1)")
+    m.add_argument("--checkpoint", default=None, help="also keep the trained checkpoint here")
+    m.add_argument("--epochs", type=int, default=None, help="override the recipe (a quick development build)")
+    m.add_argument("--max-train-windows", type=int, default=None, help="override the recipe's windows per epoch")
+    m.add_argument("--no-progress", action="store_true")
+    m.set_defaults(handler=_model)
+
+
+def _export(args: argparse.Namespace) -> int:
+    from export.artifact import export_checkpoint, windows_from_dataset
+    from training.checkpoint import Checkpoint
+    from training.data import DataConfig, build_dataset, load_trials
+
+    checkpoint = Checkpoint.load(args.checkpoint)
+    summary = checkpoint.data_summary
+    source = args.data or summary.get("source") or "synthetic"
+    trials = load_trials(source, args.subjects, args.minutes, args.data_seed)
+    # The evaluation split the checkpoint was tested on, rebuilt from its data summary.
+    protocol = summary.get("protocol", "paper")
+    subject = (summary.get("held_out") or [None])[0] if protocol == "loso" else (summary.get("subjects") or [None])[0]
+    data = DataConfig(protocol=protocol, subject=subject, train_stride=summary.get("train_stride", 1),
+                      eval_stride=summary.get("eval_stride", 1))
+    dataset = build_dataset(trials, checkpoint.spec, data, source=source)
+    if dataset.schema.names != checkpoint.schema.names:
+        raise SystemExit(f"kneecast export: --data {source!r} has channels {dataset.schema.names}, "
+                         f"the checkpoint was trained on {checkpoint.schema.names}")
+    manifest = export_checkpoint(checkpoint, args.out, windows_from_dataset(dataset), name=args.name, version=args.version,
+                                 int8=args.int8, int8_method=args.int8_method, exporter=args.exporter, opset=args.opset)
+    _print_summary(manifest, args.out)
+    return 0
+
+
+def _model(args: argparse.Namespace) -> int:
+    import time
+
+    from export.bundled import build_bundled, recipe_from_args
+
+    started = time.perf_counter()
+    manifest = build_bundled(args.out, recipe_from_args(args), args.checkpoint, progress=not args.no_progress)
+    _print_summary(manifest, args.out)
+    print(f"built in {time.perf_counter() - started:.0f} s")
+    return 0
+
+
+def _print_summary(manifest: dict, out: str) -> None:
+    files = ", ".join(f"{v}: {f['path']} {f['bytes'] / 1e6:.2f} MB sha256 {f['sha256'][:12]}" for v, f in manifest["files"].items())
+    print(f"{manifest['name']} v{manifest['version']} -> {out}: {manifest['parameters']} parameters; {files}")
+    print(f"parity: max |onnx - torch| = {manifest['parity']['max_abs_diff_deg']:.2e} deg on {manifest['parity']['windows']} windows")
+    if "quantization" in manifest:
+        deltas = {h: v["mae_delta_deg"] for h, v in manifest["quantization"]["accuracy"]["per_horizon_ms"].items()}
+        print(f"int8 MAE - fp32 MAE per horizon (ms: deg): {deltas}")
