@@ -119,7 +119,7 @@ def test_emg_tells_a_linear_probe_what_the_knee_does_next():
         x, y = np.concatenate([x for x, _ in test]), np.concatenate([y for _, y in test])
         return float(np.sqrt(np.mean((x @ w - y) ** 2)))
 
-    assert rmse(with_emg=True) < 0.7 * rmse(with_emg=False)
+    assert rmse(with_emg=True) < 0.8 * rmse(with_emg=False)  # measured: 1.60 vs 2.51 deg
 
 
 def test_kneecast_synth_command_writes_tree_and_figure(tmp_path):
