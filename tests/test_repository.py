@@ -1,0 +1,192 @@
+"""The model repository refuses every kind of broken artifact with an error naming the file and problem.
+
+Each test copies the bundled model (a real export) into a temporary repository and breaks one thing.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+import pytest
+
+from service.repository import ModelArtifactError, ModelRepository
+
+BUNDLED = Path(__file__).resolve().parent.parent / "models" / "focalgatednet" / "1"
+
+
+@pytest.fixture
+def repo(tmp_path: Path) -> ModelRepository:
+    shutil.copytree(BUNDLED, tmp_path / "focalgatednet" / "1")
+    return ModelRepository(tmp_path)
+
+
+def folder(repo: ModelRepository, version: int = 1) -> Path:
+    return repo.root / "focalgatednet" / str(version)
+
+
+def edit_manifest(repo: ModelRepository, change, version: int = 1) -> Path:
+    path = folder(repo, version) / "manifest.json"
+    manifest = json.loads(path.read_text())
+    change(manifest)
+    path.write_text(json.dumps(manifest))
+    return path
+
+
+def rehash(manifest: dict, onnx_path: Path, variant: str = "fp32") -> None:
+    data = onnx_path.read_bytes()
+    manifest["files"][variant].update(bytes=len(data), sha256=hashlib.sha256(data).hexdigest())
+
+
+def test_loads_and_runs_the_bundled_model(repo):
+    assert repo.list() == [("focalgatednet", [1])]
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = 1
+    for variant in ("fp32", "int8"):
+        model = repo.load("focalgatednet", variant=variant, session_options=options)
+        assert (model.name, model.version, model.variant) == ("focalgatednet", 1, variant)
+        assert (model.seq_len, model.pred_len, model.n_channels, model.sample_rate_hz) == (128, 100, 40, 1000)
+        assert model.horizons_ms[0] == 1.0 and model.horizons_ms[-1] == 100.0
+        assert model.channel_names[0] == "gastrocmed" and model.channel_units[0] == "mV"
+        assert model.session.get_session_options().intra_op_num_threads == 1
+        out = model.run(np.zeros((3, 128, 40), np.float32))
+        assert out.shape == (3, 100) and out.dtype == np.float32 and np.isfinite(out).all()
+
+
+def test_highest_numbered_version_wins_unless_asked(repo):
+    for version in (2, 10):
+        shutil.copytree(folder(repo), folder(repo, version))
+        edit_manifest(repo, lambda m, v=version: m.update(version=v), version)
+    (repo.root / "focalgatednet" / "latest").mkdir()  # not a number: ignored, as in Triton
+    assert repo.list() == [("focalgatednet", [1, 2, 10])]
+    assert repo.load("focalgatednet").version == 10
+    assert repo.load("focalgatednet", version=2).version == 2
+
+
+def test_unknown_model_version_and_variant(repo):
+    with pytest.raises(ModelArtifactError, match="unknown model 'nope'.*focalgatednet"):
+        repo.load("nope")
+    with pytest.raises(ModelArtifactError, match=r"no version 7; it has \[1\]"):
+        repo.load("focalgatednet", version=7)
+    with pytest.raises(ModelArtifactError, match=r"no variant 'fp16'; it has \['fp32', 'int8'\]"):
+        repo.load("focalgatednet", variant="fp16")
+    with pytest.raises(ModelArtifactError, match="does not exist"):
+        ModelRepository(repo.root / "missing").list()
+
+
+def test_missing_manifest(repo):
+    (folder(repo) / "manifest.json").unlink()
+    with pytest.raises(ModelArtifactError, match=r"1/manifest.json: missing manifest"):
+        repo.load("focalgatednet")
+
+
+def test_manifest_that_is_not_json(repo):
+    (folder(repo) / "manifest.json").write_text('{"name": "focalgatednet",')
+    with pytest.raises(ModelArtifactError, match=r"manifest.json: manifest is not valid JSON"):
+        repo.load("focalgatednet")
+
+
+def test_manifest_that_breaks_the_schema_names_the_field(repo):
+    edit_manifest(repo, lambda m: m.pop("seq_len"))
+    with pytest.raises(ModelArtifactError, match=r"manifest.json: invalid manifest at \$ \(top level\): 'seq_len' is a required"):
+        repo.load("focalgatednet")
+    edit_manifest(repo, lambda m: m.update(seq_len=128) or m["files"]["fp32"].update(sha256="xyz"))
+    with pytest.raises(ModelArtifactError, match=r"invalid manifest at \$\.files\.fp32\.sha256: 'xyz' does not match"):
+        repo.load("focalgatednet")
+
+
+def test_manifest_inconsistent_with_itself(repo):
+    edit_manifest(repo, lambda m: m.update(horizons_ms=m["horizons_ms"][:50]))
+    with pytest.raises(ModelArtifactError, match=r"inconsistent manifest: horizons_ms must list every output step"):
+        repo.load("focalgatednet")
+
+
+def test_manifest_in_the_wrong_folder(repo):
+    edit_manifest(repo, lambda m: m.update(version=3))
+    with pytest.raises(ModelArtifactError, match=r"manifest says 'focalgatednet' version 3 but lives in focalgatednet/1"):
+        repo.load("focalgatednet")
+
+
+def test_missing_onnx_file(repo):
+    (folder(repo) / "model.int8.onnx").unlink()
+    with pytest.raises(ModelArtifactError, match=r"model.int8.onnx: missing file for variant 'int8'"):
+        repo.load("focalgatednet", variant="int8")
+    repo.load("focalgatednet")  # the other variant is intact
+
+
+def test_truncated_onnx_file(repo):
+    path = folder(repo) / "model.onnx"
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    with pytest.raises(ModelArtifactError, match=rf"model.onnx: truncated file: {len(data) // 2} bytes, the manifest says {len(data)}"):
+        repo.load("focalgatednet")
+
+
+def test_wrong_hash(repo):
+    path = folder(repo) / "model.onnx"
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0xFF  # same size, one byte flipped
+    path.write_bytes(bytes(data))
+    with pytest.raises(ModelArtifactError, match=r"model.onnx: wrong sha256 [0-9a-f]{64}, the manifest says"):
+        repo.load("focalgatednet")
+
+
+def test_corrupt_graph_with_a_matching_hash(repo):
+    path = folder(repo) / "model.onnx"
+    path.write_bytes(b"\x08\x07 this is not a protobuf graph" * 10)
+    edit_manifest(repo, lambda m: rehash(m, path))
+    with pytest.raises(ModelArtifactError, match=r"model.onnx: onnxruntime cannot load the graph"):
+        repo.load("focalgatednet")
+
+
+def test_manifest_graph_mismatch_input_name(repo):
+    edit_manifest(repo, lambda m: m["io"]["input"].update(name="x"))
+    with pytest.raises(ModelArtifactError, match=r"model.onnx: manifest/graph mismatch in input: name 'window' != manifest 'x'"):
+        repo.load("focalgatednet")
+
+
+def test_manifest_graph_mismatch_seq_len(repo):
+    def shorter(m):
+        m["seq_len"], m["label_len"] = 64, 32
+        m["io"]["input"]["shape"][1] = 64
+
+    edit_manifest(repo, shorter)
+    with pytest.raises(ModelArtifactError, match=r"manifest/graph mismatch in input: shape \['batch', 128, 40\] != manifest \['batch', 64, 40\]"):
+        repo.load("focalgatednet")
+
+
+def test_manifest_graph_mismatch_channel_count(repo):
+    def drop_channel(m):
+        m["channels"].pop(0)
+        m["io"]["input"]["shape"][2] = 39
+
+    edit_manifest(repo, drop_channel)
+    with pytest.raises(ModelArtifactError, match=r"manifest/graph mismatch in input: shape .* != manifest \['batch', 128, 39\]"):
+        repo.load("focalgatednet")
+
+
+def test_manifest_graph_mismatch_pred_len(repo):
+    def longer(m):
+        m["pred_len"] = 120
+        m["horizons_ms"] = [float(k) for k in range(1, 121)]
+        m["io"]["output"]["shape"][1] = 120
+
+    edit_manifest(repo, longer)
+    with pytest.raises(ModelArtifactError, match=r"manifest/graph mismatch in output: shape \['batch', 100\] != manifest \['batch', 120\]"):
+        repo.load("focalgatednet")
+
+
+def test_manifest_graph_mismatch_fixed_batch(repo):
+    edit_manifest(repo, lambda m: m["io"]["input"]["shape"].__setitem__(0, 1))
+    with pytest.raises(ModelArtifactError, match=r"manifest/graph mismatch in input: shape \['batch', 128, 40\] != manifest \[1, 128, 40\]"):
+        repo.load("focalgatednet")
+
+
+def test_file_path_outside_the_model_folder(repo):
+    edit_manifest(repo, lambda m: m["files"]["fp32"].update(path="../../elsewhere.onnx"))
+    with pytest.raises(ModelArtifactError, match=r"files.fp32.path '../../elsewhere.onnx' leaves the model folder"):
+        repo.load("focalgatednet")
