@@ -1,0 +1,37 @@
+"""`kneecast bench` with a few runs: the paper preset and the bundled model side by side, every
+variant timed, ratios to PyTorch eager, a verdict against 2.98 ms; JSON and Markdown parse."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import pytest
+
+from kneecast_cli import main as kneecast
+
+REPO = Path(__file__).resolve().parent.parent
+MODELS = Path(os.environ.get("KNEECAST_TEST_MODELS", REPO / "models"))
+
+
+def test_short_bench_reports(tmp_path, capsys):
+    if not (MODELS / "focalgatednet").is_dir():
+        pytest.skip(f"no model repository at {MODELS} (set KNEECAST_TEST_MODELS)")
+    assert kneecast(["bench", "--runs", "4", "--warmup", "1", "--batch-runs", "1", "--models", str(MODELS),
+                     "--out", str(tmp_path)]) == 0
+    assert "Verdict:" in capsys.readouterr().out
+    report = json.loads((tmp_path / "bench.json").read_text())
+    assert report["threads"] == 2 and report["paper_claim_ms"] == 2.98 and report["machine"]["cpu_model"]
+    rows = report["results"]
+    runtimes = {(r["model"].split(" ")[0], r["runtime"].split(" (")[0]) for r in rows}
+    for model in ("paper", "bundled"):
+        for runtime in ("pytorch eager fp32", "onnxruntime fp32", "onnxruntime int8"):
+            assert (model, runtime) in runtimes
+    for r in rows:
+        assert r["runs"] == 4 and 0 < r["p50_ms"] <= r["p99_ms"] and r["batch8_windows_per_s"] > 0
+        if r["runtime"].startswith("pytorch eager"):
+            assert r["p50_ratio_to_eager"] == 1.0
+    assert "2.98 ms" in report["verdict"]
+    markdown = (tmp_path / "bench.md").read_text()
+    assert "| p50 / eager | p99 / eager |" in markdown and markdown.count("| onnxruntime int8 |") == 2

@@ -1,0 +1,89 @@
+"""`kneecast loadtest`: a short real run (2 sessions, 3 s, its own server on 127.0.0.1) and a tiny
+sweep, whose reports parse and hold what the issue asks; plus the pieces the figures rest on
+(pre-encoded frame messages, histogram_quantile over buckets)."""
+
+from __future__ import annotations
+
+import json
+import os
+import struct
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from kneecast_cli import main as kneecast
+from loadtest.metrics import bucket_quantile
+from loadtest.run import FramePayloads, LoadConfig
+
+REPO = Path(__file__).resolve().parent.parent
+MODELS = Path(os.environ.get("KNEECAST_TEST_MODELS", REPO / "models"))
+
+
+@pytest.fixture(scope="module")
+def server_args() -> str:
+    if not (MODELS / "focalgatednet").is_dir():
+        pytest.skip(f"no model repository at {MODELS} (set KNEECAST_TEST_MODELS)")
+    return f"--model-repository {MODELS} --warmup-runs 2"
+
+
+def test_short_loadtest_reports(server_args, tmp_path, capsys):
+    assert kneecast(["loadtest", "--sessions", "2", "--duration", "3", "--out", str(tmp_path),
+                     "--server-args", server_args]) == 0
+    assert "| 2 |" in capsys.readouterr().out
+    report = json.loads((tmp_path / "loadtest.json").read_text())
+    assert report["config"]["sessions"] == 2 and report["frames_sent"] == 2 * 3000
+    assert report["expected_forecasts"] == 2 * ((3000 - 128) // 10 + 1)
+    assert 0 < report["forecasts"] <= report["expected_forecasts"]
+    assert report["missing_forecasts"] == report["expected_forecasts"] - report["forecasts"]
+    lat = report["latency_ms"]
+    assert lat["count"] == report["forecasts"] and 0 < lat["p50"] <= lat["p90"] <= lat["p99"] <= lat["p99.9"] <= lat["max"]
+    assert report["errors"] == {}
+    server = report["server_metrics"]
+    assert server["counters"]["kneecast_frames_received_total"] == 6000
+    assert server["histograms"]["kneecast_end_to_end_seconds"]["count"] == report["forecasts"]
+    assert report["server_cpu"]["cores_used"] > 0 and report["machine"]["cores"] >= 1
+    markdown = (tmp_path / "loadtest.md").read_text()
+    assert "| sessions | p50 ms |" in markdown and "kneecast_inference_seconds" in markdown
+    assert (tmp_path / "loadtest.png").stat().st_size > 10_000
+
+
+def test_tiny_sweep_reports(server_args, tmp_path):
+    assert kneecast(["loadtest", "--sweep", "--max-sessions", "2", "--duration", "1", "--budget-ms", "1000",
+                     "--out", str(tmp_path), "--server-args", server_args]) == 0
+    sweep = json.loads((tmp_path / "sweep.json").read_text())
+    assert [level["config"]["sessions"] for level in sweep["levels"]] == [1, 2]
+    assert sweep["max_sessions_within_budget"] == max(l["config"]["sessions"] for l in sweep["levels"] if l["holds"])
+    assert "Maximum sessions holding the budget" in (tmp_path / "sweep.md").read_text()
+    assert (tmp_path / "sweep.png").exists()
+
+
+@pytest.mark.parametrize("encoding", ["binary", "json"])
+def test_payloads_carry_the_schedule_seq_and_the_frames(encoding):
+    frames = np.arange(35 * 3, dtype=np.float32).reshape(35, 3)
+    payloads = FramePayloads(frames, chunk=10, encoding=encoding)
+    message = payloads.message(4)  # slot 4 % 3 = 1: frames 10..19, seq 40
+    if encoding == "binary":
+        seq, n = struct.unpack_from("<QI", message)
+        data = np.frombuffer(message[12:], dtype="<f4").reshape(n, 3)
+    else:
+        body = json.loads(message)
+        seq, data = body["seq"], np.asarray(body["data"], dtype=np.float32)
+        assert body["type"] == "frames"
+    assert seq == 40 and np.array_equal(data, frames[10:20])
+
+
+def test_bucket_quantile_matches_prometheus():
+    # 10 observations in (0, 1], 10 in (1, 2]: the median is the top of the first bucket,
+    # the 75th percentile half-way through the second.
+    buckets = {1.0: 10.0, 2.0: 20.0, float("inf"): 20.0}
+    assert bucket_quantile(0.5, buckets) == pytest.approx(1.0)
+    assert bucket_quantile(0.75, buckets) == pytest.approx(1.5)
+    assert bucket_quantile(0.5, {1.0: 0.0, float("inf"): 0.0}) is None
+
+
+def test_config_rejects_nonsense():
+    with pytest.raises(ValueError):
+        LoadConfig(url="ws://127.0.0.1:1/v1/stream", sessions=0)
+    with pytest.raises(ValueError):
+        LoadConfig(url="ws://127.0.0.1:1/v1/stream", encoding="xml")
