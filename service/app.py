@@ -14,6 +14,7 @@ from fastapi.responses import JSONResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from pydantic import ValidationError
 from starlette.datastructures import Headers
+from starlette.routing import Match
 
 from .engine import load_model
 from .frames import check_finite
@@ -44,8 +45,13 @@ def runtime_of(request: Request) -> Runtime:
 class HttpMiddleware:
     """Bearer-token check (every HTTP route but health) and the HTTP request counter, in one pass."""
 
-    def __init__(self, app, runtime: Runtime):
-        self.app, self.runtime = app, runtime
+    def __init__(self, app, runtime: Runtime, routes: list):
+        self.app, self.runtime, self.routes = app, runtime, routes
+
+    def route_of(self, scope) -> str:
+        """The route template (bounded label values); denied requests never reach the router, so match here."""
+        route = scope.get("route") or next((r for r in self.routes if r.matches(scope)[0] == Match.FULL), None)
+        return getattr(route, "path", "unmatched")
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
@@ -66,8 +72,7 @@ class HttpMiddleware:
             else:
                 await self.app(scope, receive, send_status)
         finally:
-            route = getattr(scope.get("route"), "path", "unmatched")
-            self.runtime.metrics.http.labels(route, scope["method"], str(status)).inc()
+            self.runtime.metrics.http.labels(self.route_of(scope), scope["method"], str(status)).inc()
 
 
 # --- errors in the shapes the protocol promises -------------------------------------------------
@@ -348,5 +353,5 @@ def create_app(settings: Settings | None = None, model: LoadedModel | None = Non
     app.state.runtime = runtime
     app.include_router(router)
     app.add_api_websocket_route("/v1/stream", stream_endpoint)
-    app.add_middleware(HttpMiddleware, runtime=runtime)
+    app.add_middleware(HttpMiddleware, runtime=runtime, routes=[*router.routes, *app.routes])
     return app
