@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import json
 import os
+import re
 import struct
 import threading
 import time
@@ -310,6 +311,11 @@ def test_metrics_parse_and_hold_every_metric(server, reference, trial):
                     if k.startswith("kneecast_inference_seconds_bucket") and "+Inf" not in k)  # fmt: skip
     inside = [b for b in bounds if 0.0005 <= b <= 0.01]
     assert len(inside) >= 12 and max(np.diff(inside)) <= 0.002
+    # the shipped Grafana dashboard queries only series the server exports
+    dashboard = json.loads((REPO / "deploy" / "grafana-dashboard.json").read_text())
+    queried = {name for panel in dashboard["panels"] for target in panel["targets"]
+               for name in re.findall(r"kneecast_\w+", target["expr"])}  # fmt: skip
+    assert len(queried) >= 10 and queried <= names, queried - names
 
 
 @pytest.fixture(scope="module")
