@@ -234,7 +234,7 @@ def _simulate(subject: Subject, mode: str, name: str, plan, rng: np.random.Gener
     freq = freq_nominal / (1.0 + jitter[phase0.astype(int)])
     phase = np.cumsum(freq) * dt
     # Per-stride amplitude gain, interpolated smoothly across each stride: EMG knows it in advance.
-    stride_gain = rng.normal(1.0, 0.07, n_strides + 1)
+    stride_gain = rng.normal(1.0, 0.07, int(phase[-1]) + 2)
     k = phase.astype(int)
     s = phase - k
     s = s * s * (3 - 2 * s)
@@ -357,7 +357,34 @@ def generate_trials(subjects: int = 2, minutes: float = 2.0, seed: int = 0, sche
 
 
 # Decimals written per sensor: enough for the sensor's resolution, few enough to keep files small.
-FORMATS = {"emg": "%.6f", "gon": "%.4f", "imu": "%.5f"}
+DECIMALS = {"header": 4, "emg": 6, "gon": 4, "imu": 5}
+
+
+def csv_bytes(table: np.ndarray, decimals: list[int]) -> bytes:
+    """Rows of fixed-point numbers, comma-separated, as np.savetxt("%.Nf") writes them but built as one
+    character matrix: formatting the 200 MB benchmark row by row in Python took most of synth's time."""
+    n = len(table)
+    chars, keep = [], []
+    for j, d in enumerate(decimals):
+        scaled = np.rint(table[:, j] * 10.0**d).astype(np.int64)
+        magnitude = np.abs(scaled)
+        whole = magnitude // 10**d
+        width = len(str(int(whole.max()))) if n else 1
+        digits = (magnitude[:, None] // 10 ** np.arange(width + d - 1, -1, -1, dtype=np.int64)) % 10 + ord("0")
+        used = 1 + (whole[:, None] >= 10 ** np.arange(1, max(width, 2), dtype=np.int64)).sum(1)  # digits of whole
+        column = np.empty((n, width + d + 3), np.uint8)  # sign, whole digits, '.', decimals, separator
+        column[:, 0] = ord("-")
+        column[:, 1 : 1 + width] = digits[:, :width]
+        column[:, 1 + width] = ord(".")
+        column[:, 2 + width : 2 + width + d] = digits[:, width:]
+        column[:, -1] = ord(",") if j < len(decimals) - 1 else ord("\n")
+        mask = np.ones(column.shape, bool)
+        mask[:, 0] = scaled < 0
+        mask[:, 1 : 1 + width] = np.arange(width) >= (width - used)[:, None]  # no leading zeros
+        mask[:, 1 + width] = d > 0
+        chars.append(column)
+        keep.append(mask)
+    return np.concatenate(chars, 1)[np.concatenate(keep, 1)].tobytes()
 
 
 def write_camargo_tree(out_dir: str | Path, subjects: int = 2, minutes: float = 2.0, seed: int = 0,
@@ -371,8 +398,8 @@ def write_camargo_tree(out_dir: str | Path, subjects: int = 2, minutes: float = 
             folder = out_dir / raw.subject / date / raw.mode / sensor
             folder.mkdir(parents=True, exist_ok=True)
             path = folder / f"{raw.name}.csv"
-            table = np.column_stack([header, values])
-            fmt = ["%.4f"] + [FORMATS[sensor]] * values.shape[1]
-            np.savetxt(path, table, fmt=fmt, delimiter=",", header=",".join(("Header",) + COLUMNS[sensor]), comments="")
+            names = ",".join(("Header",) + COLUMNS[sensor]) + "\n"
+            rows = csv_bytes(np.column_stack([header, values]), [DECIMALS["header"]] + [DECIMALS[sensor]] * values.shape[1])
+            path.write_bytes(names.encode() + rows)
             written.append(path)
     return written
