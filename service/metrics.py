@@ -7,6 +7,8 @@ from __future__ import annotations
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
+from .protocol import ERROR_CODES, PREDICT_ERROR_CODES
+
 LATENCY_BUCKETS = (
     0.0001, 0.00025, 0.0005, 0.00075, 0.001, 0.00125, 0.0015, 0.00175, 0.002, 0.0025, 0.003, 0.0035, 0.004,
     0.005, 0.006, 0.007, 0.008, 0.01, 0.0125, 0.015, 0.02, 0.03, 0.05, 0.1, 0.25, 0.5, 1.0,
@@ -54,6 +56,8 @@ class Metrics:
         self.stream_predictions_m = self.predictions.labels(model, "stream")
         self.predict_predictions_m = self.predictions.labels(model, "predict")
         self.model = model
+        for code in (*ERROR_CODES, *PREDICT_ERROR_CODES):  # every code exported from the start, so rate() sees 0 -> 1
+            self.errors.labels(model, code)
 
     def error(self, code: str) -> None:
         self.errors.labels(self.model, code).inc()

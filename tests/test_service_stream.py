@@ -300,6 +300,7 @@ EVERY_METRIC = [
 
 def test_metrics_parse_and_hold_every_metric(server, reference, trial):
     asyncio.run(stream_closed_loop(server.ws_url, trial[:200], reference, "binary"))
+    urllib.request.urlopen(f"{server.url}/v2/health/live", timeout=TIMEOUT)
     samples = metric_samples(server.url)
     names = {key.split("{")[0] for key in samples}
     assert set(EVERY_METRIC) <= names, set(EVERY_METRIC) - names
