@@ -132,6 +132,9 @@ def align_streams(streams: dict, schema: ChannelSchema, where: str = "trial", so
 def _find_trials(mode_dir: Path, groups: list[str]) -> dict[str, dict[str, Path]]:
     """trial name (lower case) -> {group: file}; sensor folders and trial names matched case-insensitively."""
     folders = {p.name.lower(): p for p in mode_dir.iterdir() if p.is_dir()}
+    if not folders.keys() & set(groups):  # not a mode folder at all (the release has e.g. osimxml/)
+        log.debug("skipping %s: none of the sensor folders %s", mode_dir, groups)
+        return {}
     files: dict[str, dict[str, Path]] = {}
     for group in groups:
         folder = folders.get(group)

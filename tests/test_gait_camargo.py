@@ -110,6 +110,12 @@ def test_missing_sensor_folder_is_a_clear_error(tmp_path):
         load_camargo(tmp_path)
 
 
+def test_folders_without_any_sensor_folder_are_not_modes(tmp_path):
+    _write(tmp_path, _tables(0.3))
+    (tmp_path / "AB06" / "10_09_18" / "osimxml" / "scaled").mkdir(parents=True)
+    assert [t.mode for t in load_camargo(tmp_path)] == ["levelground"]
+
+
 def test_missing_trial_file_names_the_folder_and_trial(tmp_path):
     mode_dir = _write(tmp_path, _tables(0.3))
     (mode_dir / "gon" / "levelground_ccw_normal_01_01.csv").unlink()
