@@ -212,6 +212,14 @@ def errors_per_horizon(log: ReplayLog, knee: np.ndarray, sample_rate_hz: float) 
     return out
 
 
+def busiest_span(knee: np.ndarray, sample_rate_hz: float, span_s: float, first: float) -> float:
+    """Start time (s, >= `first`) of the `span_s` stretch where the knee moves most: a zoom that
+    shows strides rather than quiet standing."""
+    width, step = int(span_s * sample_rate_hz), int(0.25 * sample_rate_hz)
+    starts = list(range(int(first * sample_rate_hz), max(int(first * sample_rate_hz) + 1, len(knee) - width), step))
+    return max(starts, key=lambda s: float(np.std(knee[s:s + width]))) / sample_rate_hz
+
+
 def plot(path: Path, log: ReplayLog, knee: np.ndarray, sample_rate_hz: float, title: str,
          max_horizons: int = 3, zoom_s: float = 3.0) -> None:
     """True knee angle against the forecasts, each drawn at the time it predicts; full run + a zoom."""
@@ -227,7 +235,7 @@ def plot(path: Path, log: ReplayLog, knee: np.ndarray, sample_rate_hz: float, ti
         chosen = sorted({0, len(horizons) // 2, len(horizons) - 1})
     seqs = np.array([p.seq for p in log.predictions])
     values = np.array([p.knee_angle_deg for p in log.predictions]) if log.predictions else np.zeros((0, 0))
-    start = seqs[0] / sample_rate_hz if len(seqs) else 0.0
+    start = busiest_span(knee, sample_rate_hz, zoom_s, first=seqs[0] / sample_rate_hz if len(seqs) else 0.0)
     fig, axes = plt.subplots(2, 1, figsize=(12, 7))
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     for axis, (lo, hi) in zip(axes, [(0.0, t[-1] if len(t) else 1.0), (start, start + zoom_s)]):
@@ -246,7 +254,7 @@ def plot(path: Path, log: ReplayLog, knee: np.ndarray, sample_rate_hz: float, ti
         axis.grid(True, alpha=0.3)
     axes[0].set_title(title, fontsize=10)
     axes[0].legend(fontsize=8, loc="upper right")
-    axes[1].set_title(f"zoom: the first {zoom_s:g} s of forecasts", fontsize=9)
+    axes[1].set_title(f"zoom: the {zoom_s:g} s with the most knee motion", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

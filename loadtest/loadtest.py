@@ -10,6 +10,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
+import os
 from pathlib import Path
 
 from clients.http import http_base, models
@@ -22,18 +23,33 @@ from loadtest.server import CpuMeter, ServerProcess
 MIN_DELIVERED = 0.99
 
 
+def event_loop_runner():
+    """uvloop when installed (uvicorn[standard] brings it): the load generator shares the cores with
+    the server, so its own overhead should be as small as possible."""
+    try:
+        import uvloop
+    except ImportError:
+        return asyncio.run
+    return uvloop.run
+
+
 def measure(config: LoadConfig, frames, server_pid: int | None) -> dict:
-    """One run against `config.url`; `server_pid` (when local) adds its CPU use."""
+    """One run against `config.url`; `server_pid` (when local) adds its CPU use. The load
+    generator's own CPU use is reported too, since on one machine it competes with the server."""
     base = http_base(config.url)
     before = metrics.scrape(base, config.token)
     meter = CpuMeter(server_pid) if server_pid else None
+    own = CpuMeter(os.getpid())
     if meter:
         meter.start()
-    result = asyncio.run(run_load(config, frames))
+    own.start()
+    result = event_loop_runner()(run_load(config, frames))
+    client_cpu = own.stop()
     cpu = meter.stop() if meter else None
     after = metrics.scrape(base, config.token)
     result["server_metrics"] = metrics.difference(before, after)
     result["server_cpu"] = cpu
+    result["client_cpu"] = client_cpu
     result["machine"] = report.machine()
     return result
 

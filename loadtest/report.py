@@ -45,6 +45,10 @@ def run_markdown(report: dict) -> str:
     for name, h in (report.get("server_metrics") or {}).get("histograms", {}).items():
         lines.append(f"| `{name}` ({h['unit']}) | {h['count']:.0f} | {fmt(h['mean'])} | {fmt(h['p50'])} | "
                      f"{fmt(h['p90'])} | {fmt(h['p99'])} |")
+    client = report.get("client_cpu") or {}
+    lines += ["", f"Load generator (this process) CPU: {fmt(client.get('cores_used'))} cores; sender max lag "
+                  f"behind schedule {report['max_send_lag_ms']:.1f} ms; server-reported `latency_ms.total` p50 "
+                  f"{fmt(report['server_reported_total_ms']['p50'])} / p99 {fmt(report['server_reported_total_ms']['p99'])} ms."]
     counters = (report.get("server_metrics") or {}).get("counters", {})
     if counters:
         lines += ["", "Server counters (increase over the run): " +

@@ -12,6 +12,7 @@ import asyncio
 import csv
 import json
 import os
+import subprocess
 from pathlib import Path
 
 import httpx
@@ -141,6 +142,19 @@ def test_example_bodies_work_and_agree(server):
     trajectory = np.asarray(output["data"], dtype=np.float32).reshape(output["shape"])
     steps = [int(h) - 1 for h in body["horizons_ms"]]  # step k is (k+1) ms at 1 kHz
     np.testing.assert_allclose(trajectory[:, steps], result.predictions, atol=1e-3)
+
+
+def test_readme_curl_lines_of_this_section_run_as_written(server):
+    from test_service_http import readme_commands  # the service tests' README parser, reused
+
+    commands = readme_commands(("## Clients and replay",))
+    assert len(commands) == 2
+    for command in commands:
+        command = command.replace("localhost:8000", server.http_url.removeprefix("http://"))
+        run = subprocess.run(["bash", "-o", "pipefail", "-c", command], cwd=REPO, capture_output=True, text=True, timeout=30)
+        assert run.returncode == 0, (command, run.stderr)
+        body = json.loads(run.stdout)
+        assert "predictions" in body or "outputs" in body, (command, body)
 
 
 def read_forecasts(path: Path) -> tuple[list[str], list[dict]]:
