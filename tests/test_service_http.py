@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import re
 import subprocess
 from pathlib import Path
@@ -18,7 +17,7 @@ from service.repository import ModelRepository
 from service.settings import Settings
 
 REPO = Path(__file__).resolve().parent.parent
-MODELS = Path(os.environ.get("KNEECAST_TEST_MODELS", REPO / "models"))  # TODO drop once bundled
+MODELS = REPO / "models"
 
 
 @pytest.fixture(scope="module")

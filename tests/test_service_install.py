@@ -19,7 +19,7 @@ import pytest
 from service.background import free_port
 
 REPO = Path(__file__).resolve().parent.parent
-MODELS = Path(os.environ.get("KNEECAST_TEST_MODELS", REPO / "models"))  # TODO drop once bundled
+MODELS = REPO / "models"
 
 
 def dockerfile_install_steps() -> list[tuple[str, list[str]]]:

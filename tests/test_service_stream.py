@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-import os
 import re
 import struct
 import threading
@@ -23,7 +22,7 @@ from service.repository import ModelRepository
 from service.settings import Settings
 
 REPO = Path(__file__).resolve().parent.parent
-MODELS = Path(os.environ.get("KNEECAST_TEST_MODELS", REPO / "models"))  # TODO drop once bundled
+MODELS = REPO / "models"
 TIMEOUT = 10.0
 
 
