@@ -16,8 +16,9 @@ from __future__ import annotations
 import json
 import tempfile
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -33,8 +34,8 @@ SHAPE_FIELDS = ("seq_len", "label_len", "pred_len", "n_channels", "target_index"
 class Variant:
     model: str  # which model ("paper preset", "bundled focalgatednet v1")
     runtime: str  # "pytorch eager fp32", "onnxruntime fp32", ...
-    run: object  # windows [B, seq_len, C] float32 -> forecast [B, pred_len]
-    times_ms: list
+    run: Callable[[np.ndarray], np.ndarray]  # windows [B, seq_len, C] float32 -> forecast [B, pred_len]
+    times_ms: list[float] = field(default_factory=list)
     batch_s: float = 0.0
     batch_runs: int = 0
 
@@ -93,9 +94,9 @@ def paper_variants(tmp: Path, threads: int) -> list[Variant]:
     fp32, int8 = tmp / "paper.onnx", tmp / "paper.int8.onnx"
     export_onnx(graph, fp32, 128, schema.n_channels)
     quantize_int8(fp32, int8)
-    return [Variant(label, "pytorch eager fp32", torch_runner(graph, threads), []),
-            Variant(label, "onnxruntime fp32", ort_runner(fp32, threads), []),
-            Variant(label, "onnxruntime int8", ort_runner(int8, threads), [])]
+    return [Variant(label, "pytorch eager fp32", torch_runner(graph, threads)),
+            Variant(label, "onnxruntime fp32", ort_runner(fp32, threads)),
+            Variant(label, "onnxruntime int8", ort_runner(int8, threads))]
 
 
 def find_bundled(models_root: Path, name: str = "focalgatednet") -> Path | None:
@@ -113,9 +114,9 @@ def bundled_variants(folder: Path, threads: int) -> list[Variant]:
                          manifest["pred_len"])
     label = (f"bundled {manifest['name']} v{manifest['version']} ({manifest['preset']} preset, "
              f"{manifest['parameters'] / 1e6:.2f} M params)")
-    variants = [Variant(label, "pytorch eager fp32 (same architecture, untrained)", torch_runner(graph, threads), [])]
+    variants = [Variant(label, "pytorch eager fp32 (same architecture, untrained)", torch_runner(graph, threads))]
     for variant, entry in manifest["files"].items():
-        variants.append(Variant(label, f"onnxruntime {variant}", ort_runner(folder / entry["path"], threads), []))
+        variants.append(Variant(label, f"onnxruntime {variant}", ort_runner(folder / entry["path"], threads)))
     return variants
 
 

@@ -34,7 +34,7 @@ def register(subparsers) -> None:
         description="Checks the paper's 2.98 ms inference claim on this CPU. Writes bench.json and bench.md to --out.")
     bench.add_argument("--runs", type=int, default=1000, help="timed batch-1 runs per variant after warm-up (default 1000)")
     bench.add_argument("--warmup", type=int, default=20, help="untimed runs first (default 20)")
-    bench.add_argument("--batch-runs", type=int, default=50, help="timed batch-8 runs per variant (default 50)")
+    bench.add_argument("--batch-runs", type=int, default=20, help="timed batch-8 runs per variant (default 20)")
     bench.add_argument("--threads", type=int, default=2, help="intra-op threads for torch and onnxruntime (default 2)")
     bench.add_argument("--models", default="models", help="model repository holding the bundled model")
     bench.add_argument("--out", type=Path, required=True, help="report folder")
