@@ -19,7 +19,7 @@ from typing import Any, Sequence
 
 import numpy as np
 from websockets.asyncio.client import ClientConnection, connect
-from websockets.exceptions import ConnectionClosed
+from websockets.exceptions import ConnectionClosed, InvalidHandshake
 
 # Binary frame message: little-endian uint64 first_seq, uint32 n_frames, then n_frames x N float32.
 BINARY_HEADER = struct.Struct("<QI")
@@ -168,7 +168,7 @@ class StreamClient:
         try:
             self._ws = await connect(self.url, additional_headers=headers, open_timeout=self.open_timeout,
                                      max_size=self.max_size, compression=None)
-        except OSError as error:
+        except (OSError, InvalidHandshake) as error:
             raise KneecastError("connection_failed", f"cannot connect to {self.url}: {error}") from error
 
     @property
@@ -191,7 +191,7 @@ class StreamClient:
         request.update({k: v for k, v in optional.items() if v is not None})
         if trajectory:
             request["trajectory"] = True
-        await self.ws.send(json.dumps(request))
+        await self.send_raw(json.dumps(request))
         while True:
             message = await self._recv_json()
             if message.get("type") == "error":
@@ -230,7 +230,7 @@ class StreamClient:
         try:
             await self.ws.send(message)
         except ConnectionClosed as error:
-            raise self._closed_error(error) from error
+            raise await self._error_before_close(error) from error
 
     async def recv(self, timeout: float | None = None) -> Message:
         """The next server message. Raises `KneecastError` for server errors (the session usually
@@ -264,6 +264,19 @@ class StreamClient:
         if not isinstance(message, dict):
             raise KneecastError("bad_server_message", f"server sent a non-object message: {data[:80]!r}")
         return message
+
+    async def _error_before_close(self, error: ConnectionClosed) -> KneecastError:
+        """A closing error (unauthorized, too_many_sessions, ...) arrives as a message just before
+        the close; a send that hit the close reports that message rather than a bare close."""
+        try:
+            message = json.loads(await asyncio.wait_for(self.ws.recv(), 0.5))
+        except (ConnectionClosed, asyncio.TimeoutError, TypeError, ValueError):
+            return self._closed_error(error)
+        if not (isinstance(message, dict) and message.get("type") == "error"):
+            return self._closed_error(error)
+        closing = error_from_message(message)
+        closing.close_code = error.rcvd.code if error.rcvd is not None else None
+        return closing
 
     def _closed_error(self, error: ConnectionClosed) -> KneecastError:
         code = error.rcvd.code if error.rcvd is not None else None

@@ -118,6 +118,24 @@ def test_frames_before_start_and_a_dead_port(server, frames):
     assert asyncio.run(run()) == ("not_started", "connection_failed")
 
 
+def test_closing_errors_surface_their_code_with_a_token_server(server, frames):
+    """A server with a bearer token: without it the WebSocket gets `unauthorized` then close 1008,
+    /predict a 401; with it both work."""
+    with ServerProcess(["--model-repository", str(MODELS), "--warmup-runs", "1", "--auth-token", "s3cret"]) as locked:
+        async def run(token):
+            async with StreamClient(locked.ws_url, token=token) as client:
+                return await client.start()
+
+        with pytest.raises(KneecastError) as refused:
+            asyncio.run(run(None))
+        assert refused.value.code == "unauthorized"
+        assert asyncio.run(run("s3cret")).seq_len == 128
+        with pytest.raises(KneecastError) as http_refused:
+            predict(locked.http_url, frames[None, :128])
+        assert (http_refused.value.code, http_refused.value.status) == ("unauthorized", 401)
+        assert len(predict(locked.http_url, frames[None, :128], token="s3cret").predictions) == 1
+
+
 def test_predict_errors_carry_status_and_validation_type(server, frames):
     with pytest.raises(KneecastError) as short:
         predict(server.http_url, frames[None, :127])
