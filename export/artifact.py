@@ -66,7 +66,7 @@ def export_checkpoint(
     name: str | None = None,
     version: int | None = None,
     int8: bool = True,
-    int8_method: str = "dynamic",
+    int8_method: str = "static",
     exporter: str = "dynamo",
     opset: int = DEFAULT_OPSET,
     tolerance_deg: float = PARITY_TOLERANCE_DEG,

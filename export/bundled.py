@@ -30,7 +30,7 @@ class Recipe:
     max_val_windows: int | None = 1024
     seed: int = 0
     runs: int = 1
-    int8_method: str = "dynamic"
+    int8_method: str = "static"
     torch_threads: int = 1
 
 

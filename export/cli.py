@@ -14,7 +14,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--name", default=None, help="model name (default: the architecture)")
     p.add_argument("--version", type=int, default=None, help="version number (default: OUT's folder name)")
     p.add_argument("--int8", action=argparse.BooleanOptionalAction, default=True, help="also write the int8 variant")
-    p.add_argument("--int8-method", choices=("dynamic", "static"), default="dynamic",
+    p.add_argument("--int8-method", choices=("dynamic", "static"), default="static",
                    help="dynamic (weights only) or static (activations calibrated on training windows)")
     p.add_argument("--exporter", choices=("dynamo", "torchscript"), default="dynamo")
     p.add_argument("--opset", type=int, default=18)

@@ -7,6 +7,8 @@ the window) and de-normalisation of the target, with a dynamic batch axis.
 
 from __future__ import annotations
 
+import contextlib
+import io
 import warnings
 from pathlib import Path
 
@@ -54,8 +56,9 @@ def export_onnx(
     module = module.eval()
     example = (torch.randn(2, seq_len, n_channels, generator=torch.Generator().manual_seed(0)),)
     common = dict(input_names=[INPUT_NAME], output_names=[OUTPUT_NAME], opset_version=opset, external_data=False)
-    with torch.no_grad(), warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # exporter chatter (deprecations, tracer warnings) is not actionable here
+    # Exporter chatter (progress lines, deprecations, tracer warnings) is not actionable here; a failure still raises.
+    with torch.no_grad(), warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
+        warnings.simplefilter("ignore")
         if exporter == "dynamo":
             torch.onnx.export(
                 module, example, str(path), dynamo=True, verbose=False,

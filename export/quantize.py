@@ -1,8 +1,11 @@
 """INT8 variants of an exported fp32 graph, and how much accuracy they give up.
 
-`dynamic`: weights quantized offline, activations per batch at run time (no calibration, robust to
-the wide dynamic range of raw EMG and IMU inputs). `static`: activations too, with ranges calibrated on
-training windows (QDQ format). Both use onnxruntime's int8 matrix multiply (VNNI/AMX on this CPU).
+`static` (the default): weights and activations int8, activation ranges calibrated once on training
+windows (QDQ format), so a window's forecast does not depend on what else is in its batch. `dynamic`
+quantizes activations with a scale computed over the WHOLE input tensor at run time: no calibration,
+but one window's forecast moves with its batch neighbours (measured: up to ~1 deg on the bundled
+model), which cross-session batching in the service would turn into noise. Both use onnxruntime's int8
+matrix multiply (VNNI/AMX on this CPU).
 """
 
 from __future__ import annotations
@@ -30,7 +33,7 @@ class WindowReader(CalibrationDataReader):
         return next(self.batches, None)
 
 
-def quantize_int8(fp32_path: str | Path, int8_path: str | Path, method: str = "dynamic", calibration: np.ndarray | None = None) -> dict:
+def quantize_int8(fp32_path: str | Path, int8_path: str | Path, method: str = "static", calibration: np.ndarray | None = None) -> dict:
     """Write the int8 variant of `fp32_path`; returns what the manifest records about it."""
     if method not in METHODS:
         raise ValueError(f"unknown quantization method {method!r}; known: {', '.join(METHODS)}")
