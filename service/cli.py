@@ -39,6 +39,7 @@ def register(subparsers) -> None:
     latency.add_argument("--duration", type=float, default=10.0, help="seconds per run")
     latency.add_argument("--stride", type=int, default=10)
     latency.add_argument("--encoding", choices=["json", "binary"], default="binary")
+    latency.add_argument("--aligned", action="store_true", help="all sessions send at the same instant (default: staggered)")
     latency.add_argument("--server-args", default="", help="extra `kneecast serve` flags, e.g. '--max-batch 8'")
     latency.set_defaults(handler=lambda args: _bench("latency_command", args))
 

@@ -7,7 +7,6 @@ the session's still-waiting one) and a delivery task sends the prediction when i
 from __future__ import annotations
 
 import asyncio
-import json
 import logging
 import secrets
 import time
@@ -16,16 +15,23 @@ from fastapi import WebSocket
 from pydantic import ValidationError
 
 from .frames import FrameBuffer, check_finite, decode_binary_frames, decode_json_frames
-from .protocol import Error, Frames, Gap, Latency, Prediction, ProtocolError, Ready, Start, Warming
+from .protocol import ClientMessage, Error, Frames, Gap, Latency, Prediction, ProtocolError, Ready, Start, Warming
 from .runtime import Runtime
 
 log = logging.getLogger("kneecast.stream")
 
 
-def validation_message(error: ValidationError) -> str:
-    first = error.errors()[0]
-    where = ".".join(str(part) for part in first["loc"]) or "message"
-    return f"{where}: {first['msg']}"
+def client_message_error(error: ValidationError) -> ProtocolError:
+    """The protocol's code for a text message pydantic refused (bad JSON, unknown type, bad field)."""
+    first = error.errors(include_url=False)[0]
+    if first["type"] == "json_invalid":
+        return ProtocolError("invalid_json", f"message is not JSON: {first['msg']}")
+    if first["type"] == "union_tag_invalid":
+        return ProtocolError("unknown_message_type", f"unknown message type; expected 'start' or 'frames' ({first['msg']})")
+    if first["type"] in ("dict_type", "union_tag_not_found"):
+        return ProtocolError("invalid_message", "a message must be a JSON object with a 'type' field")
+    where = ".".join(str(part) for part in first["loc"])  # e.g. "frames.seq", "start.stride"
+    return ProtocolError("invalid_message", f"{where}: {first['msg']}")
 
 
 def bearer_ok(headers, token: str | None) -> bool:
@@ -100,24 +106,15 @@ class Session:
         if len(text) * 4 > self.rt.settings.max_message_bytes:  # only then is the UTF-8 size worth computing
             self.check_size(len(text.encode()))
         try:
-            obj = json.loads(text)
-        except json.JSONDecodeError as error:
-            raise ProtocolError("invalid_json", f"message is not JSON: {error}") from None
-        kind = obj.get("type") if isinstance(obj, dict) else None
-        if kind == "frames":
-            try:
-                frames = Frames.model_validate(obj)
-            except ValidationError as error:
-                raise ProtocolError("invalid_message", validation_message(error), obj.get("seq")) from None
-            self.require("json", frames.seq)
-            data = decode_json_frames(frames.data, frames.seq, self.buffer.data.shape[1], self.rt.settings.max_frames_per_message)
-            await self.on_frames(frames.seq, data, received)
-        elif kind == "start":
-            await self.on_start(obj)
-        elif isinstance(obj, dict) and "type" in obj:
-            raise ProtocolError("unknown_message_type", f"unknown message type {kind!r}; expected 'start' or 'frames'")
+            message = ClientMessage.validate_json(text)
+        except ValidationError as error:
+            raise client_message_error(error) from None
+        if isinstance(message, Frames):
+            self.require("json", message.seq)
+            data = decode_json_frames(message.data, message.seq, self.buffer.data.shape[1], self.rt.settings.max_frames_per_message)
+            await self.on_frames(message.seq, data, received)
         else:
-            raise ProtocolError("invalid_message", "a message must be a JSON object with a 'type' field")
+            await self.on_start(message)
 
     async def on_binary(self, payload: bytes, received: float) -> None:
         self.check_size(len(payload))
@@ -133,11 +130,7 @@ class Session:
                 "wrong_encoding", f"{encoding} frames in a session started with encoding {self.start.encoding!r}", seq
             )
 
-    async def on_start(self, obj: dict) -> None:
-        try:
-            start = Start.model_validate(obj)
-        except ValidationError as error:
-            raise ProtocolError("invalid_message", validation_message(error)) from None
+    async def on_start(self, start: Start) -> None:
         if self.start is not None:
             raise ProtocolError("already_started", f"session {self.id} is already started; the second start is ignored")
         model, settings = self.rt.model, self.rt.settings

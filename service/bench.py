@@ -1,0 +1,171 @@
+"""Service figures: CPU cost of the per-frame path, and streaming latency at 1 kHz (README "Serving").
+
+Both start `kneecast serve` as a subprocess on 127.0.0.1 and drive it with a real WebSocket client
+from this process, so the server's CPU (read from /proc) is the server's alone.
+
+    kneecast service-bench frames                    # server CPU per 1000 frames, JSON and binary
+    kneecast service-bench latency --sessions 1,8    # end-to-end p50/p99 of real-time sessions
+
+The full open-loop load test with HDR histograms is `kneecast loadtest` (loadtest/).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import shlex
+import struct
+import subprocess
+import sys
+import time
+import urllib.request
+from contextlib import contextmanager
+
+import numpy as np
+
+from .background import free_port
+
+
+def cpu_seconds(pid: int) -> float:
+    """utime + stime of a process, all threads, from /proc (Linux)."""
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+@contextmanager
+def server_process(extra_args: str = ""):
+    port = free_port()
+    command = [sys.executable, "-m", "kneecast_cli", "serve", "--port", str(port), "--log-level", "warning", *shlex.split(extra_args)]
+    process = subprocess.Popen(command)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            if process.poll() is not None:
+                raise SystemExit(f"server exited with {process.returncode}")
+            try:
+                if urllib.request.urlopen(f"{url}/v2/health/ready", timeout=1).status == 200:
+                    break
+            except OSError:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.2)
+        model = json.loads(urllib.request.urlopen(f"{url}/v1/models", timeout=5).read())["models"][0]
+        yield process, f"ws://127.0.0.1:{port}/v1/stream", model
+    finally:
+        process.terminate()
+        process.wait(timeout=30)
+
+
+def synthetic_frames(n_frames: int, n_channels: int) -> np.ndarray:
+    from gait.synth import generate_trials  # numpy only; a realistic signal for the JSON number lengths
+
+    data = generate_trials(subjects=1, minutes=0.1, seed=0, modes=("levelground",))[0].data
+    reps = -(-n_frames // len(data))
+    return np.ascontiguousarray(np.tile(data, (reps, 1))[:n_frames, :n_channels])
+
+
+def encode(seq: int, frames: np.ndarray, encoding: str):
+    if encoding == "binary":
+        return struct.pack("<QI", seq, len(frames)) + frames.astype("<f4").tobytes()
+    return json.dumps({"type": "frames", "seq": seq, "data": frames.tolist()})
+
+
+async def stream_flat_out(url: str, data: np.ndarray, encoding: str, chunk: int, stride: int) -> tuple[int, int]:
+    """Send everything as fast as possible; returns (messages, predictions) once the server processed all."""
+    import websockets
+
+    predictions = 0
+    async with websockets.connect(url, max_queue=None) as ws:
+        await ws.send(json.dumps({"type": "start", "encoding": encoding, "stride": stride}))
+        ready = json.loads(await ws.recv())
+        assert ready["type"] == "ready", ready
+        messages = [encode(seq, data[seq : seq + chunk], encoding) for seq in range(0, len(data), chunk)]
+        for message in messages:
+            await ws.send(message)
+        await ws.send(json.dumps({"type": "start"}))  # answered with already_started after every frame message
+        while True:
+            reply = json.loads(await ws.recv())
+            predictions += reply["type"] == "prediction"
+            if reply.get("code") == "already_started":
+                return len(messages), predictions
+
+
+def frames_command(args) -> int:
+    with server_process() as (process, url, model):
+        n_channels = len(model["manifest"]["channels"])
+        data = synthetic_frames(args.frames, n_channels)
+        print(f"per-frame path: {args.frames} frames of {n_channels} channels, {args.frames_per_message} frames/message, server CPU from /proc")
+        print(f"{'encoding':<8} {'stride':>6} {'server CPU ms / 1000 frames':>28} {'frames/s':>10} {'predictions':>11}")
+        for stride in (10_000, 10):
+            for encoding in ("json", "binary"):
+                before, start = cpu_seconds(process.pid), time.perf_counter()
+                _, predictions = asyncio.run(stream_flat_out(url, data, encoding, args.frames_per_message, stride))
+                cpu, wall = cpu_seconds(process.pid) - before, time.perf_counter() - start
+                print(f"{encoding:<8} {stride:>6} {1000 * cpu / args.frames * 1000:>28.2f} {args.frames / wall:>10.0f} {predictions:>11}")
+        print("stride 10000 = frame path only (no inference); stride 10 adds windows, inference and predictions "
+              "(freshest-window-wins drops most windows at this flat-out rate)")  # fmt: skip
+    return 0
+
+
+async def realtime_session(url: str, data: np.ndarray, duration_s: float, stride: int, encoding: str, t0: float, offset_s: float):
+    """One 1 kHz session: a message of `stride` frames every stride ms on a fixed schedule (open loop)."""
+    import websockets
+
+    sent: dict[int, float] = {}
+    latencies, server_total, stale = [], [], 0
+    async with websockets.connect(url) as ws:
+        await ws.send(json.dumps({"type": "start", "encoding": encoding, "stride": stride}))
+        ready = json.loads(await ws.recv())
+        assert ready["type"] == "ready", ready
+
+        async def receive():
+            nonlocal stale
+            async for text in ws:
+                reply = json.loads(text)
+                if reply["type"] == "prediction":
+                    latencies.append(time.perf_counter() - sent[reply["seq"]])
+                    server_total.append(reply["latency_ms"]["total"] / 1e3)
+                    stale += reply["stale_replaced"]
+
+        receiver = asyncio.create_task(receive())
+        n_messages = int(duration_s * 1000 / stride)
+        for k in range(n_messages):
+            due = t0 + offset_s + k * stride / 1000
+            delay = due - time.perf_counter()
+            if delay > 0:
+                await asyncio.sleep(delay)
+            seq = k * stride
+            frames = data[seq % (len(data) - stride) :][:stride]
+            sent[seq + stride - 1] = due  # latency from the scheduled send time (no coordinated omission)
+            await ws.send(encode(seq, frames, encoding))
+        await asyncio.sleep(0.2)
+        receiver.cancel()
+    return latencies, server_total, stale
+
+
+def latency_command(args) -> int:
+    print(f"1 kHz sessions, stride {args.stride} ({args.stride} frames per message), {args.encoding}, {args.duration:g} s each; "
+          f"server flags: {args.server_args or '(defaults)'}")  # fmt: skip
+    print(f"{'sessions':>8} {'forecasts':>9} {'p50 ms':>7} {'p99 ms':>7} {'max ms':>7} {'server p50':>10} {'server p99':>10} {'stale':>5} {'server CPU %':>12}")
+    with server_process(args.server_args) as (process, url, model):
+        data = synthetic_frames(60_000, len(model["manifest"]["channels"]))
+        for n in [int(v) for v in args.sessions.split(",")]:
+
+            async def run():
+                t0 = time.perf_counter() + 0.5
+                jobs = [realtime_session(url, data, args.duration, args.stride, args.encoding, t0, (0 if args.aligned else i * args.stride / 1000 / n)) for i in range(n)]
+                return await asyncio.gather(*jobs)
+
+            before, start = cpu_seconds(process.pid), time.perf_counter()
+            results = asyncio.run(run())
+            cpu = (cpu_seconds(process.pid) - before) / (time.perf_counter() - start) * 100
+            latencies = np.concatenate([r[0] for r in results]) * 1e3
+            server = np.concatenate([r[1] for r in results]) * 1e3
+            stale = sum(r[2] for r in results)
+            p = lambda x, q: float(np.percentile(x, q))  # noqa: E731
+            print(f"{n:>8} {len(latencies):>9} {p(latencies, 50):>7.2f} {p(latencies, 99):>7.2f} {latencies.max():>7.2f} "
+                  f"{p(server, 50):>10.2f} {p(server, 99):>10.2f} {stale:>5} {cpu:>12.0f}")  # fmt: skip
+    return 0
