@@ -80,7 +80,9 @@ def raw_units(arch: str, preset: str, overrides: dict, n_channels: int, target_i
     return RawUnitsModel(model, identity, target_index).eval(), model
 
 
-def paper_variants(tmp: Path, threads: int) -> list[Variant]:
+def paper_variants(tmp: Path, threads: int, method: str, calibration: np.ndarray) -> list[Variant]:
+    """The paper preset as PyTorch eager, onnxruntime fp32, and int8 quantised by `method` (the
+    bundled model's, so the two int8 rows are alike), calibrated on `calibration` when static."""
     import logging
 
     from export.onnx_export import export_onnx
@@ -93,10 +95,10 @@ def paper_variants(tmp: Path, threads: int) -> list[Variant]:
     label = f"paper preset ({sum(p.numel() for p in model.parameters()) / 1e6:.1f} M params, untrained)"
     fp32, int8 = tmp / "paper.onnx", tmp / "paper.int8.onnx"
     export_onnx(graph, fp32, 128, schema.n_channels)
-    quantize_int8(fp32, int8)
+    quantize_int8(fp32, int8, method=method, calibration=calibration)
     return [Variant(label, "pytorch eager fp32", torch_runner(graph, threads)),
             Variant(label, "onnxruntime fp32", ort_runner(fp32, threads)),
-            Variant(label, "onnxruntime int8", ort_runner(int8, threads))]
+            Variant(label, f"onnxruntime int8 ({method})", ort_runner(int8, threads))]
 
 
 def find_bundled(models_root: Path, name: str = "focalgatednet") -> Path | None:
@@ -115,9 +117,18 @@ def bundled_variants(folder: Path, threads: int) -> list[Variant]:
     label = (f"bundled {manifest['name']} v{manifest['version']} ({manifest['preset']} preset, "
              f"{manifest['parameters'] / 1e6:.2f} M params)")
     variants = [Variant(label, "pytorch eager fp32 (same architecture, untrained)", torch_runner(graph, threads))]
+    method = quantization_method(folder)
     for variant, entry in manifest["files"].items():
-        variants.append(Variant(label, f"onnxruntime {variant}", ort_runner(folder / entry["path"], threads)))
+        name = f"onnxruntime {variant}" + (f" ({method})" if variant == "int8" and method else "")
+        variants.append(Variant(label, name, ort_runner(folder / entry["path"], threads)))
     return variants
+
+
+def quantization_method(folder: Path | None) -> str | None:
+    """How the bundled model's int8 file was made (manifest `quantization.method`)."""
+    if folder is None:
+        return None
+    return (json.loads((folder / "manifest.json").read_text()).get("quantization") or {}).get("method")
 
 
 def sample_windows(n: int, seq_len: int = 128, seed: int = 0) -> np.ndarray:
@@ -206,9 +217,10 @@ def bench(runs: int, warmup: int, batch_runs: int, threads: int, models_root: Pa
         raise SystemExit("kneecast bench: --runs, --batch-runs and --threads must be >= 1, --warmup >= 0")
     out_dir.mkdir(parents=True, exist_ok=True)
     windows = sample_windows(64)
+    folder = find_bundled(models_root)
     with tempfile.TemporaryDirectory() as tmp:
-        variants = paper_variants(Path(tmp), threads)
-        folder = find_bundled(models_root)
+        # 16 calibration windows: ranges only shift the int8 accuracy, never its speed
+        variants = paper_variants(Path(tmp), threads, quantization_method(folder) or "static", windows[:16])
         if folder is None:
             print(f"note: no bundled model under {models_root}/focalgatednet/; timing the paper preset only")
         else:

@@ -34,4 +34,4 @@ def test_short_bench_reports(tmp_path, capsys):
             assert r["p50_ratio_to_eager"] == 1.0
     assert "2.98 ms" in report["verdict"]
     markdown = (tmp_path / "bench.md").read_text()
-    assert "| p50 / eager | p99 / eager |" in markdown and markdown.count("| onnxruntime int8 |") == 2
+    assert "| p50 / eager | p99 / eager |" in markdown and markdown.count("| onnxruntime int8") == 2
