@@ -122,7 +122,6 @@ async def run_session(config: LoadConfig, payloads: FramePayloads, t0: float, la
     last_seq = n_messages * config.chunk - 1
     n_frames = n_messages * config.chunk
     result.expected_forecasts = max(0, (n_frames - seq_len) // config.stride + 1)
-    sending_done = asyncio.Event()
 
     async def sender() -> None:
         try:
@@ -137,8 +136,6 @@ async def run_session(config: LoadConfig, payloads: FramePayloads, t0: float, la
                 result.frames_sent += config.chunk
         except KneecastError as error:
             result.errors[error.code] += 1
-        finally:
-            sending_done.set()
 
     async def receiver() -> None:
         while True:
