@@ -1,0 +1,130 @@
+"""From recorded trials to the three window sets a model trains, validates and tests on.
+
+The split is decided on raw frames (the paper's chronological 80/20 per trial of one subject, or
+leave-one-subject-out), the normaliser is fitted on the training frames only, and the windows are
+views over the normalised arrays. Evaluation turns normalised outputs back into degrees with the
+same normaliser, so every metric is in the knee's own unit.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from gait.schema import ChannelSchema
+from gait.windows import Normalizer, Split, WindowSet, WindowSpec, chronological_split, leave_one_subject_out
+from training.zoo import ModelShape
+
+PROTOCOLS = ("paper", "loso")
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    protocol: str = "paper"  # "paper": one subject, chronological split; "loso": hold one subject out
+    subject: str | None = None  # paper: the subject used (default: the first); loso: the one held out
+    train_frac: float = 0.8  # paper protocol: first 80% of each trial trains, last 20% tests
+    val_frac: float = 0.1  # validation: this fraction of each trial, taken from the end of train
+    train_stride: int = 1  # frames between training windows (a reduction knob: 1 = every window)
+    eval_stride: int = 1  # frames between validation/test windows
+
+
+@dataclass
+class Dataset:
+    schema: ChannelSchema
+    spec: WindowSpec  # the model's windows (seq_len, label_len, pred_len); strides are per split
+    normalizer: Normalizer
+    train: WindowSet
+    val: WindowSet
+    test: WindowSet
+    summary: dict = field(default_factory=dict)
+
+    @property
+    def shape(self) -> ModelShape:
+        return ModelShape(self.spec, self.schema.n_channels, self.schema.target_index)
+
+    def to_degrees(self, y: np.ndarray) -> np.ndarray:
+        """Normalised target values -> knee angle in degrees."""
+        return self.normalizer.invert_target(np.asarray(y, np.float64), self.schema.target_index)
+
+
+def _check(trials: list) -> ChannelSchema:
+    if not trials:
+        raise ValueError("no trials given")
+    schema = trials[0].schema
+    for trial in trials:
+        if trial.schema.names != schema.names:
+            raise ValueError(f"trial {trial.name!r} (subject {trial.subject}) has channels {trial.schema.names}, "
+                             f"expected {schema.names} like trial {trials[0].name!r}")
+        if trial.data.ndim != 2 or trial.data.shape[1] != schema.n_channels:
+            raise ValueError(f"trial {trial.name!r}: data shape {trial.data.shape}, expected [T, {schema.n_channels}]")
+        bad = ~np.isfinite(trial.data)
+        if bad.any():
+            row, col = map(int, np.argwhere(bad)[0])
+            raise ValueError(f"trial {trial.name!r}: {int(bad.sum())} non-finite values, first at frame {row} "
+                             f"channel {schema.names[col]!r}")
+    return schema
+
+
+def _split(trials: list, config: DataConfig) -> tuple[list, Split]:
+    subjects = [t.subject for t in trials]
+    if config.protocol == "paper":
+        subject = config.subject if config.subject is not None else subjects[0]
+        chosen = [t for t in trials if t.subject == subject]
+        if not chosen:
+            raise ValueError(f"subject {subject!r} is not in the data ({sorted(set(subjects))})")
+        return chosen, chronological_split([len(t.data) for t in chosen], config.train_frac, config.val_frac)
+    if config.protocol == "loso":
+        held_out = config.subject if config.subject is not None else subjects[-1]
+        return trials, leave_one_subject_out(subjects, held_out, [len(t.data) for t in trials], config.val_frac)
+    raise ValueError(f"unknown protocol {config.protocol!r}; known: {', '.join(PROTOCOLS)}")
+
+
+def build_dataset(trials: list, spec: WindowSpec, config: DataConfig = DataConfig(), source: str = "") -> Dataset:
+    """Split `trials` (gait.recording.Trial) by `config.protocol`, normalise on train, window each split."""
+    schema = _check(trials)
+    chosen, split = _split(trials, config)
+    raw = [t.data for t in chosen]
+    train_spec, eval_spec = replace(spec, stride=config.train_stride), replace(spec, stride=config.eval_stride)
+    normalizer = Normalizer.fit(WindowSet(raw, split.train, schema.target_index, train_spec).frames())
+    arrays = [normalizer.apply(a) for a in raw]
+    sets = {name: WindowSet(arrays, getattr(split, name), schema.target_index, train_spec if name == "train" else eval_spec)
+            for name in ("train", "val", "test")}
+    for name, windows in sets.items():
+        if len(windows) == 0:
+            raise ValueError(f"the {name} split holds no whole window of {spec.span} frames "
+                             f"(trials of {[len(a) for a in raw]} frames); use longer recordings or shorter windows")
+    summary = {
+        "source": source,
+        "protocol": config.protocol,
+        "subjects": sorted({t.subject for t in chosen}),
+        "held_out": sorted({chosen[s.trial].subject for s in split.test}) if config.protocol == "loso" else None,
+        "trials": len(chosen),
+        "modes": sorted({t.mode for t in chosen}),
+        "frames": {name: int(sum(len(f) for f in sets[name].frames())) for name in sets},
+        "windows": {name: len(sets[name]) for name in sets},
+        "train_stride": config.train_stride,
+        "eval_stride": config.eval_stride,
+    }
+    return Dataset(schema, replace(spec, stride=1), normalizer, sets["train"], sets["val"], sets["test"], summary)
+
+
+def load_trials(source: str, subjects: int = 2, minutes: float = 2.0, seed: int = 0) -> list:
+    """Trials from `source`: "synthetic" (the fixed-seed generator: `subjects` x `minutes` of every
+    mode), a Camargo-layout directory, or a generic recording file (the UCI lower-limb format)."""
+    from pathlib import Path
+
+    if source == "synthetic":
+        from gait.synth import generate_trials
+
+        return generate_trials(subjects=subjects, minutes=minutes, seed=seed)
+    path = Path(source)
+    if path.is_dir():
+        from gait.camargo import load_camargo
+
+        return load_camargo(path)
+    if path.is_file():
+        from gait.generic import load_uci_lowerlimb
+
+        return [load_uci_lowerlimb(path)]
+    raise ValueError(f"--data {source!r}: not 'synthetic', a Camargo-layout directory or a recording file")

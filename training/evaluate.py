@@ -1,0 +1,101 @@
+"""Metrics in degrees on the knee, per horizon, and batch-1 inference time.
+
+Horizons follow the paper (1, 20, 40, 60, 80, 100 ms). Each is reported two ways: averaged over
+forecast steps 1..h (the thuml convention the paper's code uses: the metric over the whole predicted
+segment up to h) and at step h alone (what a controller that needs "the angle h ms from now" gets).
+
+MAPE is a fraction, as in the paper's tables. Knee angles cross zero near full extension, where
+|error| / |angle| explodes, so the denominator is guarded: max(|angle|, MAPE_FLOOR_DEG). With the
+1-degree floor an error at an angle under 1 degree counts as error / 1 degree.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch
+
+from gait.windows import WindowSet
+
+HORIZONS_MS = (1, 20, 40, 60, 80, 100)
+MAPE_FLOOR_DEG = 1.0
+
+
+def predict(model: torch.nn.Module, windows: WindowSet, batch_size: int = 256, device: str = "cpu",
+            limit: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Normalised forecasts and true futures [N, pred_len] over `windows` (an evenly spaced subset of
+    `limit` windows when given)."""
+    indices = np.arange(len(windows))
+    if limit is not None and limit < len(indices):
+        indices = np.linspace(0, len(windows) - 1, limit).round().astype(int)
+    model.eval()
+    preds, trues = [], []
+    with torch.inference_mode():
+        for start in range(0, len(indices), batch_size):
+            x, y = windows.batch(indices[start : start + batch_size])
+            preds.append(model(torch.from_numpy(x).to(device)).float().cpu().numpy())
+            trues.append(y)
+    return np.concatenate(preds), np.concatenate(trues)
+
+
+def metrics(pred: np.ndarray, true: np.ndarray, mape_floor: float = MAPE_FLOOR_DEG) -> dict[str, float]:
+    """MAE, RMSE (degrees), MAPE (fraction, guarded denominator) and R^2 (percent) over all values."""
+    pred, true = np.asarray(pred, np.float64).ravel(), np.asarray(true, np.float64).ravel()
+    error = pred - true
+    total = ((true - true.mean()) ** 2).sum()
+    return {
+        "mae": float(np.abs(error).mean()),
+        "rmse": float(np.sqrt((error**2).mean())),
+        "mape": float((np.abs(error) / np.maximum(np.abs(true), mape_floor)).mean()),
+        "r2": float(100.0 * (1.0 - (error**2).sum() / total)) if total > 0 else float("nan"),
+    }
+
+
+def horizon_steps(horizon_ms: float, sample_rate_hz: float) -> int:
+    return max(1, int(round(horizon_ms * sample_rate_hz / 1000.0)))
+
+
+def horizon_metrics(pred_deg: np.ndarray, true_deg: np.ndarray, sample_rate_hz: float,
+                    horizons_ms=HORIZONS_MS) -> dict:
+    """{"avg": {h: metrics over steps 1..h}, "at": {h: metrics at step h}} for every horizon that
+    fits in the forecast; keys are the horizon in ms as a string (JSON-ready)."""
+    out = {"avg": {}, "at": {}}
+    for h in horizons_ms:
+        steps = horizon_steps(h, sample_rate_hz)
+        if steps > pred_deg.shape[1]:
+            raise ValueError(f"horizon {h} ms is {steps} steps at {sample_rate_hz} Hz, beyond pred_len {pred_deg.shape[1]}")
+        out["avg"][str(h)] = metrics(pred_deg[:, :steps], true_deg[:, :steps])
+        out["at"][str(h)] = metrics(pred_deg[:, steps - 1], true_deg[:, steps - 1])
+    return out
+
+
+def inference_time_ms(model: torch.nn.Module, seq_len: int, n_channels: int, runs: int = 200, warmup: int = 20) -> dict:
+    """Batch-1 forward time on this CPU (the threads torch is configured with): median and p90 in ms."""
+    model = model.to("cpu").eval()
+    x = torch.randn(1, seq_len, n_channels)
+    times = []
+    with torch.inference_mode():
+        for i in range(warmup + runs):
+            start = time.perf_counter()
+            model(x)
+            if i >= warmup:
+                times.append((time.perf_counter() - start) * 1000.0)
+    return {"median_ms": float(np.median(times)), "p90_ms": float(np.percentile(times, 90)),
+            "runs": runs, "threads": torch.get_num_threads()}
+
+
+def fitting_horizons(pred_len: int, sample_rate_hz: float, horizons_ms=HORIZONS_MS) -> list:
+    """The paper's horizons that a forecast of `pred_len` steps reaches."""
+    return [h for h in horizons_ms if horizon_steps(h, sample_rate_hz) <= pred_len]
+
+
+def evaluate(model: torch.nn.Module, dataset, split: str = "test", horizons_ms=None, limit: int | None = None,
+             device: str = "cpu") -> tuple[dict, np.ndarray, np.ndarray]:
+    """Per-horizon metrics in degrees on one split of a training.data.Dataset (default horizons: the
+    paper's that fit in pred_len), with the forecasts and true futures in degrees [N, pred_len]."""
+    if horizons_ms is None:
+        horizons_ms = fitting_horizons(dataset.spec.pred_len, dataset.schema.sample_rate_hz)
+    pred, true = predict(model.to(device), getattr(dataset, split), device=device, limit=limit)
+    pred_deg, true_deg = dataset.to_degrees(pred), dataset.to_degrees(true)
+    return horizon_metrics(pred_deg, true_deg, dataset.schema.sample_rate_hz, horizons_ms), pred_deg, true_deg
