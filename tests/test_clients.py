@@ -211,6 +211,19 @@ def test_replay_cli_on_a_synthetic_trial_in_real_time(server, tmp_path, capsys):
     assert (tmp_path / "forecasts.png").stat().st_size > 20_000
 
 
+def test_replay_of_a_camargo_layout_trial(server, tmp_path):
+    from gait.synth import write_camargo_tree
+
+    write_camargo_tree(tmp_path / "tree", subjects=1, minutes=0.05, seed=2)
+    summary = replay(str(tmp_path / "tree"), server.ws_url, tmp_path / "out", realtime=False, trial="stair",
+                     seconds=3, quiet=True)
+    assert summary["trial"].startswith("stair") and summary["filled_channels"] == []
+    assert summary["forecasts"] == (3000 - 128) // 10 + 1
+    assert (tmp_path / "out" / "forecasts.csv").exists() and (tmp_path / "out" / "forecasts.png").exists()
+    with pytest.raises(ValueError, match="no trial matching 'swim'"):
+        load_recording(str(tmp_path / "tree"), trial="swim")
+
+
 def test_replay_refuses_what_it_cannot_read(tmp_path):
     odd = tmp_path / "odd.txt"
     odd.write_text("1 2 3\n4 5 6\n")
