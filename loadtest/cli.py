@@ -27,6 +27,7 @@ def register(subparsers) -> None:
     load.add_argument("--sweep", action="store_true", help="sessions 1, 2, 4, ... until p99 exceeds --budget-ms")
     load.add_argument("--budget-ms", type=float, default=10.0, help="sweep p99 budget in ms (default 10)")
     load.add_argument("--max-sessions", type=int, default=64, help="sweep upper bound (default 64)")
+    load.add_argument("--retries", type=int, default=1, help="sweep: reruns of a failing level before it counts (default 1)")
     load.set_defaults(handler=run_loadtest)
 
     bench = subparsers.add_parser(
@@ -54,7 +55,7 @@ def run_loadtest(args: argparse.Namespace) -> int:
     if args.url and not args.url.startswith(("ws://", "wss://")):
         raise SystemExit(f"--url must be a ws:// or wss:// URL of /v1/stream, got {args.url!r}")
     if args.sweep:
-        print(sweep_markdown(sweep(config, args.out, args.url, server_args, args.budget_ms, args.max_sessions)))
+        print(sweep_markdown(sweep(config, args.out, args.url, server_args, args.budget_ms, args.max_sessions, args.retries)))
     else:
         print(run_markdown(loadtest(config, args.out, args.url, server_args)))
     print(f"reports in {args.out}/")

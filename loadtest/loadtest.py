@@ -90,8 +90,10 @@ def loadtest(config: LoadConfig, out_dir: Path, url: str | None, server_args: li
 
 
 def sweep(config: LoadConfig, out_dir: Path, url: str | None, server_args: list[str], budget_ms: float,
-          max_sessions: int) -> dict:
-    """Sessions 1, 2, 4, ... (at most `max_sessions`) on one server until a level fails the budget."""
+          max_sessions: int, retries: int = 1) -> dict:
+    """Sessions 1, 2, 4, ... (at most `max_sessions`) on one server until a level fails the budget.
+    A failing level is run again up to `retries` times (the best run counts), so that one burst of
+    background load on a shared machine is not mistaken for saturation; every run is reported."""
     out_dir.mkdir(parents=True, exist_ok=True)
     levels, histograms = [], []
     with target(url, out_dir, server_args) as (ws_url, pid):
@@ -99,23 +101,41 @@ def sweep(config: LoadConfig, out_dir: Path, url: str | None, server_args: list[
         sessions = 1
         while sessions <= max_sessions:
             level_config = dataclasses.replace(config, url=ws_url, sessions=sessions)
-            result = measure(level_config, frames, pid)
-            histograms.append((f"{sessions} session(s)", result.pop("_histogram")))
-            p99 = result["latency_ms"]["p99"]
-            delivered = result["forecasts"] / max(1, result["expected_forecasts"])
-            result["holds"] = bool(p99 is not None and p99 <= budget_ms and delivered >= MIN_DELIVERED
-                                   and not result["errors"])
-            levels.append(result)
-            print(f"sweep: {sessions:3d} sessions  p50 {report.fmt(result['latency_ms']['p50'])} ms  "
-                  f"p99 {report.fmt(p99)} ms  delivered {delivered:.1%}  {'holds' if result['holds'] else 'FAILS'}",
-                  flush=True)
-            if not result["holds"]:
+            runs = []
+            for attempt in range(1 + retries):
+                result = measure(level_config, frames, pid)
+                result["holds"] = holds(result, budget_ms)
+                result["attempt"] = attempt + 1
+                runs.append(result)
+                print(f"sweep: {sessions:3d} sessions  p50 {report.fmt(result['latency_ms']['p50'])} ms  "
+                      f"p99 {report.fmt(result['latency_ms']['p99'])} ms  delivered {delivered(result):.1%}  "
+                      f"{'holds' if result['holds'] else 'FAILS'}", flush=True)
+                if result["holds"]:
+                    break
+            best = min(runs, key=lambda r: (not r["holds"], r["latency_ms"]["p99"] or float("inf")))
+            histograms.append((f"{sessions} session(s)", best.pop("_histogram")))
+            for r in runs:
+                r.pop("_histogram", None)
+            best["attempts"] = [{"p50": r["latency_ms"]["p50"], "p99": r["latency_ms"]["p99"], "holds": r["holds"]}
+                                for r in runs]
+            levels.append(best)
+            if not best["holds"]:
                 break
             sessions *= 2
     held = [level["config"]["sessions"] for level in levels if level["holds"]]
     result = {"budget_ms": budget_ms, "min_delivered": MIN_DELIVERED, "max_sessions_tried": max_sessions,
-              "max_sessions_within_budget": max(held) if held else 0, "machine": report.machine(), "levels": levels}
+              "retries": retries, "max_sessions_within_budget": max(held) if held else 0,
+              "machine": report.machine(), "levels": levels}
     report.write_json(result, out_dir / "sweep.json")
     (out_dir / "sweep.md").write_text(report.sweep_markdown(result))
     report.latency_plot(histograms, out_dir / "sweep.png", f"kneecast sweep: p99 budget {budget_ms:g} ms")
     return result
+
+
+def delivered(result: dict) -> float:
+    return result["forecasts"] / max(1, result["expected_forecasts"])
+
+
+def holds(result: dict, budget_ms: float) -> bool:
+    p99 = result["latency_ms"]["p99"]
+    return bool(p99 is not None and p99 <= budget_ms and delivered(result) >= MIN_DELIVERED and not result["errors"])

@@ -68,7 +68,8 @@ def row_markdown(report: dict) -> str:
 def sweep_markdown(sweep: dict) -> str:
     lines = [
         f"Sweep: sessions doubling until p99 > {sweep['budget_ms']:g} ms (a level holds when p99 <= budget, "
-        f">= {sweep['min_delivered']:.0%} of forecasts delivered and no errors); on "
+        f">= {sweep['min_delivered']:.0%} of forecasts delivered and no errors; a failing level is rerun "
+        f"{sweep['retries']} time(s), its best run shown); on "
         f"{sweep['machine']['cpu_model']} ({sweep['machine']['cores']} cores)",
         "",
         "| sessions | p50 ms | p90 ms | p99 ms | p99.9 ms | max ms | forecasts/s | stale replaced | missing | errors | server CPU (cores) | holds |",

@@ -58,6 +58,15 @@ def test_tiny_sweep_reports(server_args, tmp_path):
     assert (tmp_path / "sweep.png").exists()
 
 
+def test_sweep_stops_at_the_first_level_over_budget_after_its_retry(server_args, tmp_path):
+    assert kneecast(["loadtest", "--sweep", "--max-sessions", "4", "--duration", "1", "--budget-ms", "0.001",
+                     "--out", str(tmp_path), "--server-args", server_args]) == 0
+    sweep = json.loads((tmp_path / "sweep.json").read_text())
+    assert [level["config"]["sessions"] for level in sweep["levels"]] == [1]
+    assert [a["holds"] for a in sweep["levels"][0]["attempts"]] == [False, False]
+    assert sweep["max_sessions_within_budget"] == 0
+
+
 @pytest.mark.parametrize("encoding", ["binary", "json"])
 def test_payloads_carry_the_schedule_seq_and_the_frames(encoding):
     frames = np.arange(35 * 3, dtype=np.float32).reshape(35, 3)
