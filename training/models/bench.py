@@ -2,7 +2,7 @@
 
     python -m training.models.bench [--preset compact] [--threads 2] [--runs 300] [ARCH ...]
 
-Medians over `--runs` calls on the paper's window shape (128 in, 64 label, 100 out, 40 channels).
+Median and minimum over `--runs` calls on the paper's window shape (128 in, 64 label, 100 out, 40 channels).
 """
 
 from __future__ import annotations
@@ -21,7 +21,8 @@ from training.zoo import ABLATIONS, ModelShape, build
 ATTENTION_MODELS = (*ABLATIONS, "informer", "autoformer")
 
 
-def median_ms(fn, runs: int) -> float:
+def latency_ms(fn, runs: int) -> tuple[float, float]:
+    """(median, minimum) in ms; on a shared machine the minimum is the closest to the unloaded cost."""
     for _ in range(max(5, runs // 20)):
         fn()
     times = []
@@ -29,7 +30,7 @@ def median_ms(fn, runs: int) -> float:
         start = time.perf_counter()
         fn()
         times.append(time.perf_counter() - start)
-    return 1e3 * statistics.median(times)
+    return 1e3 * statistics.median(times), 1e3 * min(times)
 
 
 def main() -> None:
@@ -43,13 +44,13 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     shape = ModelShape(WindowSpec(), n_channels=40, target_index=39)
     x = torch.randn(1, shape.spec.seq_len, shape.n_channels)
-    print(f"{'arch':<24} {'preset':<8} {'params':>11} {'eager ms':>9} {'ort ms':>7}")
+    print(f"{'arch':<24} {'preset':<8} {'params':>11}  eager ms median/min  ort ms median/min")
     for name in args.arch:
         model = build(name, shape, preset=args.preset).eval()
         params = sum(p.numel() for p in model.parameters())
         with torch.inference_mode():
-            eager = median_ms(lambda: model(x), args.runs)
-        ort_ms = float("nan")
+            eager = latency_ms(lambda: model(x), args.runs)
+        ort = (float("nan"), float("nan"))
         if not args.no_onnx:
             import onnxruntime as ort
 
@@ -62,8 +63,9 @@ def main() -> None:
             options.intra_op_num_threads = args.threads
             session = ort.InferenceSession(buffer.getvalue(), options, providers=["CPUExecutionProvider"])
             feed = {"x": x.numpy()}
-            ort_ms = median_ms(lambda: session.run(None, feed), args.runs)
-        print(f"{name:<24} {args.preset:<8} {params:>11,} {eager:>9.2f} {ort_ms:>7.3f}", flush=True)
+            ort = latency_ms(lambda: session.run(None, feed), args.runs)
+        print(f"{name:<24} {args.preset:<8} {params:>11,}  {eager[0]:>8.2f} / {eager[1]:<8.2f}  {ort[0]:>7.3f} / {ort[1]:<7.3f}",
+              flush=True)
 
 
 if __name__ == "__main__":
