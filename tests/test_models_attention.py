@@ -85,6 +85,8 @@ def test_presets_and_config_errors():
         build("focalgatednet", SHAPE, d_modle=8)
     with pytest.raises(ValueError, match="glu_axis"):
         build("focalgatednet", SHAPE, glu_axis="depth", **TINY)
+    with pytest.raises(ValueError, match="dcf_scale"):
+        build("focalgatednet", SHAPE, dcf_scale="tiny", **TINY)
 
 
 def test_glu_gates_the_decoder_time_axis_by_default():

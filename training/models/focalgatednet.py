@@ -40,6 +40,12 @@ class FocalGatedNetConfig:
     dcf_scale: str | float = "paper"  # "paper" 1/sqrt(d_model*h), "reference" 1/sqrt(d_model/h), or a number
     causal_decoder: bool = True  # mask the decoder self-attention (thuml convention; DCF applies it as A*M)
 
+    def __post_init__(self):
+        if self.glu_axis not in ("time", "channel"):
+            raise ValueError(f"glu_axis must be 'time' or 'channel', got {self.glu_axis!r}")
+        if isinstance(self.dcf_scale, str) and self.dcf_scale not in ("paper", "reference"):
+            raise ValueError(f"dcf_scale must be 'paper', 'reference' or a number, got {self.dcf_scale!r}")
+
     @property
     def decoder_len(self) -> int:
         return self.label_len + self.pred_len
@@ -95,8 +101,6 @@ class GLU(nn.Module):
 
     def __init__(self, size: int, axis: str):
         super().__init__()
-        if axis not in ("time", "channel"):
-            raise ValueError(f"glu_axis must be 'time' or 'channel', got {axis!r}")
         self.axis = axis
         self.gate, self.linear = nn.Linear(size, size), nn.Linear(size, size)
 
