@@ -25,8 +25,9 @@ class Recipe:
     protocol: str = "paper"
     train_stride: int = 1
     eval_stride: int = 10
-    epochs: int = 10
-    max_train_windows: int | None = 4096
+    epochs: int = 6  # the paper's budget (10 epochs over every window at 1e-4) cut to minutes on 2 cores:
+    lr: float = 1e-3  # a larger first step (still halved every epoch) makes up for far fewer steps
+    max_train_windows: int | None = 4096  # random training windows per epoch
     max_val_windows: int | None = 1024
     seed: int = 0
     runs: int = 1
@@ -51,7 +52,7 @@ def build_bundled(out_dir: str | Path, recipe: Recipe = Recipe(), checkpoint_pat
     trials = load_trials(recipe.data, recipe.subjects, recipe.minutes, recipe.data_seed)
     spec = WindowSpec()  # the paper's contract: 128 in, label 64, 100 out
     data = DataConfig(protocol=recipe.protocol, train_stride=recipe.train_stride, eval_stride=recipe.eval_stride)
-    train = TrainConfig(epochs=recipe.epochs, runs=recipe.runs, seed=recipe.seed, max_train_windows=recipe.max_train_windows,
+    train = TrainConfig(epochs=recipe.epochs, lr=recipe.lr, runs=recipe.runs, seed=recipe.seed, max_train_windows=recipe.max_train_windows,
                         max_val_windows=recipe.max_val_windows, device="cpu", progress=progress)
     source = f"{recipe.data} (subjects={recipe.subjects}, minutes={recipe.minutes}, seed={recipe.data_seed})"
     with tempfile.TemporaryDirectory() as tmp:
@@ -60,7 +61,7 @@ def build_bundled(out_dir: str | Path, recipe: Recipe = Recipe(), checkpoint_pat
     dataset = build_dataset(trials, spec, data, source=source)
     return export_checkpoint(
         checkpoint, out_dir, windows_from_dataset(dataset), name=recipe.arch, int8_method=recipe.int8_method,
-        recipe={"command": f"kneecast model --out {out_dir.as_posix()}", **asdict(recipe)},
+        recipe={"command": "make model", **asdict(recipe)},
     )
 
 
