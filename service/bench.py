@@ -59,6 +59,35 @@ def server_process(extra_args: str = ""):
         process.wait(timeout=30)
 
 
+def engine_command(args) -> int:
+    """onnxruntime time per window by batch size, rounds interleaved so a noisy machine hits all sizes alike."""
+    from .engine import load_model
+    from .settings import Settings
+
+    settings = Settings(variant=args.variant, intra_op_threads=args.threads)
+    model = load_model(settings)
+    sizes = [int(v) for v in args.batches.split(",")]
+    rng = np.random.default_rng(0)
+    inputs = {b: rng.standard_normal((b, model.seq_len, model.n_channels)).astype(np.float32) for b in sizes}
+    for b in sizes:  # warm-up
+        for _ in range(5):
+            model.run(inputs[b])
+    per_window = {b: [] for b in sizes}
+    for _ in range(args.rounds):
+        for b in sizes:
+            runs = max(1, max(sizes) // b)  # the same number of windows per size and round
+            start = time.perf_counter()
+            for _ in range(runs):
+                model.run(inputs[b])
+            per_window[b].append((time.perf_counter() - start) / (runs * b))
+    print(f"{model.name} v{model.version} {model.variant}, {args.threads} intra-op threads, {args.rounds} interleaved rounds")
+    print(f"{'batch':>5} {'ms / batch':>10} {'ms / window':>11} {'windows/s':>9}")
+    for b in sizes:
+        median = float(np.median(per_window[b]))
+        print(f"{b:>5} {median * b * 1e3:>10.2f} {median * 1e3:>11.2f} {1 / median:>9.0f}")
+    return 0
+
+
 def synthetic_frames(n_frames: int, n_channels: int) -> np.ndarray:
     from gait.synth import generate_trials  # numpy only; a realistic signal for the JSON number lengths
 
@@ -114,7 +143,7 @@ async def realtime_session(url: str, data: np.ndarray, duration_s: float, stride
     """One 1 kHz session: a message of `stride` frames every stride ms on a fixed schedule (open loop)."""
     import websockets
 
-    sent: dict[int, float] = {}
+    sent: dict[int, float] = {}  # message number -> scheduled send time
     latencies, server_total, stale = [], [], 0
     async with websockets.connect(url) as ws:
         await ws.send(json.dumps({"type": "start", "encoding": encoding, "stride": stride}))
@@ -126,7 +155,7 @@ async def realtime_session(url: str, data: np.ndarray, duration_s: float, stride
             async for text in ws:
                 reply = json.loads(text)
                 if reply["type"] == "prediction":
-                    latencies.append(time.perf_counter() - sent[reply["seq"]])
+                    latencies.append(time.perf_counter() - sent[reply["seq"] // stride])  # the message holding the window's last frame
                     server_total.append(reply["latency_ms"]["total"] / 1e3)
                     stale += reply["stale_replaced"]
 
@@ -139,7 +168,7 @@ async def realtime_session(url: str, data: np.ndarray, duration_s: float, stride
                 await asyncio.sleep(delay)
             seq = k * stride
             frames = data[seq % (len(data) - stride) :][:stride]
-            sent[seq + stride - 1] = due  # latency from the scheduled send time (no coordinated omission)
+            sent[k] = due  # latency from the scheduled send time (no coordinated omission)
             await ws.send(encode(seq, frames, encoding))
         await asyncio.sleep(0.2)
         receiver.cancel()

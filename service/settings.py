@@ -34,7 +34,7 @@ class Settings(BaseSettings):
     warmup_runs: int = Field(20, ge=1)
 
     # Dynamic batcher (Triton-like).
-    max_batch: int = Field(16, ge=1)
+    max_batch: int = Field(4, ge=1)
     max_queue_delay_ms: float = Field(0.0, ge=0)
 
     # Limits.
