@@ -17,7 +17,6 @@ from starlette.datastructures import Headers
 from starlette.routing import Match
 
 from .engine import load_model
-from .frames import check_finite
 from .protocol import (
     Latency, ModelList, PredictRequest, PredictResponse, ProtocolError, ServedModel, V2InferRequest, V2InferResponse,
     V2ModelMetadata, V2Tensor, V2TensorMeta,
@@ -72,7 +71,8 @@ class HttpMiddleware:
             else:
                 await self.app(scope, receive, send_status)
         finally:
-            self.runtime.metrics.http.labels(self.route_of(scope), scope["method"], str(status)).inc()
+            metrics = self.runtime.metrics
+            metrics.http.labels(metrics.model, self.route_of(scope), scope["method"], str(status)).inc()
 
 
 # --- errors in the shapes the protocol promises -------------------------------------------------

@@ -43,7 +43,7 @@ class Metrics:
         )
         self.errors = Counter("kneecast_errors", "Errors sent to clients, by stable code", labels + ["code"], registry=registry)
         self.http = Counter(
-            "kneecast_http_requests", "HTTP requests by route, method and status", ["route", "method", "status"], registry=registry
+            "kneecast_http_requests", "HTTP requests by route, method and status", labels + ["route", "method", "status"], registry=registry
         )
         self.sessions = Gauge("kneecast_active_sessions", "Open WebSocket sessions", labels, registry=registry)
         self.info = Gauge("kneecast_model_info", "The served model (value 1)", ["model", "version", "variant"], registry=registry)

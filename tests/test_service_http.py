@@ -163,7 +163,7 @@ def test_bearer_token_on_every_route_but_health(windows):
         assert r.status_code == 200
         assert http.get("/v2/health/live").status_code == 200 and http.get("/v2/health/ready").status_code == 200
         metrics = http.get("/metrics", headers={"Authorization": "Bearer s3cret"}).text
-        assert 'kneecast_http_requests_total{method="GET",route="/v1/models",status="401"} 2.0' in metrics
+        assert 'kneecast_http_requests_total{model="focalgatednet",route="/v1/models",method="GET",status="401"} 2.0' in metrics
 
 
 def readme_commands(sections=("## Serving", "## Monitoring")) -> list[str]:
