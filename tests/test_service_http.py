@@ -10,6 +10,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
+from prometheus_client.parser import text_string_to_metric_families
 
 from gait.synth import generate_trials
 from service.background import BackgroundServer
@@ -163,7 +164,9 @@ def test_bearer_token_on_every_route_but_health(windows):
         assert r.status_code == 200
         assert http.get("/v2/health/live").status_code == 200 and http.get("/v2/health/ready").status_code == 200
         metrics = http.get("/metrics", headers={"Authorization": "Bearer s3cret"}).text
-        assert 'kneecast_http_requests_total{model="focalgatednet",route="/v1/models",method="GET",status="401"} 2.0' in metrics
+        denied = [s.value for family in text_string_to_metric_families(metrics) for s in family.samples
+                  if s.name == "kneecast_http_requests_total" and s.labels["route"] == "/v1/models" and s.labels["status"] == "401"]  # fmt: skip
+        assert denied == [2.0]
 
 
 def readme_commands(sections=("## Serving", "## Monitoring")) -> list[str]:
