@@ -189,3 +189,13 @@ def test_readme_curl_examples_run_as_written(server):
         if "/metrics" not in command:
             body = json.loads(run.stdout)
             assert "error" not in body and "detail" not in body, (command, body)
+
+
+def test_int8_variant_by_configuration(windows):
+    int8 = ModelRepository(MODELS).load("focalgatednet", variant="int8")
+    settings = Settings(model_repository=MODELS, variant="int8", warmup_runs=1)
+    with BackgroundServer(settings) as server, httpx.Client(base_url=server.url, timeout=10) as http:
+        body = http.post("/predict", json={"windows": windows.tolist(), "trajectory": True}).json()
+        assert body["variant"] == "int8"
+        np.testing.assert_allclose(body["trajectory"], int8.run(windows), atol=1e-4, rtol=0)
+        assert 'variant="int8"' in http.get("/metrics").text
