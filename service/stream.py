@@ -35,7 +35,8 @@ def client_message_error(error: ValidationError) -> ProtocolError:
 
 
 def bearer_ok(headers, token: str | None) -> bool:
-    return token is None or secrets.compare_digest(headers.get("authorization", ""), f"Bearer {token}")
+    given = headers.get("authorization", "").encode("utf-8", "surrogateescape")  # bytes: any header compares safely
+    return token is None or secrets.compare_digest(given, f"Bearer {token}".encode())
 
 
 class Session:
