@@ -170,6 +170,8 @@ class Session:
         windows, context = result.window[None], (result.window_seq, received)
         if self.pending is not None and self.engine.replace(self.pending, windows, context):
             replaced += 1
+        elif len(self.deliveries) >= 2:  # one computing, one not yet sent: the client reads slower than we forecast
+            replaced += 1
         else:
             self.pending = self.engine.submit(windows, context)
             task = asyncio.create_task(self.deliver(self.pending))
