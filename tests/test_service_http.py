@@ -199,3 +199,14 @@ def test_int8_variant_by_configuration(windows):
         assert body["variant"] == "int8"
         np.testing.assert_allclose(body["trajectory"], int8.run(windows), atol=1e-4, rtol=0)
         assert 'variant="int8"' in http.get("/metrics").text
+
+
+def test_readme_streaming_snippet_runs(server, tmp_path, capsys):
+    text = (REPO / "README.md").read_text().split("## Serving\n", 1)[1].split("\n## ", 1)[0]
+    code = re.findall(r"```python\n(.*?)```", text, re.S)[0]
+    data = generate_trials(subjects=1, minutes=0.05, seed=1, modes=("levelground",))[0].data[:200]
+    np.save(tmp_path / "my_recording.npy", data)
+    code = code.replace("localhost:8000", f"127.0.0.1:{server.settings.port}").replace("my_recording.npy", str(tmp_path / "my_recording.npy"))
+    exec(compile(code, "README.md", "exec"), {})
+    replies = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert [r["type"] for r in replies].count("prediction") == 8 and replies[0]["type"] == "ready"
