@@ -6,6 +6,7 @@ import asyncio
 import math
 import time
 from contextlib import asynccontextmanager
+from dataclasses import dataclass
 from importlib.metadata import PackageNotFoundError, version
 
 import numpy as np
@@ -156,9 +157,25 @@ def query_horizons(request: Request) -> list[float] | None:
         raise RequestProblem(422, "invalid_message", f"horizons_ms={text!r} is not a comma-separated list of numbers", ["horizons_ms"]) from None
 
 
-async def infer(rt: Runtime, windows: np.ndarray):
-    item = rt.engine.submit(np.ascontiguousarray(windows, dtype=np.float32))
-    return await item.future
+@dataclass
+class Inferred:
+    outputs: np.ndarray  # [B, pred_len] degrees
+    queue_s: float
+    inference_s: float
+
+
+async def infer(rt: Runtime, windows: np.ndarray) -> Inferred:
+    """Run a request's windows in chunks of max_batch, one chunk queued at a time, so a large batch
+    request never holds the engine for long: streaming windows get batches in between."""
+    windows = np.ascontiguousarray(windows, dtype=np.float32)
+    outputs, queue_s, inference_s = [], 0.0, 0.0
+    for start in range(0, len(windows), rt.engine.max_batch):
+        item = await rt.engine.submit(windows[start : start + rt.engine.max_batch]).future
+        outputs.append(item.outputs)
+        queue_s += item.queue_s
+        inference_s += item.inference_s
+    rt.metrics.predict_predictions_m.inc(len(windows))
+    return Inferred(outputs[0] if len(outputs) == 1 else np.concatenate(outputs), queue_s, inference_s)
 
 
 # --- routes -----------------------------------------------------------------------------------------
@@ -204,7 +221,6 @@ async def predict(request: Request):
     except RequestProblem as problem:
         return predict_error(rt, problem.status, problem.code, problem.msg, problem.loc)
     item = await infer(rt, windows)
-    rt.metrics.predict_predictions_m.inc(item.n)
     return PredictResponse(
         model=rt.model.name, version=rt.model.version, variant=rt.model.variant, horizons_ms=horizons_ms,
         predictions=item.outputs[:, index].tolist(), trajectory=item.outputs.tolist() if trajectory else None,
@@ -320,10 +336,9 @@ async def v2_infer(request: Request, name: str, model_version: str | None = None
     except RequestProblem as problem:
         return v2_error(rt, problem)
     item = await infer(rt, windows)
-    rt.metrics.predict_predictions_m.inc(item.n)
     return V2InferResponse(
         model_name=m.name, model_version=str(m.version), id=req.id,
-        outputs=[V2Tensor(name=m.output_name, shape=[item.n, m.pred_len], datatype="FP32", data=item.outputs.reshape(-1).tolist())],
+        outputs=[V2Tensor(name=m.output_name, shape=[len(item.outputs), m.pred_len], datatype="FP32", data=item.outputs.reshape(-1).tolist())],
     ).model_dump(exclude_none=True)  # fmt: skip
 
 
