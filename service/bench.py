@@ -139,7 +139,12 @@ def frames_command(args) -> int:
     return 0
 
 
-async def realtime_session(url: str, data: np.ndarray, duration_s: float, stride: int, encoding: str, t0: float, offset_s: float):
+def realtime_messages(data: np.ndarray, duration_s: float, stride: int, encoding: str) -> list:
+    """A session's messages, encoded up front so the client's own encoding cannot make it late."""
+    return [encode(k * stride, data[(k * stride) % (len(data) - stride) :][:stride], encoding) for k in range(int(duration_s * 1000 / stride))]
+
+
+async def realtime_session(url: str, messages: list, stride: int, encoding: str, t0: float, offset_s: float):
     """One 1 kHz session: a message of `stride` frames every stride ms on a fixed schedule (open loop)."""
     import websockets
 
@@ -160,16 +165,13 @@ async def realtime_session(url: str, data: np.ndarray, duration_s: float, stride
                     stale += reply["stale_replaced"]
 
         receiver = asyncio.create_task(receive())
-        n_messages = int(duration_s * 1000 / stride)
-        for k in range(n_messages):
+        for k, message in enumerate(messages):
             due = t0 + offset_s + k * stride / 1000
             delay = due - time.perf_counter()
             if delay > 0:
                 await asyncio.sleep(delay)
-            seq = k * stride
-            frames = data[seq % (len(data) - stride) :][:stride]
             sent[k] = due  # latency from the scheduled send time (no coordinated omission)
-            await ws.send(encode(seq, frames, encoding))
+            await ws.send(message)
         await asyncio.sleep(0.2)
         receiver.cancel()
     return latencies, server_total, stale
@@ -183,9 +185,12 @@ def latency_command(args) -> int:
         data = synthetic_frames(60_000, len(model["manifest"]["channels"]))
         for n in [int(v) for v in args.sessions.split(",")]:
 
+            messages = [realtime_messages(data, args.duration, args.stride, args.encoding) for _ in range(n)]
+
             async def run():
                 t0 = time.perf_counter() + 0.5
-                jobs = [realtime_session(url, data, args.duration, args.stride, args.encoding, t0, (0 if args.aligned else i * args.stride / 1000 / n)) for i in range(n)]
+                jobs = [realtime_session(url, messages[i], args.stride, args.encoding, t0, 0 if args.aligned else i * args.stride / 1000 / n)
+                        for i in range(n)]  # fmt: skip
                 return await asyncio.gather(*jobs)
 
             before, start = cpu_seconds(process.pid), time.perf_counter()
