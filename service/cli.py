@@ -50,16 +50,21 @@ def register(subparsers) -> None:
     latency.set_defaults(handler=lambda args: _bench("latency_command", args))
 
 
+def settings_from_args(args: argparse.Namespace):
+    """Settings from KNEECAST_* environment variables, overridden by the flags given on the command line."""
+    from .settings import Settings
+
+    return Settings(**{k: v for k, v in vars(args).items() if k in Settings.model_fields})
+
+
 def serve_command(args: argparse.Namespace) -> int:
     from pydantic import ValidationError
 
     from .repository import ModelArtifactError
     from .server import build_server
-    from .settings import Settings
 
-    overrides = {k: v for k, v in vars(args).items() if k in Settings.model_fields}
     try:
-        settings = Settings(**overrides)
+        settings = settings_from_args(args)
         server = build_server(settings, args.log_level)
     except ValidationError as error:
         print(f"kneecast serve: bad settings:\n{error}", file=sys.stderr)

@@ -45,3 +45,18 @@ def test_decoders_refuse_with_codes():
         with pytest.raises(ProtocolError) as error:
             call()
         assert error.value.code == code
+
+
+def test_settings_from_environment_and_flags(monkeypatch):
+    from kneecast_cli import build_parser
+    from service.cli import settings_from_args
+
+    monkeypatch.setenv("KNEECAST_MAX_BATCH", "3")
+    monkeypatch.setenv("KNEECAST_VARIANT", "int8")
+    monkeypatch.setenv("KNEECAST_SPINNING", "true")
+    settings = settings_from_args(build_parser().parse_args(["serve", "--max-batch", "7", "--no-spinning", "--auth-token", "t"]))
+    assert (settings.max_batch, settings.variant, settings.spinning, settings.auth_token) == (7, "int8", False, "t")
+    assert settings_from_args(build_parser().parse_args(["serve"])).max_batch == 3
+    monkeypatch.setenv("KNEECAST_VARIANT", "fp16")
+    with pytest.raises(ValueError, match="variant"):
+        settings_from_args(build_parser().parse_args(["serve"]))
