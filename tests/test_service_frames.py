@@ -1,4 +1,4 @@
-"""The per-frame hot path without a server: FrameBuffer windows, stride, compaction, mapping, decoders."""
+"""Service units without a server: FrameBuffer windows, stride, compaction, mapping, decoders; settings."""
 
 from __future__ import annotations
 
