@@ -60,7 +60,7 @@ def build_manifest(
                        "units": f"{target.unit}, knee flexion {schema.knee_flexion}"},
         },
         "files": {variant: file_entry(path, folder) for variant, path in files.items()},
-        "training_data": checkpoint.data_summary,
+        "training_data": without_timings(checkpoint.data_summary),
         "metrics": checkpoint.metrics,
         "parity": parity,
         "opset": exporter["opset"],
@@ -71,6 +71,14 @@ def build_manifest(
     if recipe is not None:
         manifest["recipe"] = recipe
     return manifest
+
+
+def without_timings(summary: dict) -> dict:
+    """The data summary minus the training wall-clock time: it differs on every run, and the manifest
+    of a rebuilt model must be byte-identical."""
+    if "training" not in summary:
+        return summary
+    return {**summary, "training": {k: v for k, v in summary["training"].items() if k != "seconds"}}
 
 
 def write_manifest(manifest: dict, folder: Path) -> Path:

@@ -69,7 +69,8 @@ def export_onnx(
                 module, example, str(path), dynamo=False,
                 dynamic_axes={INPUT_NAME: {0: BATCH_DIM}, OUTPUT_NAME: {0: BATCH_DIM}}, **common,
             )
-    graph = onnx.load(str(path))
+    graph = strip_provenance(onnx.load(str(path)))
+    onnx.save(graph, str(path))
     onnx.checker.check_model(graph, full_check=True)
     opsets = {o.domain or "ai.onnx": o.version for o in graph.opset_import}
     return {
@@ -80,6 +81,30 @@ def export_onnx(
         "opset": opsets.get("ai.onnx", opset),
         "checker": "passed",
     }
+
+
+def strip_provenance(model: onnx.ModelProto) -> onnx.ModelProto:
+    """Drop the exporter's per-node stack traces and module paths (absolute file paths and line numbers:
+    a sixth of the file, and they change the bytes whenever any source line moves) so that the same
+    weights always give the same file."""
+
+    def clean(graph: onnx.GraphProto) -> None:
+        del graph.metadata_props[:]
+        for node in graph.node:
+            del node.metadata_props[:]
+            node.doc_string = ""
+            for attribute in node.attribute:
+                if attribute.type == onnx.AttributeProto.GRAPH:
+                    clean(attribute.g)
+                for sub in attribute.graphs:
+                    clean(sub)
+
+    clean(model.graph)
+    for function in model.functions:
+        for node in function.node:
+            del node.metadata_props[:]
+    del model.metadata_props[:]
+    return model
 
 
 def eager_forecast(model: nn.Module, normalizer: Normalizer, target_index: int, windows: np.ndarray, batch: int = 256) -> np.ndarray:
