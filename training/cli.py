@@ -67,7 +67,9 @@ def _experiment(args) -> int:
 
     config = ExperimentConfig.tiny() if args.tiny else ExperimentConfig()
     overrides = {k: v for k, v in {"epochs": args.epochs, "runs": args.runs, "train_stride": args.train_stride,
+                                   "eval_stride": args.eval_stride,
                                    "max_train_windows": args.max_train_windows, "preset": args.preset,
+                                   "lr": args.lr, "threads": args.threads,
                                    "archs": args.archs.split(",") if args.archs else None}.items() if v is not None}
     run_experiment(config.with_(data=args.data, **overrides), args.out)
     return 0
@@ -95,5 +97,8 @@ def register(subparsers) -> None:
     experiment.add_argument("--epochs", type=int, default=None)
     experiment.add_argument("--runs", type=int, default=None)
     experiment.add_argument("--train-stride", type=int, default=None)
+    experiment.add_argument("--eval-stride", type=int, default=None)
     experiment.add_argument("--max-train-windows", type=int, default=None)
+    experiment.add_argument("--lr", type=float, default=None, help="initial learning rate (paper: 1e-4)")
+    experiment.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
     experiment.set_defaults(handler=_experiment)
