@@ -41,12 +41,14 @@ class Variant:
 
 
 def torch_runner(module, threads: int):
+    """PyTorch eager; the thread count is process-wide in torch, so each call sets its own."""
     import torch
 
-    torch.set_num_threads(threads)
     module = module.eval()
 
     def run(windows: np.ndarray) -> np.ndarray:
+        if torch.get_num_threads() != threads:
+            torch.set_num_threads(threads)
         with torch.inference_mode():
             return module(torch.from_numpy(windows)).numpy()
 
@@ -97,8 +99,16 @@ def paper_variants(tmp: Path, threads: int, method: str, calibration: np.ndarray
     export_onnx(graph, fp32, 128, schema.n_channels)
     quantize_int8(fp32, int8, method=method, calibration=calibration)
     return [Variant(label, "pytorch eager fp32", torch_runner(graph, threads)),
+            *single_thread_eager(label, graph, threads),
             Variant(label, "onnxruntime fp32", ort_runner(fp32, threads)),
             Variant(label, f"onnxruntime int8 ({method})", ort_runner(int8, threads))]
+
+
+def single_thread_eager(label: str, graph, threads: int) -> list[Variant]:
+    """PyTorch eager on 1 thread as well: on a busy 2-core machine torch's OpenMP team of 2 waits at
+    every op for a descheduled thread (measured: p50 48 ms vs 2.3 ms on 1 thread, same model), so
+    this row shows what the thread setting, not the model, costs."""
+    return [Variant(label, "pytorch eager fp32, 1 thread", torch_runner(graph, 1))] if threads > 1 else []
 
 
 def find_bundled(models_root: Path, name: str = "focalgatednet") -> Path | None:
@@ -116,7 +126,8 @@ def bundled_variants(folder: Path, threads: int) -> list[Variant]:
                          manifest["pred_len"])
     label = (f"bundled {manifest['name']} v{manifest['version']} ({manifest['preset']} preset, "
              f"{manifest['parameters'] / 1e6:.2f} M params)")
-    variants = [Variant(label, "pytorch eager fp32 (same architecture, untrained)", torch_runner(graph, threads))]
+    variants = [Variant(label, "pytorch eager fp32 (same architecture, untrained)", torch_runner(graph, threads)),
+                *single_thread_eager(label, graph, threads)]
     method = quantization_method(folder)
     for variant, entry in manifest["files"].items():
         name = f"onnxruntime {variant}" + (f" ({method})" if variant == "int8" and method else "")
@@ -172,9 +183,7 @@ def results(variants: list[Variant]) -> list[dict]:
                "p50_ms": float(np.percentile(t, 50)), "p99_ms": float(np.percentile(t, 99)),
                "min_ms": float(t.min()), "max_ms": float(t.max()),
                "batch8_windows_per_s": BATCH * v.batch_runs / v.batch_s if v.batch_s else None}
-        if v.runtime.startswith("pytorch eager"):
-            eager[v.model] = row
-        base = eager[v.model]
+        base = eager.setdefault(v.model, row)  # each model's first variant: PyTorch eager, `threads` threads
         row["p50_ratio_to_eager"] = row["p50_ms"] / base["p50_ms"]
         row["p99_ratio_to_eager"] = row["p99_ms"] / base["p99_ms"]
         row["vs_paper_2.98ms"] = "faster" if row["p50_ms"] < PAPER_CLAIM_MS else "slower"
@@ -203,10 +212,11 @@ def markdown(report: dict) -> str:
     lines = [f"Batch-1 inference, {report['threads']} threads, {report['runs']} timed runs per variant after "
              f"{report['warmup']} warm-up; batch-8 throughput over {report['batch_runs']} batches. "
              f"CPU: {m['cpu_model']} ({m['cores']} cores).", "",
-             "| model | runtime | p50 ms | p99 ms | mean ms | p50 / eager | p99 / eager | batch-8 windows/s |",
-             "|---|---|---:|---:|---:|---:|---:|---:|"]
+             "| model | runtime | p50 ms | p99 ms | mean ms | min ms | p50 / eager | p99 / eager | batch-8 windows/s |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
     for r in report["results"]:
         lines.append(f"| {r['model']} | {r['runtime']} | {r['p50_ms']:.2f} | {r['p99_ms']:.2f} | {r['mean_ms']:.2f} | "
+                     f"{r['min_ms']:.2f} | "
                      f"{r['p50_ratio_to_eager']:.2f} | {r['p99_ratio_to_eager']:.2f} | {fmt(r['batch8_windows_per_s'], 0)} |")
     lines += ["", f"Verdict: {report['verdict']}"]
     return "\n".join(lines) + "\n"

@@ -26,12 +26,12 @@ def test_short_bench_reports(tmp_path, capsys):
     rows = report["results"]
     runtimes = {(r["model"].split(" ")[0], r["runtime"].split(" (")[0]) for r in rows}
     for model in ("paper", "bundled"):
-        for runtime in ("pytorch eager fp32", "onnxruntime fp32", "onnxruntime int8"):
+        for runtime in ("pytorch eager fp32", "pytorch eager fp32, 1 thread", "onnxruntime fp32", "onnxruntime int8"):
             assert (model, runtime) in runtimes
     for r in rows:
         assert r["runs"] == 4 and 0 < r["p50_ms"] <= r["p99_ms"] and r["batch8_windows_per_s"] > 0
-        if r["runtime"].startswith("pytorch eager"):
-            assert r["p50_ratio_to_eager"] == 1.0
+        if r["runtime"].split(" (")[0] == "pytorch eager fp32":  # the baseline, threads = 2
+            assert r["p50_ratio_to_eager"] == 1.0 and r["p99_ratio_to_eager"] == 1.0
     assert "2.98 ms" in report["verdict"]
     markdown = (tmp_path / "bench.md").read_text()
-    assert "| p50 / eager | p99 / eager |" in markdown and markdown.count("| onnxruntime int8") == 2
+    assert "| min ms | p50 / eager | p99 / eager |" in markdown and markdown.count("| onnxruntime int8") == 2
