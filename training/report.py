@@ -89,7 +89,7 @@ def _figures(results: dict, out: Path) -> list[str]:
     axes[-1].set_xlabel("forecast index (every 5 ms along one test stretch)")
     axes[0].legend(ncol=4, fontsize=6, loc="upper right")
     fig.tight_layout()
-    fig.savefig(out / "pred_vs_true.png", dpi=80)
+    fig.savefig(out / "pred_vs_true.png", dpi=64)
     plt.close(fig)
 
     fig, ax = plt.subplots(figsize=(10, 4))
@@ -119,7 +119,7 @@ def write_report(results: dict, out_dir: str | Path) -> Path:
     """Write results.json, report.md and the figures into `out_dir`; returns the Markdown path."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "results.json").write_text(json.dumps(results, indent=1))
+    (out / "results.json").write_text(json.dumps(results, separators=(",", ":")))  # compact: docs/ keeps it
     figures = _figures(results, out)
     data = results["data"]
     lines = [
