@@ -6,7 +6,6 @@ number can be worked out by hand; the full synthetic benchmark is exercised by t
 
 from __future__ import annotations
 
-import os
 import subprocess
 import sys
 import time
@@ -126,8 +125,6 @@ def test_models_follow_the_interface_and_every_parameter_learns(arch):
 
 
 # --- training -----------------------------------------------------------------------------------
-
-FAST = TrainConfig(epochs=2, runs=1, max_train_windows=256, progress=False)
 
 
 def test_training_learns_and_is_deterministic_given_a_seed():

@@ -9,6 +9,7 @@ same normaliser, so every metric is in the knee's own unit.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 
 import numpy as np
 
@@ -112,8 +113,6 @@ def build_dataset(trials: list, spec: WindowSpec, config: DataConfig = DataConfi
 def load_trials(source: str, subjects: int = 2, minutes: float = 2.0, seed: int = 0) -> list:
     """Trials from `source`: "synthetic" (the fixed-seed generator: `subjects` x `minutes` of every
     mode), a Camargo-layout directory, or a generic recording file (the UCI lower-limb format)."""
-    from pathlib import Path
-
     if source == "synthetic":
         from gait.synth import generate_trials
 
