@@ -89,7 +89,7 @@ def _figures(results: dict, out: Path) -> list[str]:
     axes[-1].set_xlabel("forecast index (every 5 ms along one test stretch)")
     axes[0].legend(ncol=4, fontsize=6, loc="upper right")
     fig.tight_layout()
-    fig.savefig(out / "pred_vs_true.png", dpi=64)
+    fig.savefig(out / "pred_vs_true.png", dpi=56)
     plt.close(fig)
 
     fig, ax = plt.subplots(figsize=(10, 4))
