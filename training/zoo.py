@@ -13,8 +13,8 @@ from dataclasses import dataclass
 
 from gait.windows import WindowSpec
 
-# name -> "module:builder". A builder is `build(spec, n_channels, target_index, preset="compact",
-# **overrides) -> torch.nn.Module` and returns a module exposing `.config` (a dataclass).
+# name -> "module:builder". A builder is `build_x(shape: ModelShape, preset="compact", **overrides)
+# -> torch.nn.Module`; the module exposes `.config` (a dataclass whose fields the overrides replace).
 ARCHITECTURES: dict[str, str] = {
     # FocalGatedNet and its ablations (the paper's Table: GLU+DCF, DCF only, GLU only, neither).
     "focalgatednet": "training.models.focalgatednet:build_focalgatednet",
