@@ -4,8 +4,10 @@ Open loop, so no coordinated omission: each session's sender sends message k at 
 `t0 + k * chunk / rate` whether or not the server has kept up; when the sender itself falls behind
 it sends at once, and the lateness counts against the latency. A forecast for frame `seq` is timed
 from the scheduled send time of the message that carried frame `seq` (the frame that completed the
-window) to the forecast's arrival here. Sessions are phase-shifted evenly over one message period,
-as independent devices would be, rather than all sending in the same millisecond.
+window) to the forecast's arrival here, or from its actual send when the event loop woke up early
+and sent it before its scheduled time: always the earlier, so the figure never flatters. Sessions
+are phase-shifted evenly over one message period, as independent devices would be, rather than all
+sending in the same millisecond.
 
 Bounded: every session sends exactly `duration * rate / chunk` messages, then waits at most `drain_s`
 for the forecasts still due; the whole run has a hard deadline on top of that.
@@ -123,14 +125,19 @@ async def run_session(config: LoadConfig, payloads: FramePayloads, t0: float, la
     n_frames = n_messages * config.chunk
     result.expected_forecasts = max(0, (n_frames - seq_len) // config.stride + 1)
 
+    # When message k's latency clock starts: the earlier of its scheduled time (a late send counts
+    # against the latency) and its actual send (should the event loop's ~1 ms timers wake it early).
+    starts = t0 + np.arange(n_messages) * period
+
     async def sender() -> None:
         try:
             for k in range(n_messages):
-                delay = t0 + k * period - time.perf_counter()
+                delay = starts[k] - time.perf_counter()
                 if delay > 0:
                     await asyncio.sleep(delay)
                 else:
                     result.max_send_lag_ms = max(result.max_send_lag_ms, -delay * 1000.0)
+                starts[k] = min(starts[k], time.perf_counter())
                 await client.send_raw(payloads.message(k))
                 result.messages_sent += 1
                 result.frames_sent += config.chunk
@@ -149,8 +156,8 @@ async def run_session(config: LoadConfig, payloads: FramePayloads, t0: float, la
                     return
                 continue
             if isinstance(message, Prediction):
-                scheduled = t0 + (message.seq // config.chunk) * period
-                latency.record_value(max(HIST_MIN_US, int((message.received_at - scheduled) * 1e6)))
+                start = starts[message.seq // config.chunk]
+                latency.record_value(max(HIST_MIN_US, int((message.received_at - start) * 1e6)))
                 total = message.latency_ms.get("total")
                 if total is not None:
                     server_latency.record_value(max(HIST_MIN_US, int(total * 1000.0)))
