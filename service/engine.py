@@ -3,7 +3,9 @@
 Windows from every WebSocket session and HTTP request go into one queue; a worker thread takes up to
 `max_batch` windows, waiting at most `max_queue_delay` after the oldest one arrived for more to come,
 runs them as one batch and resolves each caller's asyncio future with `loop.call_soon_threadsafe`.
-The event loop never waits on onnxruntime (which releases the GIL while it computes).
+`workers` such threads share the queue and the one onnxruntime session (its `run` is thread-safe), so
+a batch can start while another is computing. The event loop never waits on onnxruntime (which
+releases the GIL while it computes).
 """
 
 from __future__ import annotations
@@ -72,14 +74,16 @@ def _resolve(future: asyncio.Future, item: WorkItem, error: BaseException | None
 
 
 class InferenceEngine:
-    def __init__(self, model: LoadedModel, metrics: Metrics, max_batch: int, max_queue_delay_s: float):
+    def __init__(self, model: LoadedModel, metrics: Metrics, max_batch: int, max_queue_delay_s: float, workers: int = 1):
         self.model, self.metrics = model, metrics
         self.max_batch, self.max_queue_delay_s = max_batch, max_queue_delay_s
         self._queue: deque[WorkItem] = deque()
         self._queued_windows = 0
         self._cond = threading.Condition()
         self._stopping = False
-        self._thread = threading.Thread(target=self._work, name=f"kneecast-engine-{model.name}", daemon=True)
+        self._threads = [
+            threading.Thread(target=self._work, name=f"kneecast-engine-{model.name}-{i}", daemon=True) for i in range(workers)
+        ]
         self.ready = False
 
     # --- lifecycle -----------------------------------------------------------------------------
@@ -93,17 +97,19 @@ class InferenceEngine:
                 self.model.run(np.repeat(window, size, axis=0))
 
     def start(self) -> None:
-        self._thread.start()
+        for thread in self._threads:
+            thread.start()
         self.ready = True
 
     def stop(self) -> None:
-        """Finish what is queued, then end the worker."""
+        """Finish what is queued, then end the workers."""
         self.ready = False
         with self._cond:
             self._stopping = True
-            self._cond.notify()
-        if self._thread.is_alive():
-            self._thread.join()
+            self._cond.notify_all()
+        for thread in self._threads:
+            if thread.is_alive():
+                thread.join()
 
     # --- called on the event loop ------------------------------------------------------------------
 

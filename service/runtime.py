@@ -22,7 +22,9 @@ class Runtime:
     def __init__(self, settings: Settings, model: LoadedModel):
         self.settings, self.model = settings, model
         self.metrics = Metrics(model.name, model.version, model.variant)
-        self.engine = InferenceEngine(model, self.metrics, settings.max_batch, settings.max_queue_delay_ms / 1000)
+        self.engine = InferenceEngine(
+            model, self.metrics, settings.max_batch, settings.max_queue_delay_ms / 1000, settings.inference_workers
+        )
         self.sessions: set = set()  # stream.Session objects
         self.draining = False
         self.limits = Limits(

@@ -33,7 +33,8 @@ class Settings(BaseSettings):
     graph_optimization: Literal["disable", "basic", "extended", "all"] = "all"
     warmup_runs: int = Field(20, ge=1)
 
-    # Dynamic batcher (Triton-like).
+    # Dynamic batcher (Triton-like): worker threads sharing one queue and the model's session.
+    inference_workers: int = Field(1, ge=1)
     max_batch: int = Field(4, ge=1)
     max_queue_delay_ms: float = Field(0.0, ge=0)
 

@@ -376,3 +376,22 @@ def test_graceful_shutdown_sends_in_flight_then_closes_1001(reference, trial):
     assert stopped.wait(TIMEOUT)
     with pytest.raises(OSError):
         urllib.request.urlopen(f"{server.url}/v2/health/live", timeout=2)
+
+
+def test_several_inference_workers_forecast_what_onnxruntime_does(reference, trial):
+    """Two workers sharing the queue and the session: 8 concurrent sessions still get exact forecasts."""
+    engine_threads = lambda: {t for t in threading.enumerate() if t.name.startswith("kneecast-engine-")}  # noqa: E731
+    before = engine_threads()  # other module servers' workers
+    settings = Settings(model_repository=MODELS, inference_workers=2, intra_op_threads=1, max_batch=2, warmup_runs=1)
+    with BackgroundServer(settings) as running:
+        assert sorted(t.name for t in engine_threads() - before) == ["kneecast-engine-focalgatednet-0", "kneecast-engine-focalgatednet-1"]
+
+        async def main():
+            jobs = [stream_closed_loop(running.ws_url, trial[40 * i : 40 * i + 400] * (1 + 0.1 * i), reference, "binary")
+                    for i in range(8)]  # fmt: skip
+            return await asyncio.gather(*jobs)
+
+        results = asyncio.run(main())
+        assert all(len(predictions) == 28 for _, predictions, _ in results)
+        assert all(p["batch_size"] <= 2 for _, predictions, _ in results for p in predictions)
+    assert engine_threads() - before == set()  # shutdown joined both workers
