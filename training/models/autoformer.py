@@ -18,23 +18,14 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from training.models.layers import DataEmbedding, FeedForward, MultiHeadAttention, circular_pad, decoder_input, make_config
-from training.zoo import ModelShape
+from training.models.layers import (
+    DataEmbedding, EncoderDecoderConfig, FeedForward, MultiHeadAttention, circular_pad, decoder_input,
+)
+from training.zoo import ModelShape, make_config
 
 
 @dataclass(frozen=True)
-class AutoformerConfig:
-    seq_len: int
-    label_len: int
-    pred_len: int
-    n_channels: int
-    target_index: int
-    d_model: int = 64
-    n_heads: int = 4
-    e_layers: int = 2
-    d_layers: int = 1
-    d_ff: int = 128
-    dropout: float = 0.05
+class AutoformerConfig(EncoderDecoderConfig):
     factor: int = 1  # k = int(factor * ln L) lags
     moving_avg: int = 25  # trend window (odd, so the decomposition keeps the length)
 

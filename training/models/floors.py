@@ -7,12 +7,12 @@ is the same forecast as doing it in degrees. Training skips them (they have no p
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import torch
 from torch import nn
 
-from training.zoo import ModelShape
+from training.zoo import UNSIZED_PRESETS, ModelShape, make_config
 
 
 @dataclass(frozen=True)
@@ -57,9 +57,7 @@ class ConstantVelocity(nn.Module):
 
 
 def _config(kind: str, shape: ModelShape, preset: str, overrides: dict) -> FloorConfig:
-    if preset not in ("compact", "paper"):  # nothing to size
-        raise ValueError(f"unknown preset {preset!r} for {kind}; known: compact, paper")
-    config = replace(FloorConfig(kind, shape.spec.pred_len, shape.target_index), **overrides)
+    config = make_config(FloorConfig, shape, UNSIZED_PRESETS, preset, overrides, kind=kind)
     if not 2 <= config.fit_len <= shape.spec.seq_len:
         raise ValueError(f"{kind}: fit_len must be in 2..seq_len ({shape.spec.seq_len}), got {config.fit_len}")
     return config

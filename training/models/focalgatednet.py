@@ -15,25 +15,14 @@ import torch
 from torch import nn
 
 from training.models.layers import (
-    DataEmbedding, DecoderLayer, EncoderLayer, FeedForward, FullAttention, MultiHeadAttention,
-    causal_mask, decoder_input, make_config, merge_heads, split_heads,
+    DataEmbedding, DecoderLayer, EncoderDecoderConfig, EncoderLayer, FeedForward, FullAttention, MultiHeadAttention,
+    causal_mask, decoder_input, merge_heads, split_heads,
 )
-from training.zoo import ModelShape
+from training.zoo import ModelShape, make_config
 
 
 @dataclass(frozen=True)
-class FocalGatedNetConfig:
-    seq_len: int
-    label_len: int
-    pred_len: int
-    n_channels: int
-    target_index: int
-    d_model: int = 64
-    n_heads: int = 4
-    e_layers: int = 2
-    d_layers: int = 1
-    d_ff: int = 128
-    dropout: float = 0.05
+class FocalGatedNetConfig(EncoderDecoderConfig):
     dcf: bool = True  # decoder attention: DCF (True) or full multi-head attention (False)
     glu: bool = True  # decoder feed-forward: GLU (True) or GELU (False)
     glu_axis: str = "time"  # "time": gate over the label_len+pred_len steps (reference code); "channel": over d_ff

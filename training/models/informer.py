@@ -17,25 +17,14 @@ import torch
 from torch import nn
 
 from training.models.layers import (
-    DataEmbedding, DecoderLayer, EncoderLayer, FeedForward, FullAttention, MultiHeadAttention, circular_pad,
-    decoder_input, make_config,
+    DataEmbedding, DecoderLayer, EncoderDecoderConfig, EncoderLayer, FeedForward, FullAttention,
+    MultiHeadAttention, circular_pad, decoder_input,
 )
-from training.zoo import ModelShape
+from training.zoo import ModelShape, make_config
 
 
 @dataclass(frozen=True)
-class InformerConfig:
-    seq_len: int
-    label_len: int
-    pred_len: int
-    n_channels: int
-    target_index: int
-    d_model: int = 64
-    n_heads: int = 4
-    e_layers: int = 2
-    d_layers: int = 1
-    d_ff: int = 128
-    dropout: float = 0.05
+class InformerConfig(EncoderDecoderConfig):
     factor: int = 5  # u = factor * ceil(ln L) sampled keys and scored queries
     distil: bool = True  # halve the sequence between encoder layers
 

@@ -8,26 +8,28 @@ no exporter-specific padding mode is needed.
 from __future__ import annotations
 
 import math
-from dataclasses import fields, replace
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 
-def make_config(config_cls, shape, presets: dict, preset: str, overrides: dict, **fixed):
-    """A config from the window shape, a named preset and field overrides, with clear errors."""
-    if preset not in presets:
-        raise ValueError(f"unknown preset {preset!r} for {config_cls.__name__}; known: {', '.join(presets)}")
-    known = {f.name for f in fields(config_cls)}
-    unknown = sorted(set(overrides) - known)
-    if unknown:
-        raise ValueError(f"unknown {config_cls.__name__} field(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
-    config = config_cls(
-        seq_len=shape.spec.seq_len, label_len=shape.spec.label_len, pred_len=shape.spec.pred_len,
-        n_channels=shape.n_channels, target_index=shape.target_index, **fixed, **presets[preset],
-    )
-    return replace(config, **overrides)
+@dataclass(frozen=True)
+class EncoderDecoderConfig:
+    """The sizes every encoder-decoder model shares; each model's config adds its own switches."""
+
+    seq_len: int
+    label_len: int
+    pred_len: int
+    n_channels: int
+    target_index: int
+    d_model: int = 64
+    n_heads: int = 4
+    e_layers: int = 2
+    d_layers: int = 1
+    d_ff: int = 128
+    dropout: float = 0.05
 
 
 def decoder_input(x: torch.Tensor, label_len: int, pred_len: int) -> torch.Tensor:

@@ -9,13 +9,13 @@ these models shine at 1 ms and fade at long horizons: they cannot read the EMG t
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from training.zoo import ModelShape
+from training.zoo import UNSIZED_PRESETS, ModelShape, make_config
 
 
 @dataclass(frozen=True)
@@ -70,16 +70,9 @@ class NLinear(nn.Module):
         return self.linear(series - last) + last  # [B, pred_len]
 
 
-def _config(kind: str, shape: ModelShape, preset: str, overrides: dict) -> LinearConfig:
-    if preset not in ("compact", "paper"):  # the reference model has one size
-        raise ValueError(f"unknown preset {preset!r} for {kind}; known: compact, paper")
-    config = LinearConfig(kind, shape.spec.seq_len, shape.spec.pred_len, shape.target_index)
-    return replace(config, **overrides)
-
-
 def build_dlinear(shape: ModelShape, preset: str = "compact", **overrides) -> DLinear:
-    return DLinear(_config("dlinear", shape, preset, overrides))
+    return DLinear(make_config(LinearConfig, shape, UNSIZED_PRESETS, preset, overrides, kind="dlinear"))
 
 
 def build_nlinear(shape: ModelShape, preset: str = "compact", **overrides) -> NLinear:
-    return NLinear(_config("nlinear", shape, preset, overrides))
+    return NLinear(make_config(LinearConfig, shape, UNSIZED_PRESETS, preset, overrides, kind="nlinear"))

@@ -8,12 +8,12 @@ so every horizon is predicted from the same state, like the Transformer models).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import torch
 from torch import nn
 
-from training.zoo import ModelShape
+from training.zoo import ModelShape, make_config
 
 
 @dataclass(frozen=True)
@@ -49,10 +49,7 @@ class RecurrentForecaster(nn.Module):
 
 
 def _build(cell: str, shape: ModelShape, preset: str, overrides: dict) -> RecurrentForecaster:
-    if preset not in PRESETS:
-        raise ValueError(f"unknown preset {preset!r} for {cell}; known: {', '.join(PRESETS)}")
-    config = RecurrentConfig(cell=cell, n_channels=shape.n_channels, pred_len=shape.spec.pred_len, **PRESETS[preset])
-    return RecurrentForecaster(replace(config, **overrides))
+    return RecurrentForecaster(make_config(RecurrentConfig, shape, PRESETS, preset, overrides, cell=cell))
 
 
 def build_lstm(shape: ModelShape, preset: str = "compact", **overrides) -> RecurrentForecaster:
