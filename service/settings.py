@@ -1,7 +1,7 @@
 """The service's one settings object: every knob, from `KNEECAST_*` environment variables or CLI flags.
 
 Defaults are for the bundled model on a 2-core machine; the batching defaults come from the
-measurement in README "Serving" (`kneecast service-bench latency`).
+measurement in README "Serving" (`kneecast loadtest --server-args ...`, 8 sessions, interleaved).
 """
 
 from __future__ import annotations
@@ -26,16 +26,18 @@ class Settings(BaseSettings):
     variant: Literal["fp32", "int8"] = "fp32"
 
     # onnxruntime: two cores shared with the event loop, so no spinning by default (a spinning
-    # intra-op pool burns the core the event loop needs between batches).
-    intra_op_threads: int = Field(2, ge=1)
+    # intra-op pool burns the core the event loop needs between batches). One thread per batch and
+    # two workers (below) keep both cores busy with two batches at once, which one batch on two
+    # threads does not (this model is too small to split well).
+    intra_op_threads: int = Field(1, ge=1)
     inter_op_threads: int = Field(1, ge=1)
     spinning: bool = False
     graph_optimization: Literal["disable", "basic", "extended", "all"] = "all"
     warmup_runs: int = Field(20, ge=1)
 
     # Dynamic batcher (Triton-like): worker threads sharing one queue and the model's session.
-    inference_workers: int = Field(1, ge=1)
-    max_batch: int = Field(4, ge=1)
+    inference_workers: int = Field(2, ge=1)
+    max_batch: int = Field(2, ge=1)
     max_queue_delay_ms: float = Field(0.0, ge=0)
 
     # Limits.
