@@ -35,7 +35,8 @@ def session_options(settings: Settings) -> ort.SessionOptions:
     options.intra_op_num_threads = settings.intra_op_threads
     options.inter_op_num_threads = settings.inter_op_threads
     options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    options.graph_optimization_level = GRAPH_LEVELS[settings.graph_optimization]
+    level = settings.graph_optimization or ("all" if settings.variant == "int8" else "basic")
+    options.graph_optimization_level = GRAPH_LEVELS[level]
     spin = "1" if settings.spinning else "0"
     options.add_session_config_entry("session.intra_op.allow_spinning", spin)
     options.add_session_config_entry("session.inter_op.allow_spinning", spin)

@@ -32,7 +32,11 @@ class Settings(BaseSettings):
     intra_op_threads: int = Field(1, ge=1)
     inter_op_threads: int = Field(1, ge=1)
     spinning: bool = False
-    graph_optimization: Literal["disable", "basic", "extended", "all"] = "all"
+    # Default: "basic" for fp32 (the extended/all fusions made the bundled model ~9% slower per batch
+    # on this CPU, README "Serving"), "all" for int8 (its QDQ -> int8-kernel fusion is an extended one).
+    graph_optimization: Literal["disable", "basic", "extended", "all"] | None = Field(
+        None, description="None: basic for fp32, all for int8"
+    )
     warmup_runs: int = Field(20, ge=1)
 
     # Dynamic batcher (Triton-like): worker threads sharing one queue and the model's session.
