@@ -55,15 +55,15 @@ def torch_runner(module, threads: int):
     return run
 
 
-def ort_runner(path: Path, threads: int):
-    """onnxruntime configured as the service configures it (service/settings.py defaults)."""
+def ort_runner(path: Path, threads: int, variant: str):
+    """onnxruntime configured exactly as the service configures it for `variant` (its own
+    session_options: threads, no spinning, the variant's graph optimisation level)."""
     import onnxruntime as ort
 
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = threads
-    options.inter_op_num_threads = 1
-    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    from service.engine import session_options
+    from service.settings import Settings
+
+    options = session_options(Settings(intra_op_threads=threads, variant=variant))
     session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
     name = session.get_inputs()[0].name
     return lambda windows: session.run(None, {name: windows})[0]
@@ -100,8 +100,8 @@ def paper_variants(tmp: Path, threads: int, method: str, calibration: np.ndarray
     quantize_int8(fp32, int8, method=method, calibration=calibration)
     return [Variant(label, "pytorch eager fp32", torch_runner(graph, threads)),
             *single_thread_eager(label, graph, threads),
-            Variant(label, "onnxruntime fp32", ort_runner(fp32, threads)),
-            Variant(label, f"onnxruntime int8 ({method})", ort_runner(int8, threads))]
+            Variant(label, "onnxruntime fp32", ort_runner(fp32, threads, "fp32")),
+            Variant(label, f"onnxruntime int8 ({method})", ort_runner(int8, threads, "int8"))]
 
 
 def single_thread_eager(label: str, graph, threads: int) -> list[Variant]:
@@ -131,7 +131,7 @@ def bundled_variants(folder: Path, threads: int) -> list[Variant]:
     method = quantization_method(folder)
     for variant, entry in manifest["files"].items():
         name = f"onnxruntime {variant}" + (f" ({method})" if variant == "int8" and method else "")
-        variants.append(Variant(label, name, ort_runner(folder / entry["path"], threads)))
+        variants.append(Variant(label, name, ort_runner(folder / entry["path"], threads, variant)))
     return variants
 
 

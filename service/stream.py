@@ -48,6 +48,7 @@ class Session:
         self.start: Start | None = None
         self.pending = None  # the engine WorkItem still waiting for a batch, if any
         self.stale = 0  # windows replaced since the last prediction
+        self.last_sent_seq = -1  # seq of the newest prediction sent: predictions go out in seq order
         self.deliveries: set[asyncio.Task] = set()
         self.send_lock = asyncio.Lock()
         self.closed = False
@@ -193,6 +194,13 @@ class Session:
             if self.pending is item:
                 self.pending = None
         seq, received = item.context
+        if seq < self.last_sent_seq:
+            # Several inference workers can finish a newer window first; a controller wants the freshest
+            # forecast, so the overtaken one is stale like a replaced window, never sent out of order.
+            self.stale += 1
+            self.metrics.stale_m.inc()
+            return
+        self.last_sent_seq = seq
         outputs = item.outputs[0]
         stale, self.stale = self.stale, 0
         total = time.perf_counter() - received

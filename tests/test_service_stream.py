@@ -394,4 +394,28 @@ def test_several_inference_workers_forecast_what_onnxruntime_does(reference, tri
         results = asyncio.run(main())
         assert all(len(predictions) == 28 for _, predictions, _ in results)
         assert all(p["batch_size"] <= 2 for _, predictions, _ in results for p in predictions)
+
+        async def flood():
+            """Open loop, as fast as possible: two forecasts of a session are often computed at once."""
+            data = np.concatenate([trial] * 3)  # 3600 frames
+            async with websockets.connect(running.ws_url) as ws:
+                await start(ws, stride=10, encoding="binary")
+                for seq in range(0, 3000, 10):
+                    await ws.send(frames_message(seq, data[seq : seq + 10], "binary"))
+                await asyncio.sleep(1.0)  # let the flood drain, then one last window that is surely served
+                await ws.send(frames_message(3000, data[3000:3010], "binary"))
+                seqs, stale = [], 0
+                while not seqs or seqs[-1] != 3007:
+                    reply = await asyncio.wait_for(recv(ws), 10)
+                    if reply["type"] == "prediction":
+                        seqs.append(reply["seq"])
+                        stale += reply["stale_replaced"]
+                return seqs, stale
+
+        async def floods():
+            return await asyncio.gather(*(flood() for _ in range(4)))
+
+        for seqs, stale in asyncio.run(floods()):
+            assert seqs == sorted(set(seqs)), "predictions must arrive in increasing seq"
+            assert len(seqs) + stale == (3010 - 128) // 10 + 1  # every window forecast or counted stale
     assert engine_threads() - before == set()  # shutdown joined both workers
