@@ -24,7 +24,8 @@ from clients.http import models
 from clients.replay import load_recording, replay
 from gait.synth import generate_trials
 from kneecast_cli import main as kneecast
-from loadtest.server import ServerProcess, free_port
+from loadtest.server import ServerProcess
+from service.background import free_port
 
 REPO = Path(__file__).resolve().parent.parent
 MODELS = Path(os.environ.get("KNEECAST_TEST_MODELS", REPO / "models"))
