@@ -6,7 +6,8 @@ ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_DISABLE_PIP_VERSION_CHECK=1
 WORKDIR /app
 
 # serving-install:begin  tests/test_service_install.py replays exactly these steps in a fresh venv.
-COPY pyproject.toml README.md kneecast_cli.py ./
+COPY pyproject.toml README.md ./
+COPY kneecast/ kneecast/
 COPY gait/ gait/
 COPY training/ training/
 COPY export/ export/

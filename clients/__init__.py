@@ -7,9 +7,9 @@ Names load lazily so that `kneecast --help` (which imports `clients.cli`) stays 
 import importlib
 
 _EXPORTS = {
-    "KneecastError": "clients.stream", "Notice": "clients.stream", "Prediction": "clients.stream",
-    "Ready": "clients.stream", "StreamClient": "clients.stream",
-    "PredictResult": "clients.http", "predict": "clients.http",
+    "KneecastError": "kneecast.clients.stream", "Notice": "kneecast.clients.stream", "Prediction": "kneecast.clients.stream",
+    "Ready": "kneecast.clients.stream", "StreamClient": "kneecast.clients.stream",
+    "PredictResult": "kneecast.clients.http", "predict": "kneecast.clients.http",
 }
 __all__ = sorted(_EXPORTS)
 

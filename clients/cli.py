@@ -36,8 +36,8 @@ def register(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from clients.replay import replay
-    from clients.stream import KneecastError
+    from kneecast.clients.replay import replay
+    from kneecast.clients.stream import KneecastError
 
     horizons = [float(h) for h in args.horizons.split(",")] if args.horizons else None
     try:

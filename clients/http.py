@@ -11,7 +11,7 @@ from typing import Any, Sequence
 import httpx
 import numpy as np
 
-from clients.stream import KneecastError
+from kneecast.clients.stream import KneecastError
 
 
 @dataclass(frozen=True)

@@ -1,7 +1,7 @@
 """Write `clients/examples/windows.json` (a POST /predict body) and `kserve_infer.json` (the same
 request in the Open Inference Protocol), from a synthetic walking trial so the values look real.
 
-    python -m clients.make_examples            # rewrites clients/examples/ (deterministic)
+    python -m kneecast.clients.make_examples            # rewrites clients/examples/ (deterministic)
 """
 
 from __future__ import annotations
@@ -11,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from gait.schema import paper_schema
-from gait.synth import generate_trials
+from kneecast.gait.schema import paper_schema
+from kneecast.gait.synth import generate_trials
 
 EXAMPLES = Path(__file__).with_name("examples")
 INPUT_NAME = "window"  # the bundled model's input (manifest io.input.name)

@@ -27,8 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-from clients.stream import KneecastError, Notice, Prediction, StreamClient
-from gait.recording import Trial
+from kneecast.clients.stream import KneecastError, Notice, Prediction, StreamClient
+from kneecast.gait.recording import Trial
 
 UCI_SIGNATURE = "Channel 1: 'RF'"
 
@@ -37,14 +37,14 @@ def load_recording(recording: str, *, fmt: str | None = None, trial: str | None 
                    seconds: float | None = None, seed: int = 0) -> Trial:
     """The Trial that `recording` names (see the module docstring), optionally cut to `seconds`."""
     if recording == "synthetic":
-        from gait.synth import generate_trials
+        from kneecast.gait.synth import generate_trials
 
         minutes = (seconds or 30.0) / 60.0
         loaded = generate_trials(subjects=1, minutes=minutes, seed=seed, modes=("levelground",))[0]
     else:
         path = Path(recording)
         if path.is_dir():
-            from gait.camargo import load_camargo
+            from kneecast.gait.camargo import load_camargo
 
             trials = load_camargo(path)
             matches = [t for t in trials if trial is None or trial.lower() in t.name.lower()]
@@ -52,7 +52,7 @@ def load_recording(recording: str, *, fmt: str | None = None, trial: str | None 
                 raise ValueError(f"{path}: no trial matching {trial!r} (has {[t.name for t in trials][:10]} ...)")
             loaded = matches[0]
         elif path.is_file():
-            from gait.generic import load_text, load_uci_lowerlimb
+            from kneecast.gait.generic import load_text, load_uci_lowerlimb
 
             if fmt:
                 loaded = load_text(path, fmt)
@@ -265,7 +265,7 @@ def replay(recording: str, url: str, out_dir: Path, *, realtime: bool = True, fm
            chunk: int | None = None, stride: int = 10, horizons_ms: list[float] | None = None,
            encoding: str = "binary", token: str | None = None, seed: int = 0, quiet: bool = False) -> dict:
     """Load, map channels, stream, write `forecasts.csv` and `forecasts.png`; returns a summary."""
-    from clients.http import models
+    from kneecast.clients.http import models
 
     loaded = load_recording(recording, fmt=fmt, trial=trial, seconds=seconds, seed=seed)
     manifest = models(url, token=token)[0]["manifest"]

@@ -14,9 +14,9 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
-from export.manifest import REPORT_HORIZONS_MS, build_manifest, write_manifest
-from export.onnx_export import DEFAULT_OPSET, RawUnitsModel, eager_forecast, export_onnx, onnx_forecast
-from export.quantize import accuracy_delta, quantize_int8
+from kneecast.export.manifest import REPORT_HORIZONS_MS, build_manifest, write_manifest
+from kneecast.export.onnx_export import DEFAULT_OPSET, RawUnitsModel, eager_forecast, export_onnx, onnx_forecast
+from kneecast.export.quantize import accuracy_delta, quantize_int8
 
 FP32_FILE = "model.onnx"
 INT8_FILE = "model.int8.onnx"

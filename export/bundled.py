@@ -42,10 +42,10 @@ def build_bundled(out_dir: str | Path, recipe: Recipe = Recipe(), checkpoint_pat
 
     import torch
 
-    from export.artifact import export_checkpoint, windows_from_dataset
-    from gait.windows import WindowSpec
-    from training.data import DataConfig, build_dataset, load_trials
-    from training.train import TrainConfig, train_model
+    from kneecast.export.artifact import export_checkpoint, windows_from_dataset
+    from kneecast.gait.windows import WindowSpec
+    from kneecast.training.data import DataConfig, build_dataset, load_trials
+    from kneecast.training.train import TrainConfig, train_model
 
     out_dir = Path(out_dir)
     torch.set_num_threads(recipe.torch_threads)

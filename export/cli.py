@@ -38,9 +38,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _export(args: argparse.Namespace) -> int:
-    from export.artifact import export_checkpoint, windows_from_dataset
-    from training.checkpoint import Checkpoint
-    from training.data import DataConfig, build_dataset, load_trials
+    from kneecast.export.artifact import export_checkpoint, windows_from_dataset
+    from kneecast.training.checkpoint import Checkpoint
+    from kneecast.training.data import DataConfig, build_dataset, load_trials
 
     checkpoint = Checkpoint.load(args.checkpoint)
     summary = checkpoint.data_summary
@@ -64,7 +64,7 @@ def _export(args: argparse.Namespace) -> int:
 def _model(args: argparse.Namespace) -> int:
     import time
 
-    from export.bundled import build_bundled, recipe_from_args
+    from kneecast.export.bundled import build_bundled, recipe_from_args
 
     started = time.perf_counter()
     manifest = build_bundled(args.out, recipe_from_args(args), args.checkpoint, progress=not args.no_progress)

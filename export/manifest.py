@@ -9,8 +9,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from export.onnx_export import BATCH_DIM, INPUT_NAME, OUTPUT_NAME
-from service.repository import MANIFEST, sha256_of, validate_manifest
+from kneecast.export.onnx_export import BATCH_DIM, INPUT_NAME, OUTPUT_NAME
+from kneecast.service.repository import MANIFEST, sha256_of, validate_manifest
 
 # Horizons (ms) at which quality figures are reported: the paper's tables.
 REPORT_HORIZONS_MS = [1, 20, 40, 60, 80, 100]

@@ -17,7 +17,7 @@ import onnx
 import torch
 from torch import nn
 
-from gait.windows import Normalizer
+from kneecast.gait.windows import Normalizer
 
 INPUT_NAME = "window"
 OUTPUT_NAME = "knee_angle_deg"

@@ -23,8 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
-from gait.recording import Trial
-from gait.schema import KNEE_FLEXION_POSITIVE, ChannelSchema, paper_schema
+from kneecast.gait.recording import Trial
+from kneecast.gait.schema import KNEE_FLEXION_POSITIVE, ChannelSchema, paper_schema
 
 log = logging.getLogger(__name__)
 EXTENSIONS = (".mat", ".csv")

@@ -20,7 +20,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def _synth(args: argparse.Namespace) -> int:
     import time
 
-    from gait.synth import write_camargo_tree
+    from kneecast.gait.synth import write_camargo_tree
 
     if args.subjects < 1 or args.minutes <= 0:
         raise SystemExit("kneecast synth: --subjects must be >= 1 and --minutes > 0")
@@ -29,7 +29,7 @@ def _synth(args: argparse.Namespace) -> int:
     size = sum(f.stat().st_size for f in files) / 1e6
     print(f"wrote {len(files)} files ({size:.1f} MB) to {args.out_dir} in {time.perf_counter() - start:.1f} s")
     if args.plot:
-        from gait.plot import plot_synthetic
+        from kneecast.gait.plot import plot_synthetic
 
         plot_synthetic(args.plot, seed=args.seed)
         print(f"figure: {args.plot}")

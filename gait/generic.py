@@ -16,9 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
-from gait.camargo import check_stream
-from gait.recording import Trial
-from gait.schema import ChannelSchema
+from kneecast.gait.camargo import check_stream
+from kneecast.gait.recording import Trial
+from kneecast.gait.schema import ChannelSchema
 
 log = logging.getLogger(__name__)
 FORMAT_DIR = Path(__file__).with_name("formats")

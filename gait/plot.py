@@ -20,7 +20,7 @@ def plot_synthetic(path: str, seed: int = 0, emg: str = "vastuslateralis", gyro:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from gait.synth import generate_trials
+    from kneecast.gait.synth import generate_trials
 
     trials = generate_trials(subjects=1, minutes=0.5, seed=seed)
     first = {}

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from gait.schema import ChannelSchema
+from kneecast.gait.schema import ChannelSchema
 
 
 @dataclass

@@ -24,8 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-from gait.recording import Trial
-from gait.schema import ChannelSchema, paper_schema
+from kneecast.gait.recording import Trial
+from kneecast.gait.schema import ChannelSchema, paper_schema
 
 MODES = ("levelground", "ramp", "stair", "treadmill")
 FS = 1000.0  # EMG and goniometer rate
@@ -345,7 +345,7 @@ def simulate(subjects: int = 2, minutes: float = 2.0, seed: int = 0, modes: tupl
 def generate_trials(subjects: int = 2, minutes: float = 2.0, seed: int = 0, schema: ChannelSchema | None = None,
                     modes: tuple[str, ...] = MODES) -> list[Trial]:
     """In-memory synthetic trials, aligned exactly as the Camargo loader aligns the written files."""
-    from gait.camargo import align_streams
+    from kneecast.gait.camargo import align_streams
 
     schema = schema or paper_schema()
     trials = []

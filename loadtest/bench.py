@@ -22,7 +22,7 @@ from typing import Callable
 
 import numpy as np
 
-from loadtest.report import fmt, machine, write_json
+from kneecast.loadtest.report import fmt, machine, write_json
 
 PAPER_CLAIM_MS = 2.98  # FocalGatedNet's average inference time in the paper (a desktop GPU)
 BLOCK = 50  # timed runs per variant per round
@@ -60,8 +60,8 @@ def ort_runner(path: Path, threads: int, variant: str):
     session_options: threads, no spinning, the variant's graph optimisation level)."""
     import onnxruntime as ort
 
-    from service.engine import session_options
-    from service.settings import Settings
+    from kneecast.service.engine import session_options
+    from kneecast.service.settings import Settings
 
     options = session_options(Settings(intra_op_threads=threads, variant=variant))
     session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
@@ -72,9 +72,9 @@ def ort_runner(path: Path, threads: int, variant: str):
 def raw_units(arch: str, preset: str, overrides: dict, n_channels: int, target_index: int, seq_len: int,
               label_len: int, pred_len: int):
     """An untrained zoo model wrapped exactly as `kneecast export` wraps it (raw units in, degrees out)."""
-    from export.onnx_export import RawUnitsModel
-    from gait.windows import Normalizer, WindowSpec
-    from training.zoo import ModelShape, build
+    from kneecast.export.onnx_export import RawUnitsModel
+    from kneecast.gait.windows import Normalizer, WindowSpec
+    from kneecast.training.zoo import ModelShape, build
 
     shape = ModelShape(WindowSpec(seq_len=seq_len, label_len=label_len, pred_len=pred_len), n_channels, target_index)
     model = build(arch, shape, preset=preset, **overrides).eval()
@@ -87,9 +87,9 @@ def paper_variants(tmp: Path, threads: int, method: str, calibration: np.ndarray
     bundled model's, so the two int8 rows are alike), calibrated on `calibration` when static."""
     import logging
 
-    from export.onnx_export import export_onnx
-    from export.quantize import quantize_int8
-    from gait.schema import paper_schema
+    from kneecast.export.onnx_export import export_onnx
+    from kneecast.export.quantize import quantize_int8
+    from kneecast.gait.schema import paper_schema
 
     logging.getLogger("torch.onnx").setLevel(logging.ERROR)  # exporter chatter about torchvision ops
     schema = paper_schema()
@@ -144,7 +144,7 @@ def quantization_method(folder: Path | None) -> str | None:
 
 def sample_windows(n: int, seq_len: int = 128, seed: int = 0) -> np.ndarray:
     """Real-looking raw windows [n, seq_len, 40] cut from a synthetic walking trial."""
-    from gait.synth import generate_trials
+    from kneecast.gait.synth import generate_trials
 
     data = generate_trials(subjects=1, minutes=0.2, seed=seed, modes=("levelground",))[0].data
     starts = np.linspace(0, len(data) - seq_len, n).astype(int)

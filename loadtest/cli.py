@@ -43,9 +43,9 @@ def register(subparsers) -> None:
 
 
 def run_loadtest(args: argparse.Namespace) -> int:
-    from loadtest.loadtest import loadtest, sweep
-    from loadtest.report import run_markdown, sweep_markdown
-    from loadtest.run import LoadConfig
+    from kneecast.loadtest.loadtest import loadtest, sweep
+    from kneecast.loadtest.report import run_markdown, sweep_markdown
+    from kneecast.loadtest.run import LoadConfig
 
     horizons = tuple(float(h) for h in args.horizons.split(",")) if args.horizons else None
     config = LoadConfig(url=args.url or "", sessions=args.sessions, duration_s=args.duration, chunk=args.chunk,
@@ -63,7 +63,7 @@ def run_loadtest(args: argparse.Namespace) -> int:
 
 
 def run_bench(args: argparse.Namespace) -> int:
-    from loadtest.bench import bench
+    from kneecast.loadtest.bench import bench
 
     bench(runs=args.runs, warmup=args.warmup, batch_runs=args.batch_runs, threads=args.threads,
           models_root=Path(args.models), out_dir=args.out)

@@ -13,10 +13,10 @@ import dataclasses
 import os
 from pathlib import Path
 
-from clients.http import http_base, models
-from loadtest import metrics, report
-from loadtest.run import LoadConfig, frame_data, run_load
-from loadtest.server import CpuMeter, ServerProcess
+from kneecast.clients.http import http_base, models
+from kneecast.loadtest import metrics, report
+from kneecast.loadtest.run import LoadConfig, frame_data, run_load
+from kneecast.loadtest.server import CpuMeter, ServerProcess
 
 # A sweep level "holds" only if it also delivers nearly every forecast: a server that drops most
 # windows as stale would otherwise look fast.

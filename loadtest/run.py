@@ -24,7 +24,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 from hdrh.histogram import HdrHistogram
 
-from clients.stream import BINARY_HEADER, KneecastError, Prediction, StreamClient
+from kneecast.clients.stream import BINARY_HEADER, KneecastError, Prediction, StreamClient
 
 # HDR histogram range: 1 us .. 60 s at 3 significant digits.
 HIST_MIN_US, HIST_MAX_US, HIST_DIGITS = 1, 60_000_000, 3
@@ -214,7 +214,7 @@ async def run_load(config: LoadConfig, frames: np.ndarray) -> dict:
 def frame_data(n_channels: int, seconds: float = 5.0, seed: int = 0) -> np.ndarray:
     """Realistic frames to stream: a synthetic gait trial (the values do not change the timing, but
     real-looking ones keep the server's validation honest)."""
-    from gait.synth import generate_trials
+    from kneecast.gait.synth import generate_trials
 
     trial = generate_trials(subjects=1, minutes=max(seconds, 1.0) / 60.0, seed=seed, modes=("levelground",))[0]
     if trial.data.shape[1] != n_channels:

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import httpx
 
-from service.background import free_port
+from kneecast.service.background import free_port
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 CLOCK_TICKS = os.sysconf("SC_CLK_TCK")
@@ -76,7 +76,7 @@ class ServerProcess:
         return self.process.pid
 
     def __enter__(self) -> "ServerProcess":
-        command = [sys.executable, "-m", "kneecast_cli", "serve", "--host", "127.0.0.1", "--port", str(self.port),
+        command = [sys.executable, "-m", "kneecast", "serve", "--host", "127.0.0.1", "--port", str(self.port),
                    *self.extra_args]
         log = open(self.log_path, "wb") if self.log_path else subprocess.DEVNULL
         self.process = subprocess.Popen(command, cwd=REPO_ROOT, env=self.env, stdout=log, stderr=subprocess.STDOUT)

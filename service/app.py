@@ -239,7 +239,7 @@ async def list_models(request: Request):
     """The manifests of the served models."""
     rt = runtime_of(request)
     m = rt.model
-    return ModelList(models=[ServedModel(name=m.name, version=m.version, variant=m.variant, ready=rt.ready, manifest=m.manifest)])
+    return ModelList(models=[ServedModel(name=m.name, version=m.version, variant=m.variant, ready=rt.ready, manifest=m.document())])
 
 
 @router.get("/metrics", tags=["monitoring"], response_class=Response)

@@ -37,7 +37,7 @@ def cpu_seconds(pid: int) -> float:
 @contextmanager
 def server_process(extra_args: str = ""):
     port = free_port()
-    command = [sys.executable, "-m", "kneecast_cli", "serve", "--port", str(port), "--log-level", "warning", *shlex.split(extra_args)]
+    command = [sys.executable, "-m", "kneecast", "serve", "--port", str(port), "--log-level", "warning", *shlex.split(extra_args)]
     process = subprocess.Popen(command)
     url = f"http://127.0.0.1:{port}"
     try:
@@ -89,7 +89,7 @@ def engine_command(args) -> int:
 
 
 def synthetic_frames(n_frames: int, n_channels: int) -> np.ndarray:
-    from gait.synth import generate_trials  # numpy only; a realistic signal for the JSON number lengths
+    from kneecast.gait.synth import generate_trials  # numpy only; a realistic signal for the JSON number lengths
 
     data = generate_trials(subjects=1, minutes=0.1, seed=0, modes=("levelground",))[0].data
     reps = -(-n_frames // len(data))

@@ -19,6 +19,8 @@ import jsonschema
 import numpy as np
 import onnxruntime as ort
 
+from kneecast.manifest import ServingPolicy
+
 SCHEMA_PATH = Path(__file__).with_name("manifest.schema.json")
 DEFAULT_ROOT = Path(__file__).resolve().parent.parent / "models"
 MANIFEST = "manifest.json"
@@ -127,6 +129,15 @@ class LoadedModel:
     @property
     def horizons_ms(self) -> list[float]:
         return self.manifest["horizons_ms"]
+
+    @property
+    def serving(self) -> ServingPolicy:
+        """The manifest's serving policy (all fields None when it has no `serving` block)."""
+        return ServingPolicy.model_validate(self.manifest.get("serving") or {})
+
+    def document(self) -> dict:
+        """The manifest as JSON-ready data (what `GET /v1/models` shows)."""
+        return self.manifest
 
     def run(self, windows: np.ndarray) -> np.ndarray:
         """Raw windows float32 [B, seq_len, channels] -> knee angle in degrees [B, pred_len]."""

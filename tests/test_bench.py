@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from kneecast_cli import main as kneecast
+from kneecast.cli import main as kneecast
 
 REPO = Path(__file__).resolve().parent.parent
 MODELS = Path(os.environ.get("KNEECAST_TEST_MODELS", REPO / "models"))

@@ -19,13 +19,13 @@ import httpx
 import numpy as np
 import pytest
 
-from clients import KneecastError, Prediction, StreamClient, predict
-from clients.http import models
-from clients.replay import load_recording, replay
-from gait.synth import generate_trials
-from kneecast_cli import main as kneecast
-from loadtest.server import ServerProcess
-from service.background import free_port
+from kneecast.clients import KneecastError, Prediction, StreamClient, predict
+from kneecast.clients.http import models
+from kneecast.clients.replay import load_recording, replay
+from kneecast.gait.synth import generate_trials
+from kneecast.cli import main as kneecast
+from kneecast.loadtest.server import ServerProcess
+from kneecast.service.background import free_port
 
 REPO = Path(__file__).resolve().parent.parent
 MODELS = Path(os.environ.get("KNEECAST_TEST_MODELS", REPO / "models"))
@@ -213,7 +213,7 @@ def test_replay_cli_on_a_synthetic_trial_in_real_time(server, tmp_path, capsys):
 
 
 def test_replay_of_a_camargo_layout_trial(server, tmp_path):
-    from gait.synth import write_camargo_tree
+    from kneecast.gait.synth import write_camargo_tree
 
     write_camargo_tree(tmp_path / "tree", subjects=1, minutes=0.05, seed=2)
     summary = replay(str(tmp_path / "tree"), server.ws_url, tmp_path / "out", realtime=False, trial="stair",

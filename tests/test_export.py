@@ -20,15 +20,15 @@ import onnxruntime as ort
 import pytest
 import torch
 
-from export.artifact import ExportError, export_checkpoint, windows_from_dataset
-from export.onnx_export import eager_forecast
-from gait.synth import generate_trials
-from gait.windows import WindowSpec
-from service.repository import SCHEMA_PATH, ModelRepository
-from training.checkpoint import Checkpoint
-from training.data import DataConfig, build_dataset
-from training.train import TrainConfig, train_model
-from training.zoo import ARCHITECTURES, build
+from kneecast.export.artifact import ExportError, export_checkpoint, windows_from_dataset
+from kneecast.export.onnx_export import eager_forecast
+from kneecast.gait.synth import generate_trials
+from kneecast.gait.windows import WindowSpec
+from kneecast.service.repository import SCHEMA_PATH, ModelRepository
+from kneecast.training.checkpoint import Checkpoint
+from kneecast.training.data import DataConfig, build_dataset
+from kneecast.training.train import TrainConfig, train_model
+from kneecast.training.zoo import ARCHITECTURES, build
 
 ROOT = Path(__file__).resolve().parent.parent
 SPEC = WindowSpec(seq_len=32, label_len=16, pred_len=20)  # 20 ms ahead at 1 kHz: tiny but every code path
@@ -148,7 +148,7 @@ class NoTorch(importlib.abc.MetaPathFinder):
             raise ImportError("torch is blocked in this process")
 sys.meta_path.insert(0, NoTorch())
 import numpy as np
-from service.repository import ModelRepository
+from kneecast.service.repository import ModelRepository
 root, windows, out = sys.argv[1:4]
 model = ModelRepository(root).load("tiny")
 np.save(out, model.run(np.load(windows)))

@@ -6,9 +6,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from gait.camargo import load_camargo
-from gait.schema import paper_schema
-from gait.synth import COLUMNS
+from kneecast.gait.camargo import load_camargo
+from kneecast.gait.schema import paper_schema
+from kneecast.gait.synth import COLUMNS
 
 SCHEMA = paper_schema()
 T0 = 512.25  # absolute start time, as in the release

@@ -6,8 +6,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gait.generic import TextFormat, load_text, load_uci_lowerlimb
-from gait.schema import ChannelSchema
+from kneecast.gait.generic import TextFormat, load_text, load_uci_lowerlimb
+from kneecast.gait.schema import ChannelSchema
 
 UCI = Path(__file__).parents[1] / ".." / "shared" / "data" / "real" / "uci_lowerlimb_1Nmar.txt"
 
@@ -110,7 +110,7 @@ CAMARGO_SWINGS = UCI.with_name("camargo_AB16_levelground_ccw_normal_gaitSignals.
 
 @pytest.mark.skipif(not CAMARGO_SWINGS.exists(), reason="real data ../shared/data/real/ not present")
 def test_real_camargo_swing_segments_load_flexion_positive():
-    from gait.camargo import load_gait_signals
+    from kneecast.gait.camargo import load_gait_signals
 
     swings = load_gait_signals(CAMARGO_SWINGS)
     assert len(swings) == 63 and sum(len(s) for s in swings) == 4840  # PROVENANCE: 63 segments, 4840 samples

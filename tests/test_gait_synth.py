@@ -8,9 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gait.camargo import load_camargo, read_table
-from gait.schema import paper_schema
-from gait.synth import COLUMNS, EMG, RATES, _smooth, generate_trials, write_camargo_tree
+from kneecast.gait.camargo import load_camargo, read_table
+from kneecast.gait.schema import paper_schema
+from kneecast.gait.synth import COLUMNS, EMG, RATES, _smooth, generate_trials, write_camargo_tree
 
 SCHEMA = paper_schema()
 
@@ -125,7 +125,7 @@ def test_emg_tells_a_linear_probe_what_the_knee_does_next():
 def test_kneecast_synth_command_writes_tree_and_figure(tmp_path):
     png = tmp_path / "gait.png"
     run = subprocess.run(
-        [sys.executable, "-m", "kneecast_cli", "synth", str(tmp_path / "out"), "--subjects", "1", "--minutes", "0.2",
+        [sys.executable, "-m", "kneecast", "synth", str(tmp_path / "out"), "--subjects", "1", "--minutes", "0.2",
          "--seed", "2", "--plot", str(png)],
         capture_output=True, text=True, cwd=Path(__file__).parents[1], timeout=300,
     )

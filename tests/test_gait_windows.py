@@ -4,8 +4,8 @@ boundary, statistics from the training split only."""
 import numpy as np
 import pytest
 
-from gait.synth import generate_trials
-from gait.windows import Normalizer, WindowSet, WindowSpec, chronological_split, leave_one_subject_out, window_views
+from kneecast.gait.synth import generate_trials
+from kneecast.gait.windows import Normalizer, WindowSet, WindowSpec, chronological_split, leave_one_subject_out, window_views
 
 SPEC = WindowSpec(seq_len=128, label_len=64, pred_len=100, stride=7)
 

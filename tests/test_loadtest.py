@@ -12,9 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from kneecast_cli import main as kneecast
-from loadtest.metrics import bucket_quantile
-from loadtest.run import FramePayloads, LoadConfig
+from kneecast.cli import main as kneecast
+from kneecast.loadtest.metrics import bucket_quantile
+from kneecast.loadtest.run import FramePayloads, LoadConfig
 
 REPO = Path(__file__).resolve().parent.parent
 MODELS = Path(os.environ.get("KNEECAST_TEST_MODELS", REPO / "models"))

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 import torch
 
-from gait.windows import WindowSpec
-from training.models.focalgatednet import GLU, DCFAttention
-from training.zoo import ABLATIONS, ModelShape, build
+from kneecast.gait.windows import WindowSpec
+from kneecast.training.models.focalgatednet import GLU, DCFAttention
+from kneecast.training.zoo import ABLATIONS, ModelShape, build
 
 SHAPE = ModelShape(WindowSpec(seq_len=24, label_len=8, pred_len=12), n_channels=3, target_index=1)
 TINY = dict(d_model=16, n_heads=2, d_ff=32)
@@ -148,7 +148,7 @@ def test_informer_samples_keys_at_random_only_in_training():
 
 
 def test_autocorrelation_dft_matches_fft():
-    from training.models.autoformer import AutoCorrelation
+    from kneecast.training.models.autoformer import AutoCorrelation
 
     for length in (24, 25):
         q, k = torch.randn(2, 3, length, 4), torch.randn(2, 3, length, 4)

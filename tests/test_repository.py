@@ -14,7 +14,7 @@ import numpy as np
 import onnxruntime as ort
 import pytest
 
-from service.repository import ModelArtifactError, ModelRepository
+from kneecast.service.repository import ModelArtifactError, ModelRepository
 
 BUNDLED = Path(__file__).resolve().parent.parent / "models" / "focalgatednet" / "1"
 

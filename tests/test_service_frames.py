@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.frames import FrameBuffer, decode_binary_frames, decode_json_frames
-from service.protocol import BINARY_HEADER, ProtocolError
+from kneecast.service.frames import FrameBuffer, decode_binary_frames, decode_json_frames
+from kneecast.service.protocol import BINARY_HEADER, ProtocolError
 
 
 def test_windows_match_slices_across_many_compactions():
@@ -48,8 +48,8 @@ def test_decoders_refuse_with_codes():
 
 
 def test_settings_from_environment_and_flags(monkeypatch):
-    from kneecast_cli import build_parser
-    from service.cli import settings_from_args
+    from kneecast.cli import build_parser
+    from kneecast.service.cli import settings_from_args
 
     monkeypatch.setenv("KNEECAST_MAX_BATCH", "3")
     monkeypatch.setenv("KNEECAST_VARIANT", "int8")

@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 from prometheus_client.parser import text_string_to_metric_families
 
-from gait.synth import generate_trials
-from service.background import BackgroundServer
-from service.repository import ModelRepository
-from service.settings import Settings
+from kneecast.gait.synth import generate_trials
+from kneecast.service.background import BackgroundServer
+from kneecast.service.repository import ModelRepository
+from kneecast.service.settings import Settings
 
 REPO = Path(__file__).resolve().parent.parent
 MODELS = REPO / "models"

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from service.background import free_port
+from kneecast.service.background import free_port
 
 REPO = Path(__file__).resolve().parent.parent
 MODELS = REPO / "models"
@@ -84,7 +84,7 @@ def test_serving_install_has_no_torch_and_serves(tmp_path):
         request = urllib.request.Request(f"{url}/predict", data=body, headers={"Content-Type": "application/json"})
         answer = json.loads(urllib.request.urlopen(request, timeout=10).read())
         assert len(answer["predictions"]) == len(json.loads(body)["windows"])
-        modules = subprocess.run([str(python), "-c", "import service.app, sys; print('torch' in sys.modules)"],
+        modules = subprocess.run([str(python), "-c", "import kneecast.service.app, sys; print('torch' in sys.modules)"],
                                  cwd=tmp_path, env=env, capture_output=True, text=True, check=True)  # fmt: skip
         assert modules.stdout.strip() == "False"
     finally:
@@ -100,12 +100,12 @@ def test_refuses_to_start_on_a_broken_model(tmp_path):
     version = sorted((broken / "focalgatednet").iterdir())[-1]
     onnx_file = version / json.loads((version / "manifest.json").read_text())["files"]["fp32"]["path"]
     onnx_file.write_bytes(onnx_file.read_bytes()[:1000])  # truncated
-    run = subprocess.run([sys.executable, "-m", "kneecast_cli", "serve", "--port", str(free_port()), "--model-repository", str(broken)],
+    run = subprocess.run([sys.executable, "-m", "kneecast", "serve", "--port", str(free_port()), "--model-repository", str(broken)],
                          cwd=REPO, capture_output=True, text=True, timeout=60)  # fmt: skip
     assert run.returncode == 2
     assert "refusing to start" in run.stderr and str(onnx_file) in run.stderr and "truncated" in run.stderr
     assert "Uvicorn running" not in run.stderr
 
-    run = subprocess.run([sys.executable, "-m", "kneecast_cli", "serve", "--model-repository", str(tmp_path / "nowhere")],
+    run = subprocess.run([sys.executable, "-m", "kneecast", "serve", "--model-repository", str(tmp_path / "nowhere")],
                          cwd=REPO, capture_output=True, text=True, timeout=60)  # fmt: skip
     assert run.returncode == 2 and "does not exist" in run.stderr

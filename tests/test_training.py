@@ -15,13 +15,13 @@ import numpy as np
 import pytest
 import torch
 
-from gait.recording import Trial
-from gait.schema import Channel, ChannelSchema
-from gait.windows import WindowSpec
-from training.data import DataConfig, build_dataset
-from training.evaluate import evaluate, horizon_metrics, metrics
-from training.train import TrainConfig, fit, train_model
-from training.zoo import ModelShape, build
+from kneecast.gait.recording import Trial
+from kneecast.gait.schema import Channel, ChannelSchema
+from kneecast.gait.windows import WindowSpec
+from kneecast.training.data import DataConfig, build_dataset
+from kneecast.training.evaluate import evaluate, horizon_metrics, metrics
+from kneecast.training.train import TrainConfig, fit, train_model
+from kneecast.training.zoo import ModelShape, build
 
 ROOT = Path(__file__).resolve().parents[1]
 SCHEMA = ChannelSchema("toy", 1000.0, (Channel("emg", "emg", "mV", 1000.0), Channel("knee", "gon", "deg", 1000.0)), "knee")
@@ -153,7 +153,7 @@ def test_an_interrupted_training_resumes_to_the_same_weights(tmp_path):
             "--train-stride", "10", "--eval-stride", "200", "--no-progress"]
     out = tmp_path / "lstm.pt"
     state = Path(str(out) + ".state")
-    command = [sys.executable, "-m", "kneecast_cli", "train", *args, "--out", str(out)]
+    command = [sys.executable, "-m", "kneecast", "train", *args, "--out", str(out)]
     process = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     deadline = time.monotonic() + 120
     while not state.exists() and process.poll() is None and time.monotonic() < deadline:
@@ -166,8 +166,8 @@ def test_an_interrupted_training_resumes_to_the_same_weights(tmp_path):
     subprocess.run(command, cwd=ROOT, check=True, capture_output=True)
     assert out.exists() and not state.exists()
 
-    from training.checkpoint import Checkpoint
-    from training.data import load_trials
+    from kneecast.training.checkpoint import Checkpoint
+    from kneecast.training.data import load_trials
 
     resumed = Checkpoint.load(out)
     reference = train_model("lstm", load_trials("synthetic", subjects=1, minutes=0.2), WindowSpec(32, 16, 20),

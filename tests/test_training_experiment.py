@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from training.zoo import ABLATIONS, ARCHITECTURES
+from kneecast.training.zoo import ABLATIONS, ARCHITECTURES
 
 ROOT = Path(__file__).resolve().parents[1]
 UCI = ROOT.parent / "shared" / "data" / "real" / "uci_lowerlimb_1Nmar.txt"
@@ -17,7 +17,7 @@ PNG = b"\x89PNG\r\n\x1a\n"
 
 
 def kneecast(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "kneecast_cli", *args], cwd=ROOT, check=True, capture_output=True, text=True)
+    return subprocess.run([sys.executable, "-m", "kneecast", *args], cwd=ROOT, check=True, capture_output=True, text=True)
 
 
 def test_tiny_experiment_writes_every_table_figure_and_number(tmp_path):

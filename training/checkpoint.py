@@ -12,9 +12,9 @@ from pathlib import Path
 
 import torch
 
-from gait.schema import ChannelSchema
-from gait.windows import Normalizer, WindowSpec
-from training.zoo import ModelShape, build
+from kneecast.gait.schema import ChannelSchema
+from kneecast.gait.windows import Normalizer, WindowSpec
+from kneecast.training.zoo import ModelShape, build
 
 
 @dataclass

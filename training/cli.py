@@ -33,7 +33,7 @@ def _add_train_args(parser: argparse.ArgumentParser) -> None:
 
 
 def _train_config(args):
-    from training.train import TrainConfig
+    from kneecast.training.train import TrainConfig
 
     return TrainConfig(epochs=args.epochs, lr=args.lr, batch_size=args.batch_size, runs=args.runs, seed=args.seed,
                        max_train_windows=args.max_train_windows, max_val_windows=args.max_val_windows,
@@ -41,7 +41,7 @@ def _train_config(args):
 
 
 def _data_config(args):
-    from training.data import DataConfig
+    from kneecast.training.data import DataConfig
 
     return DataConfig(protocol=args.protocol, subject=args.subject, train_stride=args.train_stride,
                       eval_stride=args.eval_stride)
@@ -50,9 +50,9 @@ def _data_config(args):
 def _train(args) -> int:
     import json
 
-    from gait.windows import WindowSpec
-    from training.data import load_trials
-    from training.train import train_model
+    from kneecast.gait.windows import WindowSpec
+    from kneecast.training.data import load_trials
+    from kneecast.training.train import train_model
 
     trials = load_trials(args.data, args.subjects, args.minutes, args.data_seed)
     spec = WindowSpec(args.seq_len, args.label_len, args.pred_len)
@@ -63,7 +63,7 @@ def _train(args) -> int:
 
 
 def _experiment(args) -> int:
-    from training.experiment import ExperimentConfig, run_experiment
+    from kneecast.training.experiment import ExperimentConfig, run_experiment
 
     config = ExperimentConfig.tiny() if args.tiny else ExperimentConfig()
     overrides = {k: v for k, v in {"epochs": args.epochs, "runs": args.runs, "train_stride": args.train_stride,

@@ -13,9 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
-from gait.schema import ChannelSchema
-from gait.windows import Normalizer, Split, WindowSet, WindowSpec, chronological_split, leave_one_subject_out
-from training.zoo import ModelShape
+from kneecast.gait.schema import ChannelSchema
+from kneecast.gait.windows import Normalizer, Split, WindowSet, WindowSpec, chronological_split, leave_one_subject_out
+from kneecast.training.zoo import ModelShape
 
 PROTOCOLS = ("paper", "loso")
 
@@ -114,16 +114,16 @@ def load_trials(source: str, subjects: int = 2, minutes: float = 2.0, seed: int 
     """Trials from `source`: "synthetic" (the fixed-seed generator: `subjects` x `minutes` of every
     mode), a Camargo-layout directory, or a generic recording file (the UCI lower-limb format)."""
     if source == "synthetic":
-        from gait.synth import generate_trials
+        from kneecast.gait.synth import generate_trials
 
         return generate_trials(subjects=subjects, minutes=minutes, seed=seed)
     path = Path(source)
     if path.is_dir():
-        from gait.camargo import load_camargo
+        from kneecast.gait.camargo import load_camargo
 
         return load_camargo(path)
     if path.is_file():
-        from gait.generic import load_uci_lowerlimb
+        from kneecast.gait.generic import load_uci_lowerlimb
 
         return [load_uci_lowerlimb(path)]
     raise ValueError(f"--data {source!r}: not 'synthetic', a Camargo-layout directory or a recording file")

@@ -16,7 +16,7 @@ import time
 import numpy as np
 import torch
 
-from gait.windows import WindowSet
+from kneecast.gait.windows import WindowSet
 
 HORIZONS_MS = (1, 20, 40, 60, 80, 100)
 MAPE_FLOOR_DEG = 1.0

@@ -16,11 +16,11 @@ from pathlib import Path
 
 import torch
 
-from gait.windows import Segment, WindowSet, WindowSpec
-from training.data import DataConfig, Dataset, build_dataset, load_trials
-from training.evaluate import HORIZONS_MS, evaluate, horizon_steps, inference_time_ms, predict
-from training.train import TrainConfig, fit
-from training.zoo import ABLATIONS, ARCHITECTURES, FLOORS
+from kneecast.gait.windows import Segment, WindowSet, WindowSpec
+from kneecast.training.data import DataConfig, Dataset, build_dataset, load_trials
+from kneecast.training.evaluate import HORIZONS_MS, evaluate, horizon_steps, inference_time_ms, predict
+from kneecast.training.train import TrainConfig, fit
+from kneecast.training.zoo import ABLATIONS, ARCHITECTURES, FLOORS
 
 
 @dataclass(frozen=True)
@@ -136,7 +136,7 @@ def _run_model(arch: str, dataset: Dataset, config: ExperimentConfig, out: Path)
 
 def run_experiment(config: ExperimentConfig, out_dir: str | Path) -> dict:
     """Train and evaluate `config.archs` on `config.data`; write the report into `out_dir`."""
-    from training.report import write_report
+    from kneecast.training.report import write_report
 
     unknown = [a for a in config.archs if a not in ARCHITECTURES]
     if unknown:

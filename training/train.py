@@ -25,11 +25,11 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from gait.windows import WindowSpec
-from training.checkpoint import Checkpoint
-from training.data import DataConfig, Dataset, build_dataset
-from training.evaluate import evaluate, predict
-from training.zoo import build
+from kneecast.gait.windows import WindowSpec
+from kneecast.training.checkpoint import Checkpoint
+from kneecast.training.data import DataConfig, Dataset, build_dataset
+from kneecast.training.evaluate import evaluate, predict
+from kneecast.training.zoo import build
 
 
 @dataclass(frozen=True)

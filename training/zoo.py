@@ -11,26 +11,26 @@ from __future__ import annotations
 import importlib
 from dataclasses import dataclass, fields, replace
 
-from gait.windows import WindowSpec
+from kneecast.gait.windows import WindowSpec
 
 # name -> "module:builder". A builder is `build_x(shape: ModelShape, preset="compact", **overrides)
 # -> torch.nn.Module`; the module exposes `.config` (a dataclass whose fields the overrides replace).
 ARCHITECTURES: dict[str, str] = {
     # FocalGatedNet and its ablations (the paper's Table: GLU+DCF, DCF only, GLU only, neither).
-    "focalgatednet": "training.models.focalgatednet:build_focalgatednet",
-    "focalgatednet-dcf-only": "training.models.focalgatednet:build_dcf_only",
-    "focalgatednet-glu-only": "training.models.focalgatednet:build_glu_only",
-    "transformer": "training.models.focalgatednet:build_transformer",
+    "focalgatednet": "kneecast.training.models.focalgatednet:build_focalgatednet",
+    "focalgatednet-dcf-only": "kneecast.training.models.focalgatednet:build_dcf_only",
+    "focalgatednet-glu-only": "kneecast.training.models.focalgatednet:build_glu_only",
+    "transformer": "kneecast.training.models.focalgatednet:build_transformer",
     # The paper's comparison set.
-    "informer": "training.models.informer:build_informer",
-    "autoformer": "training.models.autoformer:build_autoformer",
-    "lstm": "training.models.recurrent:build_lstm",
-    "gru": "training.models.recurrent:build_gru",
-    "dlinear": "training.models.linear:build_dlinear",
-    "nlinear": "training.models.linear:build_nlinear",
+    "informer": "kneecast.training.models.informer:build_informer",
+    "autoformer": "kneecast.training.models.autoformer:build_autoformer",
+    "lstm": "kneecast.training.models.recurrent:build_lstm",
+    "gru": "kneecast.training.models.recurrent:build_gru",
+    "dlinear": "kneecast.training.models.linear:build_dlinear",
+    "nlinear": "kneecast.training.models.linear:build_nlinear",
     # Floors every model must beat; no parameters.
-    "persistence": "training.models.floors:build_persistence",
-    "constant-velocity": "training.models.floors:build_constant_velocity",
+    "persistence": "kneecast.training.models.floors:build_persistence",
+    "constant-velocity": "kneecast.training.models.floors:build_constant_velocity",
 }
 ABLATIONS = ("focalgatednet", "focalgatednet-dcf-only", "focalgatednet-glu-only", "transformer")
 FLOORS = ("persistence", "constant-velocity")

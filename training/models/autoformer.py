@@ -18,10 +18,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from training.models.layers import (
+from kneecast.training.models.layers import (
     DataEmbedding, EncoderDecoderConfig, FeedForward, MultiHeadAttention, circular_pad, decoder_input,
 )
-from training.zoo import ModelShape, make_config
+from kneecast.training.zoo import ModelShape, make_config
 
 
 @dataclass(frozen=True)

@@ -15,8 +15,8 @@ import warnings
 
 import torch
 
-from gait.windows import WindowSpec
-from training.zoo import ABLATIONS, ModelShape, build
+from kneecast.gait.windows import WindowSpec
+from kneecast.training.zoo import ABLATIONS, ModelShape, build
 
 ATTENTION_MODELS = (*ABLATIONS, "informer", "autoformer")
 

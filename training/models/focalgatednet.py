@@ -14,11 +14,11 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from training.models.layers import (
+from kneecast.training.models.layers import (
     DataEmbedding, DecoderLayer, EncoderDecoderConfig, EncoderLayer, FeedForward, FullAttention, MultiHeadAttention,
     causal_mask, decoder_input, merge_heads, split_heads,
 )
-from training.zoo import ModelShape, make_config
+from kneecast.training.zoo import ModelShape, make_config
 
 
 @dataclass(frozen=True)

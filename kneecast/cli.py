@@ -20,9 +20,9 @@ def build_parser() -> argparse.ArgumentParser:
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for package in COMMAND_PACKAGES:
         try:
-            module = importlib.import_module(f"{package}.cli")
+            module = importlib.import_module(f"kneecast.{package}.cli")
         except ModuleNotFoundError as error:
-            if error.name != f"{package}.cli":
+            if error.name != f"kneecast.{package}.cli":
                 raise
             continue
         module.register(subparsers)
