@@ -10,8 +10,10 @@ from typing import Any, Sequence
 
 import httpx
 import numpy as np
+from pydantic import ValidationError
 
-from kneecast.clients.stream import KneecastError
+from kneecast.clients.stream import KneecastError, bad_server_message
+from kneecast.protocol import ModelList, PredictResponse
 
 
 @dataclass(frozen=True)
@@ -69,11 +71,10 @@ def predict(url: str, windows: np.ndarray | Sequence, horizons_ms: Sequence[floa
         raise KneecastError("connection_failed", f"POST {endpoint}: {error}") from error
     if response.status_code >= 400:
         raise error_from_response(response)
-    data = response.json()
-    return PredictResult(model=data.get("model", ""), version=int(data.get("version", 0)),
-                         variant=data.get("variant", ""), horizons_ms=list(data["horizons_ms"]),
-                         predictions=data["predictions"], latency_ms=dict(data.get("latency_ms") or {}),
-                         trajectory=data.get("trajectory"), raw=data)
+    answer = parse_body(PredictResponse, response)
+    return PredictResult(model=answer.model, version=answer.version, variant=answer.variant, horizons_ms=answer.horizons_ms,
+                         predictions=answer.predictions, latency_ms=answer.latency_ms.model_dump(),
+                         trajectory=answer.trajectory, raw=response.json())
 
 
 def models(url: str, *, token: str | None = None, timeout: float = 10.0) -> list[dict]:
@@ -85,7 +86,15 @@ def models(url: str, *, token: str | None = None, timeout: float = 10.0) -> list
         raise KneecastError("connection_failed", f"GET {http_base(url)}/v1/models: {error}") from error
     if response.status_code >= 400:
         raise error_from_response(response)
-    return response.json()["models"]
+    return [served.model_dump() for served in parse_body(ModelList, response).models]
+
+
+def parse_body(model, response: httpx.Response):
+    """A 2xx body validated by the protocol's model; a missing or renamed field is `bad_server_message`."""
+    try:
+        return model.model_validate_json(response.content)
+    except ValidationError as error:
+        raise bad_server_message(error, f"the answer of {response.request.url}", response.status_code) from None
 
 
 def http_base(url: str) -> str:

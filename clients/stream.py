@@ -6,23 +6,29 @@ frames on its own clock and consume the freshest forecast whenever it wants.
 
 Server error messages become `KneecastError` exceptions carrying the server's stable `code`.
 Recoverable errors are raised by `recv()` and the session goes on: catch, log, keep iterating.
+Every server message is parsed with the protocol's own models (kneecast.protocol, the ones the
+service sends with): a missing or renamed field is a `bad_server_message` error, never a silent 0.
 """
 
 from __future__ import annotations
 
 import asyncio
 import json
-import struct
 import time
 from dataclasses import dataclass, field
 from typing import Any, Sequence
 
 import numpy as np
+from pydantic import ValidationError
 from websockets.asyncio.client import ClientConnection, connect
 from websockets.exceptions import ConnectionClosed, InvalidHandshake
 
-# Binary frame message: little-endian uint64 first_seq, uint32 n_frames, then n_frames x N float32.
-BINARY_HEADER = struct.Struct("<QI")
+from kneecast import protocol
+from kneecast.protocol import BINARY_HEADER, ServerMessage  # noqa: F401  (BINARY_HEADER: part of this module's API)
+
+# The frame codec is the protocol's (the service decodes with the same module).
+encode_binary = protocol.encode_binary_frames
+encode_json = protocol.encode_json_frames
 # WebSocket close codes that mean "the session ended normally" rather than "something broke".
 NORMAL_CLOSE_CODES = (1000, 1001)
 
@@ -96,40 +102,43 @@ class Notice:
 Message = Prediction | Notice
 
 
-def encode_binary(first_seq: int, frames: np.ndarray) -> bytes:
-    """Frames [n, C] as one binary frames message."""
-    frames = np.ascontiguousarray(frames, dtype="<f4")
-    return BINARY_HEADER.pack(first_seq, frames.shape[0]) + frames.tobytes()
+def bad_server_message(error: ValidationError, what: str, status: int | None = None) -> KneecastError:
+    """What the protocol's models refused in a server answer, as `bad_server_message`."""
+    first = error.errors(include_url=False)[0]
+    where = ".".join(str(part) for part in first["loc"])
+    return KneecastError("bad_server_message", f"{what} does not match the protocol ({where}: {first['msg']})", status=status)
 
 
-def encode_json(first_seq: int, frames: np.ndarray) -> str:
-    """Frames [n, C] as one JSON frames message."""
-    return json.dumps({"type": "frames", "seq": first_seq, "data": np.asarray(frames, dtype=np.float32).tolist()})
+def error_from_message(message: protocol.Error) -> KneecastError:
+    return KneecastError(message.code, message.message, seq=message.seq, raw=message.model_dump())
 
 
-def error_from_message(message: dict) -> KneecastError:
-    return KneecastError(str(message.get("code", "unknown")), str(message.get("message", "")),
-                         seq=message.get("seq"), raw=message)
-
-
-def parse_message(message: dict, received_at: float) -> Message:
-    """A decoded server message as a typed object; error messages raise `KneecastError`."""
-    kind = message.get("type")
-    if kind == "error":
+def parse_message(data: str | bytes, received_at: float) -> Ready | Prediction | Notice:
+    """A server message, validated by the protocol's models, as the client's typed object; `error`
+    messages raise `KneecastError`, malformed ones `KneecastError("bad_server_message")`."""
+    if isinstance(data, bytes):
+        raise KneecastError("bad_server_message", f"server sent a binary message of {len(data)} bytes; its messages are JSON text")
+    try:
+        message = ServerMessage.validate_json(data)
+    except ValidationError as error:
+        raise bad_server_message(error, f"server message {data[:80]!r}") from None
+    raw = json.loads(data)
+    if isinstance(message, protocol.Error):
         raise error_from_message(message)
-    if kind == "prediction":
+    if isinstance(message, protocol.Prediction):
         return Prediction(
-            seq=int(message["seq"]),
-            horizons_ms=list(message["horizons_ms"]),
-            knee_angle_deg=list(message["knee_angle_deg"]),
-            latency_ms=dict(message.get("latency_ms") or {}),
-            received_at=received_at,
-            batch_size=int(message.get("batch_size", 1)),
-            stale_replaced=int(message.get("stale_replaced", 0)),
-            trajectory=message.get("trajectory"),
-            raw=message,
-        )
-    return Notice(type=str(kind), raw=message)
+            seq=message.seq, horizons_ms=message.horizons_ms, knee_angle_deg=message.knee_angle_deg,
+            latency_ms=message.latency_ms.model_dump(), received_at=received_at, batch_size=message.batch_size,
+            stale_replaced=message.stale_replaced, trajectory=message.trajectory, raw=raw,
+        )  # fmt: skip
+    if isinstance(message, protocol.Ready):
+        return Ready(
+            session=message.session, model=message.model, version=message.version, variant=message.variant,
+            channels=message.channels, sample_rate_hz=message.sample_rate_hz, seq_len=message.seq_len,
+            pred_len=message.pred_len, stride=message.stride, horizons_ms=message.horizons_ms,
+            limits=message.limits.model_dump(), raw=raw,
+        )  # fmt: skip
+    return Notice(type=message.type, raw=raw)
 
 
 class StreamClient:
@@ -192,27 +201,11 @@ class StreamClient:
         if trajectory:
             request["trajectory"] = True
         await self.send_raw(json.dumps(request))
-        while True:
-            message = await self._recv_json()
-            if message.get("type") == "error":
-                raise error_from_message(message)
-            if message.get("type") == "ready":
-                break
+        message = None
+        while not isinstance(message, Ready):  # skipping any notice sent before the answer to `start`
+            message = parse_message(await self._recv_data(), time.perf_counter())
         self.encoding = encoding
-        self.ready = Ready(
-            session=str(message.get("session")),
-            model=str(message.get("model", "")),
-            version=int(message.get("version", 0)),
-            variant=str(message.get("variant", "")),
-            channels=list(message.get("channels", [])),
-            sample_rate_hz=float(message.get("sample_rate_hz", 0.0)),
-            seq_len=int(message.get("seq_len", 0)),
-            pred_len=int(message.get("pred_len", 0)),
-            stride=int(message.get("stride", 0)),
-            horizons_ms=list(message.get("horizons_ms", [])),
-            limits=dict(message.get("limits") or {}),
-            raw=message,
-        )
+        self.ready = message
         return self.ready
 
     async def send_frames(self, frames: np.ndarray, seq: int | None = None) -> int:
@@ -236,8 +229,11 @@ class StreamClient:
         """The next server message. Raises `KneecastError` for server errors (the session usually
         survives them) and when the server closed the connection abnormally; `StopAsyncIteration`
         after a normal close."""
-        message = await self._recv_json(timeout)
-        return parse_message(message, time.perf_counter())
+        data = await self._recv_data(timeout)
+        message = parse_message(data, time.perf_counter())
+        if isinstance(message, Ready):
+            raise KneecastError("bad_server_message", "server sent a second `ready` in one session")
+        return message
 
     def __aiter__(self) -> "StreamClient":
         return self
@@ -250,33 +246,27 @@ class StreamClient:
             await self._ws.close()
             self._ws = None
 
-    async def _recv_json(self, timeout: float | None = None) -> dict:
+    async def _recv_data(self, timeout: float | None = None) -> str | bytes:
         try:
-            data = await asyncio.wait_for(self.ws.recv(), timeout) if timeout else await self.ws.recv()
+            return await asyncio.wait_for(self.ws.recv(), timeout) if timeout else await self.ws.recv()
         except ConnectionClosed as error:
             if error.rcvd is not None and error.rcvd.code in NORMAL_CLOSE_CODES:
                 raise StopAsyncIteration from error
             raise self._closed_error(error) from error
-        try:
-            message = json.loads(data)
-        except (TypeError, ValueError) as error:
-            raise KneecastError("bad_server_message", f"server sent a non-JSON message: {data[:80]!r}") from error
-        if not isinstance(message, dict):
-            raise KneecastError("bad_server_message", f"server sent a non-object message: {data[:80]!r}")
-        return message
 
     async def _error_before_close(self, error: ConnectionClosed) -> KneecastError:
         """A closing error (unauthorized, too_many_sessions, ...) arrives as a message just before
         the close; a send that hit the close reports that message rather than a bare close."""
         try:
-            message = json.loads(await asyncio.wait_for(self.ws.recv(), 0.5))
-        except (ConnectionClosed, asyncio.TimeoutError, TypeError, ValueError):
-            return self._closed_error(error)
-        if not (isinstance(message, dict) and message.get("type") == "error"):
-            return self._closed_error(error)
-        closing = error_from_message(message)
-        closing.close_code = error.rcvd.code if error.rcvd is not None else None
-        return closing
+            parse_message(await asyncio.wait_for(self.ws.recv(), 0.5), time.perf_counter())
+        except KneecastError as closing:
+            if closing.code == "bad_server_message":
+                return self._closed_error(error)
+            closing.close_code = error.rcvd.code if error.rcvd is not None else None
+            return closing
+        except (ConnectionClosed, asyncio.TimeoutError):
+            pass
+        return self._closed_error(error)
 
     def _closed_error(self, error: ConnectionClosed) -> KneecastError:
         code = error.rcvd.code if error.rcvd is not None else None

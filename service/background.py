@@ -10,7 +10,7 @@ import socket
 import threading
 import time
 
-from .server import build_server
+from .uvicorn_server import build_server
 from .settings import Settings
 
 

@@ -65,7 +65,7 @@ def engine_command(args) -> int:
     from .settings import Settings
 
     settings = Settings(variant=args.variant, intra_op_threads=args.threads)
-    model = load_model(settings)
+    model = load_model(settings, "focalgatednet")
     sizes = [int(v) for v in args.batches.split(",")]
     rng = np.random.default_rng(0)
     inputs = {b: rng.standard_normal((b, model.seq_len, model.n_channels)).astype(np.float32) for b in sizes}

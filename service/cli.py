@@ -18,12 +18,14 @@ def add_settings_flags(parser: argparse.ArgumentParser) -> None:
         help_text = f"{field.description + '; ' if field.description else ''}env KNEECAST_{name.upper()}, default {field.default}"
         if field.annotation is bool:
             parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=argparse.SUPPRESS, help=help_text)
+        elif isinstance(field.default, list):  # repeatable: --model a --model b:2
+            parser.add_argument(flag, dest=name, action="append", default=argparse.SUPPRESS, metavar="NAME[:VERSION]", help=help_text)
         else:
             parser.add_argument(flag, dest=name, default=argparse.SUPPRESS, metavar=name.split("_")[-1].upper(), help=help_text)
 
 
 def register(subparsers) -> None:
-    serve = subparsers.add_parser("serve", help="serve a model over WebSocket, /predict and KServe v2 (docs/PROTOCOL.md)")
+    serve = subparsers.add_parser("serve", help="serve the repository's models over WebSocket, /predict and KServe v2 (docs/PROTOCOL.md)")
     add_settings_flags(serve)
     serve.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"])
     serve.set_defaults(handler=serve_command)
@@ -61,7 +63,7 @@ def serve_command(args: argparse.Namespace) -> int:
     from pydantic import ValidationError
 
     from .repository import ModelArtifactError
-    from .server import build_server
+    from .uvicorn_server import build_server
 
     try:
         settings = settings_from_args(args)

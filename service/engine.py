@@ -1,26 +1,29 @@
 """The inference engine: one onnxruntime session per model behind a Triton-like dynamic batcher.
 
-Windows from every WebSocket session and HTTP request go into one queue; a worker thread takes up to
-`max_batch` windows, waiting at most `max_queue_delay` after the oldest one arrived for more to come,
-runs them as one batch and resolves each caller's asyncio future with `loop.call_soon_threadsafe`.
-`workers` such threads share the queue and the one onnxruntime session (its `run` is thread-safe), so
-a batch can start while another is computing. The event loop never waits on onnxruntime (which
-releases the GIL while it computes).
+Windows from every WebSocket session and HTTP request for this model go into one queue; a worker
+thread forms a batch (service.batching: at most `max_batch` windows, waiting at most
+`max_queue_delay` after the oldest arrived), runs it and resolves each caller's asyncio future with
+`loop.call_soon_threadsafe`. `workers` such threads share the queue and the one onnxruntime session
+(its `run` is thread-safe), so a batch can start while another is computing. The event loop never
+waits on onnxruntime (which releases the GIL while it computes).
 """
 
 from __future__ import annotations
 
 import asyncio
+import math
 import threading
 import time
 from collections import deque
+from dataclasses import dataclass
 
 import numpy as np
 import onnxruntime as ort
 
-from .metrics import Metrics
+from .batching import next_batch, wait_s
+from .metrics import ModelMetrics
 from .repository import LoadedModel, ModelRepository
-from .settings import Settings
+from .settings import ModelServing, Settings, manifest_policy, resolve_serving
 
 GRAPH_LEVELS = {
     "disable": ort.GraphOptimizationLevel.ORT_DISABLE_ALL,
@@ -30,39 +33,61 @@ GRAPH_LEVELS = {
 }
 
 
-def session_options(settings: Settings) -> ort.SessionOptions:
+def session_options(serving: ModelServing | Settings) -> ort.SessionOptions:
+    """onnxruntime options of a model's resolved serving config (Settings alone: flags over built-in defaults)."""
+    if isinstance(serving, Settings):
+        serving = resolve_serving(serving)
     options = ort.SessionOptions()
-    options.intra_op_num_threads = settings.intra_op_threads
-    options.inter_op_num_threads = settings.inter_op_threads
+    options.intra_op_num_threads = serving.intra_op_threads
+    options.inter_op_num_threads = serving.inter_op_threads
     options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    level = settings.graph_optimization or ("all" if settings.variant == "int8" else "basic")
-    options.graph_optimization_level = GRAPH_LEVELS[level]
-    spin = "1" if settings.spinning else "0"
+    options.graph_optimization_level = GRAPH_LEVELS[serving.graph_optimization]
+    spin = "1" if serving.spinning else "0"
     options.add_session_config_entry("session.intra_op.allow_spinning", spin)
     options.add_session_config_entry("session.inter_op.allow_spinning", spin)
     return options
 
 
-def load_model(settings: Settings) -> LoadedModel:
-    """The configured model, verified; raises repository.ModelArtifactError naming file and problem."""
-    return ModelRepository(settings.model_repository).load(
-        settings.model_name, settings.model_version, settings.variant, session_options(settings)
-    )
+def load_model(settings: Settings, name: str, version: int | None = None) -> LoadedModel:
+    """One model, verified and opened with its serving config; raises repository.ModelArtifactError
+    naming file and problem. The manifest's serving block is read first: its variant picks the file."""
+    repository = ModelRepository(settings.model_repository)
+    serving = resolve_serving(settings, manifest_policy(repository, name, version))
+    return repository.load(name, version, serving.variant, session_options(serving))
+
+
+@dataclass(frozen=True, slots=True)
+class WindowContext:
+    """A streamed window's identity: its last frame's seq, and when the message completing it arrived."""
+
+    seq: int
+    received: float  # time.perf_counter()
 
 
 class WorkItem:
-    """One request to the engine: n windows, their future, and (for streaming) a replaceable payload."""
+    """One request to the engine: n windows and their future; a streaming item's window is replaceable
+    until a worker takes it, and a cancelled item is dropped before inference."""
 
-    __slots__ = ("windows", "n", "future", "loop", "t_enqueued", "t_submit", "taken", "context", "outputs", "queue_s", "inference_s", "batch_size")
+    __slots__ = (
+        "windows", "n", "future", "loop", "t_enqueued", "t_submit", "taken", "cancelled", "context",
+        "outputs", "queue_s", "inference_s", "batch_size",
+    )  # fmt: skip
 
-    def __init__(self, windows: np.ndarray, loop: asyncio.AbstractEventLoop, context: object = None):
+    def __init__(self, windows: np.ndarray, loop: asyncio.AbstractEventLoop, context: WindowContext | None = None):
         self.windows = windows  # float32 [n, seq_len, channels]
         self.n = len(windows)
         self.loop = loop
         self.future: asyncio.Future = loop.create_future()
         self.t_enqueued = self.t_submit = time.perf_counter()
-        self.taken = False
-        self.context = context  # the caller's data about the window (seq, receive time); replaced with it
+        self.taken = self.cancelled = False
+        self.context = context
+
+
+@dataclass
+class Inferred:
+    outputs: np.ndarray  # [B, pred_len] degrees
+    queue_s: float
+    inference_s: float
 
 
 def _resolve(future: asyncio.Future, item: WorkItem, error: BaseException | None) -> None:
@@ -75,11 +100,10 @@ def _resolve(future: asyncio.Future, item: WorkItem, error: BaseException | None
 
 
 class InferenceEngine:
-    def __init__(self, model: LoadedModel, metrics: Metrics, max_batch: int, max_queue_delay_s: float, workers: int = 1):
+    def __init__(self, model: LoadedModel, metrics: ModelMetrics, max_batch: int, max_queue_delay_s: float, workers: int = 1):
         self.model, self.metrics = model, metrics
         self.max_batch, self.max_queue_delay_s = max_batch, max_queue_delay_s
         self._queue: deque[WorkItem] = deque()
-        self._queued_windows = 0
         self._cond = threading.Condition()
         self._stopping = False
         self._threads = [
@@ -114,51 +138,60 @@ class InferenceEngine:
 
     # --- called on the event loop ------------------------------------------------------------------
 
-    def submit(self, windows: np.ndarray, context: object = None) -> WorkItem:
+    def submit(self, windows: np.ndarray, context: WindowContext | None = None) -> WorkItem:
         item = WorkItem(windows, asyncio.get_running_loop(), context)
         with self._cond:
             self._queue.append(item)
-            self._queued_windows += item.n
             self._cond.notify()
         return item
 
-    def replace(self, item: WorkItem, windows: np.ndarray, context: object) -> bool:
-        """Swap a still-waiting item's windows for fresher ones; False if the worker already took it."""
+    def replace(self, item: WorkItem, windows: np.ndarray, context: WindowContext) -> bool:
+        """Swap a still-waiting item's windows for fresher ones; False if a worker already took it."""
         with self._cond:
             if item.taken:
                 return False
             item.windows, item.context, item.t_submit = windows, context, time.perf_counter()
             return True
 
-    # --- the worker thread ---------------------------------------------------------------------
-
-    def _take_batch(self) -> list[WorkItem] | None:
+    def cancel(self, item: WorkItem) -> None:
+        """Nobody waits for this item any more: a worker that has not taken it yet drops it."""
         with self._cond:
-            while not self._queue:
-                if self._stopping:
+            item.cancelled = True
+
+    async def infer(self, windows: np.ndarray) -> Inferred:
+        """Run a request's windows in chunks of max_batch, one chunk queued at a time, so a large batch
+        request never holds the engine for long: streaming windows get batches in between."""
+        windows = np.ascontiguousarray(windows, dtype=np.float32)
+        outputs, queue_s, inference_s = [], 0.0, 0.0
+        for start in range(0, len(windows), self.max_batch):
+            item = self.submit(windows[start : start + self.max_batch])
+            try:
+                await item.future
+            except asyncio.CancelledError:  # the client went away: its windows are not computed
+                self.cancel(item)
+                raise
+            outputs.append(item.outputs)
+            queue_s += item.queue_s
+            inference_s += item.inference_s
+        self.metrics.predict_predictions.inc(len(windows))
+        return Inferred(outputs[0] if len(outputs) == 1 else np.concatenate(outputs), queue_s, inference_s)
+
+    # --- the worker's two steps (public so tests can drive the engine without threads) ---------------
+
+    def take_batch(self) -> list[WorkItem] | None:
+        """Block until a batch is due (service.batching), pop it; None once stopping and drained."""
+        with self._cond:
+            while True:
+                if self._stopping and not self._queue:
                     return None
-                self._cond.wait()
-            if self.max_queue_delay_s > 0:
-                deadline = self._queue[0].t_enqueued + self.max_queue_delay_s
-                while self._queued_windows < self.max_batch and not self._stopping:
-                    remaining = deadline - time.perf_counter()
-                    if remaining <= 0:
-                        break
-                    self._cond.wait(remaining)
-            batch, total = [], 0
-            while self._queue and (not batch or total + self._queue[0].n <= self.max_batch):
-                item = self._queue.popleft()
-                item.taken = True
-                batch.append(item)
-                total += item.n
-            self._queued_windows -= total
-            return batch
+                delay = 0.0 if self._stopping else wait_s(self._queue, self.max_batch, self.max_queue_delay_s, time.perf_counter())
+                if delay == 0.0 and (batch := next_batch(self._queue, self.max_batch)):
+                    return batch
+                if delay > 0.0:
+                    self._cond.wait(None if math.isinf(delay) else delay)
 
-    def _work(self) -> None:
-        while (batch := self._take_batch()) is not None:
-            self._run(batch)
-
-    def _run(self, batch: list[WorkItem]) -> None:
+    def run_batch(self, batch: list[WorkItem]) -> None:
+        """Run one batch and hand each item its outputs (or the error) on its own event loop."""
         total = sum(item.n for item in batch)
         windows = batch[0].windows if len(batch) == 1 else np.concatenate([item.windows for item in batch])
         start = time.perf_counter()
@@ -168,13 +201,17 @@ class InferenceEngine:
         except Exception as exc:  # onnxruntime's error types vary; the callers get it as inference_failed
             error, outputs = exc, None
         inference_s = time.perf_counter() - start
-        self.metrics.inference_m.observe(inference_s)
-        self.metrics.batch_size_m.observe(total)
+        self.metrics.inference.observe(inference_s)
+        self.metrics.batch_size.observe(total)
         offset = 0
         for item in batch:
             item.queue_s, item.inference_s, item.batch_size = start - item.t_submit, inference_s, total
-            self.metrics.queue_wait_m.observe(item.queue_s)
+            self.metrics.queue_wait.observe(item.queue_s)
             if outputs is not None:
                 item.outputs = outputs[offset : offset + item.n]
             offset += item.n
             item.loop.call_soon_threadsafe(_resolve, item.future, item, error)
+
+    def _work(self) -> None:
+        while (batch := self.take_batch()) is not None:
+            self.run_batch(batch)

@@ -1,77 +1,16 @@
-"""The per-frame hot path: decode a frames message into a float32 array, then append it to the session's
+"""The per-frame hot path after decoding (service.tensors): append a message's frames to the session's
 preallocated buffer, applying docs/PROTOCOL.md §1.4 (gaps, reordering) and §1.5 (stride).
 
-Everything here is vectorised over frames and channels: one numpy conversion per message, one block
-copy into the buffer, one copy per completed window. Per-frame Python work would not hold 8 sessions
+Everything here is vectorised over frames and channels: one block copy into the buffer, one copy per
+completed window. Per-frame Python work would not hold 8 sessions
 at 1 kHz on two cores shared with inference.
 """
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 
 import numpy as np
-
-from .protocol import BINARY_HEADER, ProtocolError
-
-
-def check_finite(frames: np.ndarray, seq: int | None, channel_names: list[str], what: str = "frame") -> None:
-    if not np.isfinite(frames).all():
-        index = tuple(int(i) for i in np.argwhere(~np.isfinite(frames))[0])
-        value = float(frames[index])
-        kind = "NaN" if np.isnan(value) else ("+Inf" if value > 0 else "-Inf")
-        where = ", ".join(f"{name} {i}" for name, i in zip((what, "channel"), index[-2:]))
-        channel = channel_names[index[-1]]
-        raise ProtocolError("non_finite", f"{where} ({channel}): value is {kind} (or overflows float32)", seq)
-
-
-def decode_json_frames(data: object, seq: int, n_channels: int, max_frames: int) -> np.ndarray:
-    """`frames.data` -> float32 [n, n_channels]; a ProtocolError names the first bad frame."""
-    if not isinstance(data, list) or not data:
-        raise ProtocolError("invalid_message", "data must be a non-empty list of frames", seq)
-    if len(data) > max_frames:
-        raise ProtocolError("too_many_frames", f"{len(data)} frames in one message, the limit is {max_frames}", seq)
-    try:
-        with np.errstate(over="ignore"):  # overflow becomes Inf, refused as non_finite below
-            frames = np.asarray(data, dtype=np.float32)
-    except (ValueError, TypeError):
-        frames = None
-    if frames is None or frames.ndim != 2 or frames.shape[1] != n_channels:
-        raise diagnose_rows(data, seq, n_channels)
-    return frames
-
-
-def diagnose_rows(data: list, seq: int, n_channels: int) -> ProtocolError:
-    """The specific error for frames numpy refused (only on the error path, so a loop is fine)."""
-    for i, row in enumerate(data):
-        if not isinstance(row, list):
-            return ProtocolError("invalid_message", f"frame {i} is not a list of {n_channels} numbers", seq)
-        if len(row) != n_channels:
-            return ProtocolError("wrong_channel_count", f"frame {i}: expected {n_channels} channel values, got {len(row)}", seq)
-        for j, value in enumerate(row):
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                return ProtocolError("invalid_message", f"frame {i}, channel {j}: {json.dumps(value)[:40]} is not a number", seq)
-    return ProtocolError("invalid_message", "data must be a list of frames, each a list of numbers", seq)
-
-
-def decode_binary_frames(payload: bytes, n_channels: int, max_frames: int) -> tuple[int, np.ndarray]:
-    """A binary frames message (docs/PROTOCOL.md §1.3) -> (first_seq, float32 [n, n_channels]) without copying."""
-    if len(payload) < BINARY_HEADER.size:
-        raise ProtocolError("bad_binary_header", f"binary message of {len(payload)} bytes is shorter than the 12-byte header")
-    seq, n = BINARY_HEADER.unpack_from(payload)
-    if n == 0:
-        raise ProtocolError("bad_binary_header", "n_frames is 0", seq)
-    if n > max_frames:
-        raise ProtocolError("too_many_frames", f"{n} frames in one message, the limit is {max_frames}", seq)
-    expected = BINARY_HEADER.size + 4 * n * n_channels
-    if len(payload) != expected:
-        raise ProtocolError(
-            "wrong_channel_count",
-            f"binary message is {len(payload)} bytes; {n} frames x {n_channels} channels need {expected} (12 + 4*n*N)",
-            seq,
-        )
-    return seq, np.frombuffer(payload, dtype="<f4", offset=BINARY_HEADER.size).reshape(n, n_channels)
 
 
 @dataclass

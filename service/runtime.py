@@ -1,7 +1,7 @@
-"""What one running service holds: settings, the served model, its engine and metrics, the open sessions.
+"""What one running service holds: settings, the served models (each with its engine), metrics, sessions.
 
-Also the request rules that streaming and /predict share (horizons, channel mapping), so both
-routes refuse the same things with the same codes.
+Also the request rules that streaming and the HTTP routes share (model choice, horizons, channel
+mapping), so every transport refuses the same things with the same codes.
 """
 
 from __future__ import annotations
@@ -11,45 +11,40 @@ import math
 
 import numpy as np
 
-from .engine import InferenceEngine
+from kneecast.protocol import DEFAULT_HORIZONS_MS, Limits, ProtocolError
+
+from .engine import InferenceEngine, load_model
 from .metrics import Metrics
-from .protocol import DEFAULT_HORIZONS_MS, Limits, ProtocolError
-from .repository import LoadedModel
-from .settings import Settings
+from .repository import LoadedModel, ModelArtifactError, ModelRepository
+from .settings import Settings, parse_model_ref, resolve_serving
 
 
-class Runtime:
-    def __init__(self, settings: Settings, model: LoadedModel):
-        self.settings, self.model = settings, model
-        self.metrics = Metrics(model.name, model.version, model.variant)
-        self.engine = InferenceEngine(
-            model, self.metrics, settings.max_batch, settings.max_queue_delay_ms / 1000, settings.inference_workers
-        )
-        self.sessions: set = set()  # stream.Session objects
-        self.draining = False
-        self.limits = Limits(
-            max_message_bytes=settings.max_message_bytes,
-            max_frames_per_message=settings.max_frames_per_message,
-            idle_timeout_s=settings.idle_timeout_s,
-            max_gap_frames=settings.max_gap_frames,
-            max_sessions=settings.max_sessions,
-        )
+def load_models(settings: Settings) -> list[LoadedModel]:
+    """The models `--model` names (each NAME[:VERSION]), else every model of the repository at its
+    highest version; raises ModelArtifactError for the first one that cannot be served."""
+    try:
+        refs = [parse_model_ref(ref) for ref in settings.model]
+    except ValueError as error:
+        raise ModelArtifactError(f"--model: {error}") from None
+    if not refs:
+        refs = [(name, None) for name in ModelRepository(settings.model_repository).names()]
+        if not refs:
+            raise ModelArtifactError(f"{settings.model_repository}: the model repository holds no model")
+    return [load_model(settings, name, version) for name, version in refs]
 
-    @property
-    def ready(self) -> bool:
-        return self.engine.ready and not self.draining
 
-    def startup(self) -> None:
-        """Warm up, then start the worker: only then is the service ready."""
-        self.engine.warmup(self.settings.warmup_runs)
-        self.engine.start()
+class ModelRuntime:
+    """One served model: the verified artifact, its engine and metrics, and its request rules."""
 
-    async def drain(self) -> None:
-        """Graceful shutdown of the streaming side: every session sends what is in flight, then closes 1001."""
-        self.draining = True
-        sessions = list(self.sessions)
-        if sessions:
-            await asyncio.gather(*(s.close_going_away(self.settings.shutdown_grace_s) for s in sessions), return_exceptions=True)
+    def __init__(self, model: LoadedModel, settings: Settings, metrics: Metrics):
+        self.model = model
+        self.serving = resolve_serving(settings, model.serving)
+        self.metrics = metrics.for_model(model.name, model.version, model.variant)
+        serving = self.serving
+        self.engine = InferenceEngine(model, self.metrics, serving.max_batch, serving.max_queue_delay_ms / 1000, serving.inference_workers)
+
+    def __str__(self) -> str:
+        return f"{self.model.name!r} version {self.model.version}"
 
     def horizon_indices(self, horizons_ms: list[float] | None) -> tuple[list[float], np.ndarray]:
         """Requested horizons (or the default) -> (their ms values, output column indices)."""
@@ -66,6 +61,7 @@ class Runtime:
                     "unsupported_horizon",
                     f"horizon {h:g} ms is not forecast by {self.model.name}; it has {available[0]:g}..{available[-1]:g} ms "
                     f"in steps of {1000 / self.model.sample_rate_hz:g} ms",
+                    loc=["horizons_ms"],
                 )
             indices.append(match[0])
         return [float(available[i]) for i in indices], np.asarray(indices, dtype=np.intp)
@@ -87,3 +83,70 @@ class Runtime:
             raise ProtocolError("missing_channel", f"channels missing from start.channels: {missing}")
         position = {name: i for i, name in enumerate(channels)}
         return np.asarray([position[name] for name in names], dtype=np.intp)
+
+
+class Runtime:
+    def __init__(self, settings: Settings, models: list[LoadedModel]):
+        self.settings = settings
+        self.metrics = Metrics()
+        self.models = [ModelRuntime(model, settings, self.metrics) for model in models]
+        self.default = self.find_default()
+        self.sessions: set = set()  # stream.Session objects
+        self.draining = False
+        self.limits = Limits(
+            max_message_bytes=settings.max_message_bytes,
+            max_frames_per_message=settings.max_frames_per_message,
+            idle_timeout_s=settings.idle_timeout_s,
+            max_gap_frames=settings.max_gap_frames,
+            max_sessions=settings.max_sessions,
+        )
+
+    def find_default(self) -> ModelRuntime | None:
+        """`--default-model`, else the only model; None with several and no default (requests must name one)."""
+        if self.settings.default_model is None:
+            return self.models[0] if len(self.models) == 1 else None
+        try:
+            return self.pick(*parse_model_ref(self.settings.default_model))
+        except (ValueError, ProtocolError) as error:
+            raise ModelArtifactError(f"--default-model {self.settings.default_model}: {error}") from None
+
+    def pick(self, name: str | None = None, version: int | None = None) -> ModelRuntime:
+        """The served model a request names (the highest served version of `name` when no version);
+        the default when it names none. ProtocolError("unknown_model") lists what is served."""
+        if name is None:
+            if self.default is None:
+                raise ProtocolError("unknown_model", f"this server serves several models and has no default; name one of {self.served()}")
+            name = self.default.model.name
+            version = self.default.model.version if version is None else version
+        matches = [s for s in self.models if s.model.name == name and version in (None, s.model.version)]
+        if not matches:
+            at = f" version {version}" if version is not None else ""
+            raise ProtocolError("unknown_model", f"model {name!r}{at} is not served; this server serves {self.served()}")
+        return max(matches, key=lambda s: s.model.version)
+
+    def served(self) -> str:
+        return ", ".join(str(s) for s in self.models)
+
+    @property
+    def ready(self) -> bool:
+        return all(self.model_ready(s) for s in self.models)
+
+    def model_ready(self, served: ModelRuntime) -> bool:
+        return served.engine.ready and not self.draining
+
+    def startup(self) -> None:
+        """Warm every model up, then start its workers: only then is the service ready."""
+        for served in self.models:
+            served.engine.warmup(self.settings.warmup_runs)
+            served.engine.start()
+
+    def stop(self) -> None:
+        for served in self.models:
+            served.engine.stop()
+
+    async def drain(self) -> None:
+        """Graceful shutdown of the streaming side: every session sends what is in flight, then closes 1001."""
+        self.draining = True
+        sessions = list(self.sessions)
+        if sessions:
+            await asyncio.gather(*(s.close_going_away(self.settings.shutdown_grace_s) for s in sessions), return_exceptions=True)

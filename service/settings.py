@@ -2,15 +2,21 @@
 
 Defaults are for the bundled model on a 2-core machine; the batching defaults come from the
 measurement in README "Serving" (`kneecast loadtest --server-args ...`, 8 sessions, interleaved).
+
+The per-model serving fields (SERVING_FIELDS) can also come from a manifest's `serving` block:
+a flag or environment variable given explicitly wins, then the manifest, then the default here.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
-from pydantic import Field
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic import Field, field_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+from kneecast.manifest import ServingPolicy
 
 
 class Settings(BaseSettings):
@@ -21,8 +27,10 @@ class Settings(BaseSettings):
 
     # The model repository and what to serve from it.
     model_repository: Path = Path("models")
-    model_name: str = "focalgatednet"
-    model_version: int | None = Field(None, ge=1, description="None: the highest version")
+    model: Annotated[list[str], NoDecode] = Field(
+        [], description="NAME[:VERSION] to serve (repeatable; env: comma-separated); none: every model, each at its highest version"
+    )
+    default_model: str | None = Field(None, description="NAME[:VERSION] for requests that name none; default: the only model")
     variant: Literal["fp32", "int8"] = "fp32"
 
     # onnxruntime: two cores shared with the event loop, so no spinning by default (a spinning
@@ -55,3 +63,57 @@ class Settings(BaseSettings):
 
     # How long shutdown waits for in-flight predictions before closing sessions.
     shutdown_grace_s: float = Field(5.0, ge=0)
+
+    @field_validator("model", mode="before")
+    @classmethod
+    def split_model_list(cls, value):
+        """KNEECAST_MODEL=a,b:2 as well as repeated --model flags."""
+        if isinstance(value, str):
+            return [part.strip() for part in value.split(",") if part.strip()]
+        return value
+
+
+SERVING_FIELDS = tuple(ServingPolicy.model_fields)  # variant, max_batch, ..., graph_optimization
+
+
+@dataclass(frozen=True)
+class ModelServing:
+    """One model's resolved serving config: every value decided (flag > manifest > default)."""
+
+    variant: str
+    max_batch: int
+    max_queue_delay_ms: float
+    inference_workers: int
+    intra_op_threads: int
+    inter_op_threads: int
+    graph_optimization: str
+    spinning: bool
+
+
+def resolve_serving(settings: Settings, policy: ServingPolicy | None = None) -> ModelServing:
+    """The precedence rule in one place: a setting given explicitly > the manifest's policy > the default."""
+    given = settings.model_fields_set
+    values = {
+        name: getattr(settings, name) if name in given or policy is None or getattr(policy, name) is None else getattr(policy, name)
+        for name in SERVING_FIELDS
+    }
+    if values["graph_optimization"] is None:
+        values["graph_optimization"] = "all" if values["variant"] == "int8" else "basic"
+    return ModelServing(**values, spinning=settings.spinning)
+
+
+def manifest_policy(repository, name: str, version: int | None) -> ServingPolicy:
+    """A model's `serving` block, read before loading (its variant picks the file to verify and open).
+
+    `repository` is a service.repository.ModelRepository; the one place that reads the manifest's block.
+    """
+    manifest = repository.manifest(name, version)
+    return ServingPolicy.model_validate(manifest.get("serving") or {})
+
+
+def parse_model_ref(ref: str) -> tuple[str, int | None]:
+    """"NAME[:VERSION]" -> (name, version or None); ValueError names the bad reference."""
+    name, _, version = ref.partition(":")
+    if not name or (version and not version.isdigit()) or version == "0":
+        raise ValueError(f"model reference {ref!r} is not NAME or NAME:VERSION (VERSION a positive integer)")
+    return name, int(version) if version else None

@@ -1,7 +1,8 @@
-"""`/v1/stream`: one Session per WebSocket, implementing docs/PROTOCOL.md §1.
+"""`/v1/stream`: one Session per WebSocket, the WebSocket transport of docs/PROTOCOL.md §1.
 
-The receive loop never waits for inference: a completed window is handed to the engine (or replaces
-the session's still-waiting one) and a delivery task sends the prediction when its future resolves.
+The receive loop never waits for inference: a completed window is offered to the session's slot in
+its model's engine (service.slots, which owns the real-time policy) and a delivery task sends the
+prediction when its future resolves and the slot allows it.
 """
 
 from __future__ import annotations
@@ -14,9 +15,16 @@ import time
 from fastapi import WebSocket
 from pydantic import ValidationError
 
-from .frames import FrameBuffer, check_finite, decode_binary_frames, decode_json_frames
-from .protocol import ClientMessage, Error, Frames, Gap, Latency, Prediction, ProtocolError, Ready, Start, Warming
-from .runtime import Runtime
+from kneecast.protocol import (
+    ClientMessage, Error, Frames, Gap, Latency, Prediction, ProtocolError, Ready, Start, Warming, decode_binary_frames,
+)  # fmt: skip
+
+from .auth import bearer_ok
+from .engine import WindowContext, WorkItem
+from .frames import FrameBuffer
+from .runtime import ModelRuntime, Runtime
+from .slots import StreamSlot
+from .tensors import check_finite, decode_json_frames
 
 log = logging.getLogger("kneecast.stream")
 
@@ -34,21 +42,14 @@ def client_message_error(error: ValidationError) -> ProtocolError:
     return ProtocolError("invalid_message", f"{where}: {first['msg']}")
 
 
-def bearer_ok(headers, token: str | None) -> bool:
-    given = headers.get("authorization", "").encode("utf-8", "surrogateescape")  # bytes: any header compares safely
-    return token is None or secrets.compare_digest(given, f"Bearer {token}".encode())
-
-
 class Session:
     def __init__(self, ws: WebSocket, runtime: Runtime):
         self.id = secrets.token_hex(4)
         self.ws, self.rt = ws, runtime
-        self.metrics, self.engine = runtime.metrics, runtime.engine
+        self.served: ModelRuntime | None = None  # the model chosen by `start`
+        self.slot: StreamSlot | None = None  # the session's place in that model's engine
         self.buffer: FrameBuffer | None = None
         self.start: Start | None = None
-        self.pending = None  # the engine WorkItem still waiting for a batch, if any
-        self.stale = 0  # windows replaced since the last prediction
-        self.last_sent_seq = -1  # seq of the newest prediction sent: predictions go out in seq order
         self.deliveries: set[asyncio.Task] = set()
         self.send_lock = asyncio.Lock()
         self.closed = False
@@ -66,7 +67,7 @@ class Session:
 
     async def report(self, error: ProtocolError) -> None:
         """Send an error message; close the socket if the code is a closing one."""
-        self.metrics.error(error.code)
+        (self.served.metrics if self.served else self.rt.metrics).error(error.code)
         await self.send(Error(code=error.code, message=error.message, seq=error.seq).model_dump_json())
         if error.close_code is not None:
             async with self.send_lock:
@@ -113,7 +114,7 @@ class Session:
             raise client_message_error(error) from None
         if isinstance(message, Frames):
             self.require("json", message.seq)
-            data = decode_json_frames(message.data, message.seq, self.buffer.data.shape[1], self.rt.settings.max_frames_per_message)
+            data = decode_json_frames(message.data, message.seq, self.served.model.n_channels, self.rt.settings.max_frames_per_message)
             await self.on_frames(message.seq, data, received)
         else:
             await self.on_start(message)
@@ -121,7 +122,7 @@ class Session:
     async def on_binary(self, payload: bytes, received: float) -> None:
         self.check_size(len(payload))
         self.require("binary", None)
-        seq, frames = decode_binary_frames(payload, self.buffer.data.shape[1], self.rt.settings.max_frames_per_message)
+        seq, frames = decode_binary_frames(payload, self.served.model.n_channels, self.rt.settings.max_frames_per_message)
         await self.on_frames(seq, frames, received)
 
     def require(self, encoding: str, seq: int | None) -> None:
@@ -135,18 +136,16 @@ class Session:
     async def on_start(self, start: Start) -> None:
         if self.start is not None:
             raise ProtocolError("already_started", f"session {self.id} is already started; the second start is ignored")
-        model, settings = self.rt.model, self.rt.settings
-        if start.model not in (None, model.name) or start.version not in (None, model.version):
-            raise ProtocolError(
-                "unknown_model", f"model {start.model!r} version {start.version} is not served; this server serves {model.name!r} version {model.version}"
-            )
-        order = self.rt.channel_order(start.channels)
-        self.horizons_ms, self.horizon_index = self.rt.horizon_indices(start.horizons_ms)
+        served, settings = self.rt.pick(start.model, start.version), self.rt.settings
+        model = served.model
+        order = served.channel_order(start.channels)
+        self.horizons_ms, self.horizon_index = served.horizon_indices(start.horizons_ms)
         self.channels = start.channels or model.channel_names
         self.buffer = FrameBuffer(
             model.seq_len, model.n_channels, start.stride, settings.max_frames_per_message, settings.max_gap_frames, order
         )
-        self.start = start
+        self.served, self.slot, self.start = served, StreamSlot(served.engine), start
+        served.metrics.sessions.inc()
         ready = Ready(
             session=self.id, model=model.name, version=model.version, variant=model.variant, channels=self.channels,
             sample_rate_hz=model.sample_rate_hz, seq_len=model.seq_len, pred_len=model.pred_len, stride=start.stride,
@@ -155,8 +154,9 @@ class Session:
         await self.send(ready.model_dump_json())
 
     async def on_frames(self, seq: int, frames, received: float) -> None:
-        check_finite(frames, seq, self.channels)
-        self.metrics.frames_m.inc(len(frames))
+        """The session's one frame path: validated frames -> buffer -> completed window -> slot."""
+        check_finite(frames, self.channels, seq)
+        self.served.metrics.frames.inc(len(frames))
         result = self.buffer.append(seq, frames)
         if result.gap is not None:
             action, expected, count = result.gap
@@ -167,52 +167,36 @@ class Session:
             return
         if self.rt.draining:  # shutting down: what is in flight is answered, nothing new starts
             return
-        replaced = result.windows - 1
-        windows, context = result.window[None], (result.window_seq, received)
-        if self.pending is not None and self.engine.replace(self.pending, windows, context):
-            replaced += 1
-        elif len(self.deliveries) >= 2:  # one computing, one not yet sent: the client reads slower than we forecast
-            replaced += 1
-        else:
-            self.pending = self.engine.submit(windows, context)
-            task = asyncio.create_task(self.deliver(self.pending))
+        item = self.slot.offer(result.window[None], WindowContext(result.window_seq, received), superseded=result.windows - 1)
+        if item is not None:
+            task = asyncio.create_task(self.deliver(item))
             self.deliveries.add(task)
             task.add_done_callback(self.deliveries.discard)
-        if replaced:
-            self.stale += replaced
-            self.metrics.stale_m.inc(replaced)
 
-    async def deliver(self, item) -> None:
+    async def deliver(self, item: WorkItem) -> None:
+        seq = item.context.seq
         try:
             await item.future
+            if self.slot.in_order(item):
+                await self.send_prediction(item)
         except Exception as error:
-            seq = item.context[0]
             log.exception("inference failed for session %s", self.id)
             await self.report(ProtocolError("inference_failed", f"inference failed for the window ending at seq {seq}: {error}", seq))
-            return
         finally:
-            if self.pending is item:
-                self.pending = None
-        seq, received = item.context
-        if seq < self.last_sent_seq:
-            # Several inference workers can finish a newer window first; a controller wants the freshest
-            # forecast, so the overtaken one is stale like a replaced window, never sent out of order.
-            self.stale += 1
-            self.metrics.stale_m.inc()
-            return
-        self.last_sent_seq = seq
+            self.slot.release(item)
+
+    async def send_prediction(self, item: WorkItem) -> None:
         outputs = item.outputs[0]
-        stale, self.stale = self.stale, 0
-        total = time.perf_counter() - received
+        total = time.perf_counter() - item.context.received
         prediction = Prediction(
-            seq=seq, horizons_ms=self.horizons_ms, knee_angle_deg=outputs[self.horizon_index].tolist(),
+            seq=item.context.seq, horizons_ms=self.horizons_ms, knee_angle_deg=outputs[self.horizon_index].tolist(),
             trajectory=outputs.tolist() if self.start.trajectory else None,
             latency_ms=Latency(queue=item.queue_s * 1e3, inference=item.inference_s * 1e3, total=total * 1e3),
-            batch_size=item.batch_size, stale_replaced=stale,
+            batch_size=item.batch_size, stale_replaced=self.slot.take_stale(),
         )  # fmt: skip
         await self.send(prediction.model_dump_json(exclude_none=True))
-        self.metrics.end_to_end_m.observe(total)
-        self.metrics.stream_predictions_m.inc()
+        self.served.metrics.end_to_end.observe(total)
+        self.served.metrics.stream_predictions.inc()
 
     # --- shutdown --------------------------------------------------------------------------------
 
@@ -223,6 +207,9 @@ class Session:
         await self.report(ProtocolError("shutting_down", "the server is shutting down"))
 
     def cleanup(self) -> None:
+        if self.slot is not None:
+            self.slot.close()
+            self.served.metrics.sessions.dec()
         for task in self.deliveries:
             task.cancel()
         self.closed = True
@@ -243,7 +230,6 @@ async def stream_endpoint(ws: WebSocket) -> None:
         await session.report(ProtocolError("too_many_sessions", f"{limit} sessions are open, the limit is {limit}; retry later"))
         return
     runtime.sessions.add(session)
-    runtime.metrics.sessions_m.inc()
     try:
         await session.run()
     except Exception:
@@ -252,4 +238,3 @@ async def stream_endpoint(ws: WebSocket) -> None:
     finally:
         session.cleanup()
         runtime.sessions.discard(session)
-        runtime.metrics.sessions_m.dec()

@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from kneecast.service.frames import FrameBuffer, decode_binary_frames, decode_json_frames
-from kneecast.service.protocol import BINARY_HEADER, ProtocolError
+from kneecast.protocol import BINARY_HEADER, ProtocolError, decode_binary_frames
+from kneecast.service.frames import FrameBuffer
+from kneecast.service.tensors import decode_json_frames
 
 
 def test_windows_match_slices_across_many_compactions():

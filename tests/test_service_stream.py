@@ -173,7 +173,7 @@ def test_gap_hold_reset_and_late_frames(server, reference, trial):
 
 
 def test_freshest_window_wins(server, reference, trial):
-    before = metric_samples(server.url).get("kneecast_stale_windows_replaced_total{model=focalgatednet}", 0)
+    before = metric_samples(server.url).get("kneecast_stale_windows_replaced_total{model=focalgatednet,version=1}", 0)
 
     async def main():
         async with websockets.connect(server.ws_url) as ws:
@@ -183,7 +183,7 @@ def test_freshest_window_wins(server, reference, trial):
             assert reply["type"] == "prediction" and reply["seq"] == 197 and reply["stale_replaced"] == 7, reply
 
     asyncio.run(main())
-    after = metric_samples(server.url)["kneecast_stale_windows_replaced_total{model=focalgatednet}"]
+    after = metric_samples(server.url)["kneecast_stale_windows_replaced_total{model=focalgatednet,version=1}"]
     assert after - before == 7
 
 
@@ -252,7 +252,7 @@ def test_every_bad_input_gets_its_code_and_the_session_keeps_working(server, ref
 
     asyncio.run(main())
     samples = metric_samples(server.url)
-    assert samples["kneecast_errors_total{code=non_finite,model=focalgatednet}"] >= 4
+    assert samples["kneecast_errors_total{code=non_finite,model=focalgatednet,version=1}"] >= 4
 
 
 def test_message_too_large_closes_with_1009(server, reference):
@@ -270,7 +270,7 @@ def test_message_too_large_closes_with_1009(server, reference):
 
 
 def test_abrupt_disconnect_cleans_up_the_session(server, trial):
-    gauge = "kneecast_active_sessions{model=focalgatednet}"
+    gauge = "kneecast_active_sessions{model=focalgatednet,version=1}"
     before = metric_samples(server.url)[gauge]
 
     async def main():
@@ -305,7 +305,7 @@ def test_metrics_parse_and_hold_every_metric(server, reference, trial):
     assert set(EVERY_METRIC) <= names, set(EVERY_METRIC) - names
     variant = reference.variant
     assert samples[f"kneecast_model_info{{model=focalgatednet,variant={variant},version={reference.version}}}"] == 1
-    assert samples["kneecast_frames_received_total{model=focalgatednet}"] > 0
+    assert samples["kneecast_frames_received_total{model=focalgatednet,version=1}"] > 0
     # buckets resolve 0.5-10 ms
     bounds = sorted(float(k.split("le=")[1].split(",")[0]) for k in samples
                     if k.startswith("kneecast_inference_seconds_bucket") and "+Inf" not in k)  # fmt: skip

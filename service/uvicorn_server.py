@@ -5,7 +5,6 @@ from __future__ import annotations
 import uvicorn
 
 from .app import create_app
-from .engine import load_model
 from .runtime import Runtime
 from .settings import Settings
 
@@ -26,8 +25,8 @@ class GracefulServer(uvicorn.Server):
 
 
 def build_server(settings: Settings, log_level: str = "info") -> GracefulServer:
-    """The configured server around a loaded, verified model; raises ModelArtifactError on a bad one."""
-    app = create_app(settings, load_model(settings))
+    """The configured server around its loaded, verified models; raises ModelArtifactError on a bad one."""
+    app = create_app(settings)
     config = uvicorn.Config(
         app, host=settings.host, port=settings.port, log_level=log_level, lifespan="on",
         ws_max_size=4 * settings.max_message_bytes,  # the hard ceiling; sessions send message_too_large below it

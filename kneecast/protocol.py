@@ -1,0 +1,283 @@
+"""The wire protocol v1 of docs/PROTOCOL.md, shared by the service and the clients.
+
+Every message as a pydantic model, the binary frame codec and the one table of error codes. Both
+sides import this module, so a field renamed here is renamed for both; it needs pydantic and numpy
+alone (no FastAPI, no onnxruntime), so a controller can install the client without the service.
+Keep this file and docs/PROTOCOL.md in step: clients are built from the document.
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+from typing import Annotated, Literal, NamedTuple, Union
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter
+
+PROTOCOL_VERSION = 1
+BINARY_HEADER = struct.Struct("<QI")  # uint64 first_seq, uint32 n_frames; float32 values follow
+DEFAULT_HORIZONS_MS = (20.0, 60.0, 100.0)
+
+
+class ErrorCode(NamedTuple):
+    close_code: int | None  # WebSocket close code; None = recoverable (only the offending message is refused)
+    http_status: int  # the status an HTTP route answers with (KServe v2 answers 400 unless this is 404)
+
+
+# Every stable error code, for every transport.
+ERROR_CODES: dict[str, ErrorCode] = {
+    "invalid_json": ErrorCode(None, 422),
+    "invalid_message": ErrorCode(None, 422),
+    "unknown_message_type": ErrorCode(None, 422),
+    "not_started": ErrorCode(None, 422),
+    "already_started": ErrorCode(None, 422),
+    "unknown_model": ErrorCode(None, 404),
+    "unknown_channel": ErrorCode(None, 422),
+    "missing_channel": ErrorCode(None, 422),
+    "duplicate_channel": ErrorCode(None, 422),
+    "unsupported_horizon": ErrorCode(None, 422),
+    "wrong_encoding": ErrorCode(None, 422),
+    "wrong_channel_count": ErrorCode(None, 422),
+    "non_finite": ErrorCode(None, 422),
+    "too_many_frames": ErrorCode(None, 422),
+    "bad_binary_header": ErrorCode(None, 422),
+    "inference_failed": ErrorCode(None, 500),
+    "message_too_large": ErrorCode(1009, 413),
+    "unauthorized": ErrorCode(1008, 401),
+    "too_many_sessions": ErrorCode(1013, 503),
+    "idle_timeout": ErrorCode(1001, 408),
+    "shutting_down": ErrorCode(1001, 503),
+    "internal_error": ErrorCode(1011, 500),
+    # HTTP only (/predict, KServe v2)
+    "wrong_window_count": ErrorCode(None, 422),
+    "wrong_frame_count": ErrorCode(None, 422),
+    "bad_shape": ErrorCode(None, 422),
+    "batch_too_large": ErrorCode(None, 413),
+    "unsupported_media_type": ErrorCode(None, 415),
+}
+
+
+class ProtocolError(Exception):
+    """A refused request with a stable code; every transport renders it through ERROR_CODES.
+
+    `seq` is the offending frames message's first seq when known (streaming), `loc` the path of the
+    offending value inside an HTTP body (e.g. ["windows", 2, 17]).
+    """
+
+    def __init__(self, code: str, message: str, seq: int | None = None, loc: list | None = None):
+        if code not in ERROR_CODES:
+            raise ValueError(f"unknown error code {code!r}")
+        super().__init__(message)
+        self.code, self.message, self.seq, self.loc = code, message, seq, loc
+
+    @property
+    def close_code(self) -> int | None:
+        return ERROR_CODES[self.code].close_code
+
+    @property
+    def http_status(self) -> int:
+        return ERROR_CODES[self.code].http_status
+
+
+# --- the binary frame codec (PROTOCOL §1.3) -----------------------------------------------------
+
+
+def encode_binary_frames(first_seq: int, frames: np.ndarray) -> bytes:
+    """Frames [n, N] as one binary frames message."""
+    frames = np.ascontiguousarray(frames, dtype="<f4")
+    return BINARY_HEADER.pack(first_seq, frames.shape[0]) + frames.tobytes()
+
+
+def decode_binary_frames(payload: bytes, n_channels: int, max_frames: int) -> tuple[int, np.ndarray]:
+    """A binary frames message -> (first_seq, float32 [n, n_channels]) without copying."""
+    if len(payload) < BINARY_HEADER.size:
+        raise ProtocolError("bad_binary_header", f"binary message of {len(payload)} bytes is shorter than the 12-byte header")
+    seq, n = BINARY_HEADER.unpack_from(payload)
+    if n == 0:
+        raise ProtocolError("bad_binary_header", "n_frames is 0", seq)
+    if n > max_frames:
+        raise ProtocolError("too_many_frames", f"{n} frames in one message, the limit is {max_frames}", seq)
+    expected = BINARY_HEADER.size + 4 * n * n_channels
+    if len(payload) != expected:
+        raise ProtocolError(
+            "wrong_channel_count",
+            f"binary message is {len(payload)} bytes; {n} frames x {n_channels} channels need {expected} (12 + 4*n*N)",
+            seq,
+        )
+    return seq, np.frombuffer(payload, dtype="<f4", offset=BINARY_HEADER.size).reshape(n, n_channels)
+
+
+def encode_json_frames(first_seq: int, frames: np.ndarray) -> str:
+    """Frames [n, N] as one JSON frames message."""
+    return json.dumps({"type": "frames", "seq": first_seq, "data": np.asarray(frames, dtype=np.float32).tolist()})
+
+
+class Message(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+# --- client -> server --------------------------------------------------------------------------
+
+
+class Start(Message):
+    type: Literal["start"]
+    channels: list[str] | None = None
+    stride: int = Field(10, ge=1, le=10000)
+    horizons_ms: list[float] | None = Field(None, min_length=1)
+    trajectory: bool = False
+    encoding: Literal["json", "binary"] = "json"
+    model: str | None = None
+    version: int | None = None
+
+
+class Frames(Message):
+    """JSON frames; `data` is validated as an array by numpy (fast), not element by element here."""
+
+    type: Literal["frames"]
+    seq: int = Field(ge=0, lt=1 << 64)
+    data: list
+
+
+# One parse for every client text message: pydantic's Rust JSON parser is ~5x faster than json.loads
+# on frames of float32 values printed with 17 digits, and the `type` tag picks the model.
+ClientMessage = TypeAdapter(Annotated[Union[Start, Frames], Field(discriminator="type")])
+
+
+# --- server -> client --------------------------------------------------------------------------
+
+
+class Limits(BaseModel):
+    max_message_bytes: int
+    max_frames_per_message: int
+    idle_timeout_s: float
+    max_gap_frames: int
+    max_sessions: int
+
+
+class Ready(BaseModel):
+    type: Literal["ready"] = "ready"
+    session: str
+    model: str
+    version: int
+    variant: str
+    channels: list[str]
+    sample_rate_hz: float
+    seq_len: int
+    pred_len: int
+    stride: int
+    horizons_ms: list[float]
+    trajectory: bool
+    encoding: Literal["json", "binary"]
+    limits: Limits
+
+
+class Warming(BaseModel):
+    type: Literal["warming"] = "warming"
+    seq: int
+    frames_needed: int
+
+
+class Gap(BaseModel):
+    type: Literal["gap"] = "gap"
+    seq: int
+    expected_seq: int
+    frames: int
+    action: Literal["held", "reset", "dropped"]
+
+
+class Latency(BaseModel):
+    queue: float
+    inference: float
+    total: float
+
+
+class Prediction(BaseModel):
+    type: Literal["prediction"] = "prediction"
+    seq: int
+    horizons_ms: list[float]
+    knee_angle_deg: list[float]
+    trajectory: list[float] | None = None
+    latency_ms: Latency
+    batch_size: int
+    stale_replaced: int
+
+
+class Error(BaseModel):
+    type: Literal["error"] = "error"
+    code: str
+    message: str
+    seq: int | None = None
+
+
+# One parse for every server message: a missing or renamed field fails here, on the client, loudly.
+ServerMessage = TypeAdapter(Annotated[Union[Ready, Warming, Gap, Prediction, Error], Field(discriminator="type")])
+
+
+# --- POST /predict -----------------------------------------------------------------------------
+
+
+class PredictRequest(Message):
+    windows: list[list[list[float]]] = Field(description="[B, seq_len, channels] raw sensor values in model channel order")
+    horizons_ms: list[float] | None = Field(None, min_length=1)
+    trajectory: bool = False
+
+
+class PredictResponse(BaseModel):
+    model: str
+    version: int
+    variant: str
+    horizons_ms: list[float]
+    predictions: list[list[float]]
+    trajectory: list[list[float]] | None = None
+    latency_ms: Latency
+
+
+class ServedModel(BaseModel):
+    name: str
+    version: int
+    variant: str
+    ready: bool
+    manifest: dict
+
+
+class ModelList(BaseModel):
+    models: list[ServedModel]
+
+
+# --- Open Inference Protocol (KServe v2) -------------------------------------------------------
+
+
+class V2Tensor(BaseModel):
+    name: str
+    shape: list[int]
+    datatype: Literal["FP32"]
+    data: list = Field(description="row-major values, flat or nested")
+
+
+class V2InferRequest(BaseModel):
+    id: str | None = None
+    inputs: list[V2Tensor] = Field(min_length=1, max_length=1)
+    outputs: list[dict] | None = None
+    parameters: dict | None = None
+
+
+class V2InferResponse(BaseModel):
+    model_name: str
+    model_version: str
+    id: str | None = None
+    outputs: list[V2Tensor]
+
+
+class V2TensorMeta(BaseModel):
+    name: str
+    datatype: str
+    shape: list[int]
+
+
+class V2ModelMetadata(BaseModel):
+    name: str
+    versions: list[str]
+    platform: str
+    inputs: list[V2TensorMeta]
+    outputs: list[V2TensorMeta]

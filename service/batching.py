@@ -1,0 +1,45 @@
+"""Batch formation for the engine's queue, as pure functions: no threads, no clock, no onnxruntime.
+
+Modelled on TGI's router (`queue.rs`, `next_batch`): the worker thread asks `wait_s` how long to
+wait for more windows, then `next_batch` pops what it will run. Tested in tests/test_service_batching.py.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from typing import Protocol
+
+
+class Queued(Protocol):
+    """What batching reads of a queued item (engine.WorkItem)."""
+
+    n: int  # windows in the item
+    t_enqueued: float  # perf_counter when it was queued
+    taken: bool
+    cancelled: bool
+
+
+def wait_s(queue: deque[Queued], max_batch: int, max_queue_delay_s: float, now: float) -> float:
+    """Seconds the worker should still wait before forming a batch: inf when the queue is empty, 0 when
+    a batch should start now (a full batch is queued, or the oldest item has waited max_queue_delay_s)."""
+    if not queue:
+        return math.inf
+    if max_queue_delay_s <= 0 or sum(item.n for item in queue) >= max_batch:
+        return 0.0
+    return max(0.0, queue[0].t_enqueued + max_queue_delay_s - now)
+
+
+def next_batch(queue: deque[Queued], max_batch: int) -> list[Queued]:
+    """Pop the next batch in arrival order: items while their windows fit in max_batch (an item larger
+    than max_batch goes alone). Cancelled items (closed sessions, abandoned requests) are popped and
+    dropped before they cost any inference."""
+    batch, total = [], 0
+    while queue and (not batch or total + queue[0].n <= max_batch):
+        item = queue.popleft()
+        if item.cancelled:
+            continue
+        item.taken = True
+        batch.append(item)
+        total += item.n
+    return batch

@@ -1,0 +1,95 @@
+"""Open Inference Protocol (KServe v2, docs/PROTOCOL.md §3): server and model metadata, readiness, infer.
+
+Errors are the protocol's codes rendered the KServe way: 400 `{"error": ...}`, 404 for an unknown model.
+"""
+
+from __future__ import annotations
+
+from importlib.metadata import PackageNotFoundError, version
+
+from fastapi import APIRouter, Request
+from fastapi.responses import JSONResponse
+from pydantic import ValidationError
+
+from kneecast.protocol import ProtocolError, V2InferRequest, V2InferResponse, V2ModelMetadata, V2Tensor, V2TensorMeta
+
+from .runtime import ModelRuntime, Runtime
+from .tensors import windows_from_v2
+
+router = APIRouter(tags=["kserve-v2"])
+V2_BODY = {"requestBody": {"required": True, "content": {"application/json": {"schema": V2InferRequest.model_json_schema()}}}}
+
+
+def package_version() -> str:
+    try:
+        return version("kneecast")
+    except PackageNotFoundError:
+        return "0+unknown"
+
+
+def render(rt: Runtime, served: ModelRuntime | None, error: ProtocolError) -> JSONResponse:
+    (served.metrics if served else rt.metrics).error(error.code)
+    return JSONResponse({"error": error.message}, 404 if error.http_status == 404 else 400)
+
+
+def pick(rt: Runtime, name: str, model_version: str | None) -> ModelRuntime:
+    """The served model at a path's name and version text; unknown_model when it is not served."""
+    if model_version is not None and not model_version.isdigit():
+        raise ProtocolError("unknown_model", f"model {name!r} version {model_version!r} is not served; this server serves {rt.served()}")
+    return rt.pick(name, None if model_version is None else int(model_version))
+
+
+@router.get("/v2")
+async def server_metadata():
+    return {"name": "kneecast", "version": package_version(), "extensions": []}
+
+
+@router.get("/v2/models/{name}", response_model=V2ModelMetadata)
+@router.get("/v2/models/{name}/versions/{model_version}", response_model=V2ModelMetadata)
+async def model_metadata(request: Request, name: str, model_version: str | None = None):
+    rt: Runtime = request.app.state.runtime
+    try:
+        m = pick(rt, name, model_version).model
+    except ProtocolError as error:
+        return render(rt, None, error)
+    return V2ModelMetadata(
+        name=m.name, versions=[str(s.model.version) for s in rt.models if s.model.name == m.name], platform="onnxruntime_onnx",
+        inputs=[V2TensorMeta(name=m.input_name, datatype="FP32", shape=[-1, m.seq_len, m.n_channels])],
+        outputs=[V2TensorMeta(name=m.output_name, datatype="FP32", shape=[-1, m.pred_len])],
+    )  # fmt: skip
+
+
+@router.get("/v2/models/{name}/ready")
+@router.get("/v2/models/{name}/versions/{model_version}/ready")
+async def model_ready(request: Request, name: str, model_version: str | None = None):
+    rt: Runtime = request.app.state.runtime
+    try:
+        served = pick(rt, name, model_version)
+    except ProtocolError as error:
+        return render(rt, None, error)
+    ready = rt.model_ready(served)
+    return JSONResponse({"name": name, "ready": ready}, 200 if ready else 503)
+
+
+@router.post("/v2/models/{name}/infer", response_model=V2InferResponse, openapi_extra=V2_BODY)
+@router.post("/v2/models/{name}/versions/{model_version}/infer", response_model=V2InferResponse, openapi_extra=V2_BODY)
+async def infer(request: Request, name: str, model_version: str | None = None):
+    """KServe v2 inference: one FP32 input [B, seq_len, channels] -> all pred_len steps [B, pred_len]."""
+    rt: Runtime = request.app.state.runtime
+    served = None
+    try:
+        served = pick(rt, name, model_version)
+        try:
+            req = V2InferRequest.model_validate_json(await request.body())
+        except ValidationError as error:
+            first = error.errors()[0]
+            raise ProtocolError("invalid_message", f"{'.'.join(map(str, first['loc']))}: {first['msg']}") from None
+        windows = windows_from_v2(req.inputs[0], served.model, rt.settings.predict_max_batch)
+    except ProtocolError as error:
+        return render(rt, served, error)
+    item = await served.engine.infer(windows)
+    m = served.model
+    return V2InferResponse(
+        model_name=m.name, model_version=str(m.version), id=req.id,
+        outputs=[V2Tensor(name=m.output_name, shape=[len(item.outputs), m.pred_len], datatype="FP32", data=item.outputs.reshape(-1).tolist())],
+    ).model_dump(exclude_none=True)  # fmt: skip

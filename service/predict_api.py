@@ -1,0 +1,89 @@
+"""`POST /predict` (docs/PROTOCOL.md §2): B raw windows in one request, JSON or float32 octet-stream."""
+
+from __future__ import annotations
+
+import time
+
+from fastapi import APIRouter, Request
+from fastapi.responses import JSONResponse
+from pydantic import ValidationError
+
+from kneecast.protocol import Latency, PredictRequest, PredictResponse, ProtocolError
+
+from .runtime import ModelRuntime, Runtime
+from .tensors import windows_from_bytes, windows_from_json
+
+router = APIRouter(tags=["batch"])
+OCTET = "application/octet-stream"
+PREDICT_BODY = {
+    "requestBody": {
+        "required": True,
+        "content": {"application/json": {"schema": PredictRequest.model_json_schema()}, OCTET: {"schema": {"type": "string", "format": "binary"}}},
+    }
+}
+
+
+def detail_response(status: int, details: list[dict]) -> JSONResponse:
+    """FastAPI's error shape: {"detail": [{"loc", "msg", "type"}]}."""
+    return JSONResponse({"detail": details}, status)
+
+
+def render(error: ProtocolError) -> JSONResponse:
+    return detail_response(error.http_status, [{"loc": ["body", *(error.loc or [])], "msg": error.message, "type": error.code}])
+
+
+def body_limit(served: ModelRuntime, max_batch: int, content_type: str) -> int:
+    """The largest body a batch of max_batch windows can need: 4 bytes a value binary, 16x that as JSON."""
+    model = served.model
+    return max_batch * model.seq_len * model.n_channels * 4 * (1 if content_type == OCTET else 16)
+
+
+async def read_windows(request: Request, served: ModelRuntime, max_batch: int):
+    """The request's (windows [B, seq_len, N], horizons_ms, trajectory); ProtocolError or pydantic's ValidationError."""
+    content_type = request.headers.get("content-type", "application/json").split(";")[0].strip().lower()
+    limit = body_limit(served, max_batch, content_type)
+    if int(request.headers.get("content-length") or 0) > limit:
+        raise ProtocolError("batch_too_large", f"body over {limit} bytes (the /predict batch limit)")
+    if content_type == OCTET:
+        shape = request.query_params.get("shape") or request.headers.get("x-shape")
+        windows = windows_from_bytes(await request.body(), shape, served.model, max_batch)
+        return windows, query_horizons(request), request.query_params.get("trajectory") == "true"
+    if content_type == "application/json":
+        body = PredictRequest.model_validate_json(await request.body())
+        return windows_from_json(body.windows, served.model, max_batch), body.horizons_ms, body.trajectory
+    raise ProtocolError("unsupported_media_type", f"content type {content_type!r}: use application/json or {OCTET}")
+
+
+def query_horizons(request: Request) -> list[float] | None:
+    text = request.query_params.get("horizons_ms")
+    if text is None:
+        return None
+    try:
+        return [float(v) for v in text.split(",")]
+    except ValueError:
+        raise ProtocolError("invalid_message", f"horizons_ms={text!r} is not a comma-separated list of numbers", loc=["horizons_ms"]) from None
+
+
+@router.post("/predict", response_model=PredictResponse, openapi_extra=PREDICT_BODY)
+async def predict(request: Request, model: str | None = None, version: int | None = None):
+    """Forecast B raw windows [B, seq_len, channels]: JSON, or float32 octet-stream with ?shape=B,T,C.
+    `?model=NAME[&version=V]` picks a served model (default: the server's default model)."""
+    rt: Runtime = request.app.state.runtime
+    began, served = time.perf_counter(), None
+    try:
+        served = rt.pick(model, version)
+        windows, horizons, trajectory = await read_windows(request, served, rt.settings.predict_max_batch)
+        horizons_ms, index = served.horizon_indices(horizons)
+    except ProtocolError as error:
+        (served.metrics if served else rt.metrics).error(error.code)
+        return render(error)
+    except ValidationError as error:
+        served.metrics.error("invalid_message")
+        return detail_response(422, [{"loc": ["body", *e["loc"]], "msg": e["msg"], "type": e["type"]} for e in error.errors()[:20]])
+    item = await served.engine.infer(windows)
+    m = served.model
+    return PredictResponse(
+        model=m.name, version=m.version, variant=m.variant, horizons_ms=horizons_ms,
+        predictions=item.outputs[:, index].tolist(), trajectory=item.outputs.tolist() if trajectory else None,
+        latency_ms=Latency(queue=item.queue_s * 1e3, inference=item.inference_s * 1e3, total=(time.perf_counter() - began) * 1e3),
+    ).model_dump(exclude_none=True)  # fmt: skip
