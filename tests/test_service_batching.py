@@ -1,0 +1,128 @@
+"""Batch formation (service.batching) and the streaming slot (service.slots), without a server or threads.
+
+The slot tests drive a real engine (the bundled model, real onnxruntime) one worker step at a time,
+so every interleaving of PROTOCOL §1.6 is reproduced exactly rather than hoped for under load.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from collections import deque
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from kneecast.service.batching import next_batch, wait_s
+from kneecast.service.engine import InferenceEngine, WindowContext, WorkItem
+from kneecast.service.metrics import Metrics
+from kneecast.service.repository import ModelRepository
+from kneecast.service.slots import MAX_IN_FLIGHT, StreamSlot
+
+MODELS = Path(__file__).resolve().parent.parent / "models"
+
+
+@pytest.fixture
+def loop():
+    loop = asyncio.new_event_loop()
+    yield loop
+    loop.close()
+
+
+def items(loop, *sizes: int, t: float = 0.0) -> deque[WorkItem]:
+    queue = deque(WorkItem(np.zeros((n, 1, 1), np.float32), loop) for n in sizes)
+    for item in queue:
+        item.t_enqueued = t
+    return queue
+
+
+def test_next_batch_fills_up_to_max_batch_in_arrival_order(loop):
+    queue = items(loop, 1, 2, 1, 3)
+    first = next_batch(queue, 4)
+    assert [item.n for item in first] == [1, 2, 1] and all(item.taken for item in first)
+    assert [item.n for item in queue] == [3] and not queue[0].taken
+    assert [item.n for item in next_batch(queue, 4)] == [3] and not queue
+    assert next_batch(queue, 4) == []
+
+
+def test_an_item_larger_than_max_batch_goes_alone(loop):
+    queue = items(loop, 7, 1)
+    assert [item.n for item in next_batch(queue, 2)] == [7]
+    assert [item.n for item in next_batch(queue, 2)] == [1]
+
+
+def test_cancelled_items_are_dropped_before_inference(loop):
+    queue = items(loop, 1, 1, 1, 1)
+    queue[0].cancelled = queue[2].cancelled = True
+    dropped, kept = list(queue)[0::2], list(queue)[1::2]
+    assert next_batch(queue, 2) == kept and not queue  # the two live items fill the batch of 2
+    assert not any(item.taken for item in dropped)
+
+
+def test_wait_s_waits_for_a_full_batch_until_the_oldest_item_is_due(loop):
+    assert wait_s(deque(), 4, 0.002, now=1.0) == math.inf  # nothing to do: sleep until notified
+    assert wait_s(items(loop, 1, t=1.0), 4, 0.0, now=1.0) == 0.0  # no queue delay: run at once
+    assert wait_s(items(loop, 1, t=1.0), 4, 0.002, now=1.0005) == pytest.approx(0.0015)
+    assert wait_s(items(loop, 1, t=1.0), 4, 0.002, now=1.01) == 0.0  # the oldest waited long enough
+    assert wait_s(items(loop, 2, 2, t=1.0), 4, 0.002, now=1.0) == 0.0  # a full batch is queued
+
+
+@pytest.fixture(scope="module")
+def model():
+    return ModelRepository(MODELS).load("focalgatednet")
+
+
+def stale_total(metrics: Metrics) -> float:
+    return metrics.registry.get_sample_value("kneecast_stale_windows_replaced_total", {"model": "focalgatednet", "version": "1"})
+
+
+def test_slot_freshest_window_in_flight_limit_and_in_order_delivery(model):
+    """PROTOCOL §1.6 step by step: replace the waiting window, drop beyond two in flight, never send out of order."""
+    metrics = Metrics()
+    engine = InferenceEngine(model, metrics.for_model(model.name, model.version, model.variant), max_batch=4, max_queue_delay_s=0)
+    rng = np.random.default_rng(0)
+    window = {seq: rng.standard_normal((1, model.seq_len, model.n_channels)).astype(np.float32) for seq in range(10, 60, 10)}
+
+    def offer(slot: StreamSlot, seq: int, superseded: int = 0) -> WorkItem | None:
+        return slot.offer(window[seq], WindowContext(seq, 0.0), superseded)
+
+    async def main():
+        slot = StreamSlot(engine)
+        a = offer(slot, 10)
+        assert a is not None and offer(slot, 20, superseded=2) is None  # replaces the waiting window
+        assert a.context.seq == 20 and np.shares_memory(a.windows, window[20]) and slot.stale == 3
+        assert engine.take_batch() == [a]  # a worker takes it: no longer replaceable
+        b = offer(slot, 30)
+        assert b is not None and b is not a and offer(slot, 40) is None and b.context.seq == 40
+        assert engine.take_batch() == [b] and len(slot.in_flight) == MAX_IN_FLIGHT
+        assert offer(slot, 50) is None and slot.stale == 5  # two in flight: dropped
+        engine.run_batch([b])  # a second worker finishes the newer window first
+        await b.future
+        assert slot.in_order(b) and slot.take_stale() == 5 and slot.stale == 0
+        slot.release(b)
+        engine.run_batch([a])
+        await a.future
+        assert not slot.in_order(a) and slot.stale == 1  # overtaken: stale, never sent
+        slot.release(a)
+        np.testing.assert_allclose(b.outputs, model.run(window[40]), atol=1e-5)
+        assert slot.in_flight == [] and slot.waiting is None
+        assert stale_total(metrics) == 6
+
+    asyncio.run(main())
+
+
+def test_a_closed_slots_windows_are_never_computed(model):
+    metrics = Metrics()
+    engine = InferenceEngine(model, metrics.for_model(model.name, model.version, model.variant), max_batch=4, max_queue_delay_s=0)
+    zeros = np.zeros((1, model.seq_len, model.n_channels), np.float32)
+
+    async def main():
+        gone, alive = StreamSlot(engine), StreamSlot(engine)
+        lost = gone.offer(zeros, WindowContext(127, 0.0))
+        kept = alive.offer(zeros, WindowContext(127, 0.0))
+        gone.close()
+        assert lost.cancelled and engine.take_batch() == [kept] and not lost.taken
+
+    asyncio.run(main())
+    assert metrics.registry.get_sample_value("kneecast_batch_size_count", {"model": "focalgatednet", "version": "1"}) == 0
