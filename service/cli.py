@@ -1,7 +1,7 @@
 """`kneecast serve` (the service) and `kneecast service-bench` (hot-path and latency figures).
 
 Every Settings field is also a flag (`--max-batch 16` = `KNEECAST_MAX_BATCH=16`); a flag wins over
-the environment. Heavy imports stay inside the handlers.
+the environment, and both win over a model manifest's `serving` block. Heavy imports stay inside the handlers.
 """
 
 from __future__ import annotations
@@ -11,11 +11,13 @@ import sys
 
 
 def add_settings_flags(parser: argparse.ArgumentParser) -> None:
-    from .settings import Settings
+    from .settings import SERVING_FIELDS, Settings
 
     for name, field in Settings.model_fields.items():
         flag = "--" + name.replace("_", "-")
         help_text = f"{field.description + '; ' if field.description else ''}env KNEECAST_{name.upper()}, default {field.default}"
+        if name in SERVING_FIELDS:
+            help_text += " (or the model manifest's `serving` block; a flag given wins over both)"
         if field.annotation is bool:
             parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=argparse.SUPPRESS, help=help_text)
         elif isinstance(field.default, list):  # repeatable: --model a --model b:2

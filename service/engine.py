@@ -19,11 +19,14 @@ from dataclasses import dataclass
 
 import numpy as np
 import onnxruntime as ort
+from pydantic import ValidationError
+
+from kneecast.manifest import ServingPolicy
 
 from .batching import next_batch, wait_s
 from .metrics import ModelMetrics
-from .repository import LoadedModel, ModelRepository
-from .settings import ModelServing, Settings, manifest_policy, resolve_serving
+from .repository import MANIFEST, LoadedModel, ModelArtifactError, ModelRepository
+from .settings import ModelServing, Settings, resolve_serving
 
 GRAPH_LEVELS = {
     "disable": ort.GraphOptimizationLevel.ORT_DISABLE_ALL,
@@ -46,6 +49,18 @@ def session_options(serving: ModelServing | Settings) -> ort.SessionOptions:
     options.add_session_config_entry("session.intra_op.allow_spinning", spin)
     options.add_session_config_entry("session.inter_op.allow_spinning", spin)
     return options
+
+
+def manifest_policy(repository: ModelRepository, name: str, version: int | None) -> ServingPolicy:
+    """A model's `serving` block, read before loading (its variant picks the file to verify and open).
+    The one place that reads the block from a manifest; LoadedModel.serving gives it after loading."""
+    manifest = repository.manifest(name, version)
+    try:
+        return ServingPolicy.model_validate(manifest.get("serving") or {})
+    except ValidationError as error:
+        path = repository.resolve(name, version) / MANIFEST
+        problems = "; ".join(f"serving.{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in error.errors(include_url=False))
+        raise ModelArtifactError(f"{path}: invalid serving block: {problems}") from None
 
 
 def load_model(settings: Settings, name: str, version: int | None = None) -> LoadedModel:

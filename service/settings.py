@@ -92,23 +92,15 @@ class ModelServing:
 
 def resolve_serving(settings: Settings, policy: ServingPolicy | None = None) -> ModelServing:
     """The precedence rule in one place: a setting given explicitly > the manifest's policy > the default."""
-    given = settings.model_fields_set
-    values = {
-        name: getattr(settings, name) if name in given or policy is None or getattr(policy, name) is None else getattr(policy, name)
-        for name in SERVING_FIELDS
-    }
+
+    def value(name: str):
+        from_manifest = None if policy is None else getattr(policy, name)
+        return getattr(settings, name) if name in settings.model_fields_set or from_manifest is None else from_manifest
+
+    values = {name: value(name) for name in SERVING_FIELDS}
     if values["graph_optimization"] is None:
         values["graph_optimization"] = "all" if values["variant"] == "int8" else "basic"
     return ModelServing(**values, spinning=settings.spinning)
-
-
-def manifest_policy(repository, name: str, version: int | None) -> ServingPolicy:
-    """A model's `serving` block, read before loading (its variant picks the file to verify and open).
-
-    `repository` is a service.repository.ModelRepository; the one place that reads the manifest's block.
-    """
-    manifest = repository.manifest(name, version)
-    return ServingPolicy.model_validate(manifest.get("serving") or {})
 
 
 def parse_model_ref(ref: str) -> tuple[str, int | None]:

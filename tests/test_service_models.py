@@ -144,3 +144,15 @@ def test_model_selection_flags_env_and_default(two_models, monkeypatch):
         assert httpx.post(f"{running.url}/predict", json={"windows": window}, timeout=10).json()["model"] == "small"
     with pytest.raises(ModelArtifactError, match="--default-model other"):
         BackgroundServer(Settings(model_repository=two_models, default_model="other", warmup_runs=1))
+
+
+def test_a_bad_serving_block_refuses_the_start_naming_the_file(two_models, tmp_path):
+    root = tmp_path / "models"
+    shutil.copytree(two_models / "small", root / "small")
+    manifest_path = root / "small" / "1" / "manifest.json"
+    manifest = json.loads(manifest_path.read_text())
+    manifest["serving"] = {"max_batch": 0, "variant": "fp16"}
+    manifest_path.write_text(json.dumps(manifest))
+    with pytest.raises(ModelArtifactError) as error:
+        load_models(Settings(model_repository=root))
+    assert str(manifest_path) in str(error.value) and "serving.max_batch" in str(error.value) and "serving.variant" in str(error.value)
