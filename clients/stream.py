@@ -126,18 +126,9 @@ def parse_message(data: str | bytes, received_at: float) -> Ready | Prediction |
     if isinstance(message, protocol.Error):
         raise error_from_message(message)
     if isinstance(message, protocol.Prediction):
-        return Prediction(
-            seq=message.seq, horizons_ms=message.horizons_ms, knee_angle_deg=message.knee_angle_deg,
-            latency_ms=message.latency_ms.model_dump(), received_at=received_at, batch_size=message.batch_size,
-            stale_replaced=message.stale_replaced, trajectory=message.trajectory, raw=raw,
-        )  # fmt: skip
+        return Prediction(**message.model_dump(exclude={"type"}), received_at=received_at, raw=raw)
     if isinstance(message, protocol.Ready):
-        return Ready(
-            session=message.session, model=message.model, version=message.version, variant=message.variant,
-            channels=message.channels, sample_rate_hz=message.sample_rate_hz, seq_len=message.seq_len,
-            pred_len=message.pred_len, stride=message.stride, horizons_ms=message.horizons_ms,
-            limits=message.limits.model_dump(), raw=raw,
-        )  # fmt: skip
+        return Ready(**message.model_dump(exclude={"type", "trajectory", "encoding"}), raw=raw)
     return Notice(type=message.type, raw=raw)
 
 

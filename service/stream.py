@@ -43,6 +43,8 @@ def client_message_error(error: ValidationError) -> ProtocolError:
 
 
 class Session:
+    """One WebSocket: parses and validates messages, keeps the frame buffer, sends what the slot forecasts."""
+
     def __init__(self, ws: WebSocket, runtime: Runtime):
         self.id = secrets.token_hex(4)
         self.ws, self.rt = ws, runtime
@@ -174,14 +176,17 @@ class Session:
             task.add_done_callback(self.deliveries.discard)
 
     async def deliver(self, item: WorkItem) -> None:
-        seq = item.context.seq
+        """Wait for the item's forecast and send it if the slot still wants it; the item leaves the slot either way."""
         try:
-            await item.future
+            try:
+                await item.future
+            except Exception as error:
+                seq = item.context.seq
+                log.exception("inference failed for session %s", self.id)
+                await self.report(ProtocolError("inference_failed", f"inference failed for the window ending at seq {seq}: {error}", seq))
+                return
             if self.slot.in_order(item):
                 await self.send_prediction(item)
-        except Exception as error:
-            log.exception("inference failed for session %s", self.id)
-            await self.report(ProtocolError("inference_failed", f"inference failed for the window ending at seq {seq}: {error}", seq))
         finally:
             self.slot.release(item)
 
