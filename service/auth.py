@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import base64
+import binascii
 import secrets
 
 from fastapi.responses import JSONResponse
@@ -11,11 +13,43 @@ from starlette.routing import Match
 from .runtime import Runtime
 
 HEALTH_PATHS = frozenset({"/v2/health/live", "/v2/health/ready"})
+SUBPROTOCOL = "kneecast.v1"  # what the server answers to a browser that offers subprotocols (never the token one)
+TOKEN_SUBPROTOCOL = "kneecast.bearer."  # + base64url(token), unpadded: how a browser, which cannot set headers, sends it
+
+
+def is_public(path: str) -> bool:
+    """Health, and the live page's static files (they hold no data: the page asks for the token itself)."""
+    return path in HEALTH_PATHS or path == "/ui" or path.startswith("/ui/")
 
 
 def bearer_ok(headers, token: str | None) -> bool:
     given = headers.get("authorization", "").encode("utf-8", "surrogateescape")  # bytes: any header compares safely
     return token is None or secrets.compare_digest(given, f"Bearer {token}".encode())
+
+
+def subprotocol_token(subprotocols: list[str]) -> bytes | None:
+    """The token a browser offered as the subprotocol `kneecast.bearer.<base64url>`, else None."""
+    for offered in subprotocols:
+        if offered.startswith(TOKEN_SUBPROTOCOL):
+            encoded = offered[len(TOKEN_SUBPROTOCOL) :]
+            try:
+                return base64.urlsafe_b64decode(encoded + "=" * (-len(encoded) % 4))
+            except (ValueError, binascii.Error):
+                return b""
+    return None
+
+
+def websocket_token_ok(ws, token: str | None) -> bool:
+    """The header (any client) or the token subprotocol (browsers): either one carrying the token passes."""
+    if bearer_ok(ws.headers, token):
+        return True
+    offered = subprotocol_token(ws.scope.get("subprotocols", []))
+    return offered is not None and secrets.compare_digest(offered, token.encode())
+
+
+def websocket_subprotocol(ws) -> str | None:
+    """The subprotocol to accept with: a browser fails a handshake that offered some and got none back."""
+    return SUBPROTOCOL if SUBPROTOCOL in ws.scope.get("subprotocols", []) else None
 
 
 class HttpMiddleware:
@@ -42,7 +76,7 @@ class HttpMiddleware:
 
         token = self.runtime.settings.auth_token
         try:
-            if token and scope["path"] not in HEALTH_PATHS and not bearer_ok(Headers(scope=scope), token):
+            if token and not is_public(scope["path"]) and not bearer_ok(Headers(scope=scope), token):
                 denied = JSONResponse({"detail": "missing or wrong bearer token"}, 401, headers={"WWW-Authenticate": "Bearer"})
                 await denied(scope, receive, send_status)
             else:

@@ -19,7 +19,7 @@ from kneecast.protocol import (
     ClientMessage, Error, Frames, Gap, Latency, Prediction, ProtocolError, Ready, Start, Warming, decode_binary_frames,
 )  # fmt: skip
 
-from .auth import bearer_ok
+from .auth import websocket_subprotocol, websocket_token_ok
 from .engine import WindowContext, WorkItem
 from .frames import FrameBuffer
 from .runtime import ModelRuntime, Runtime
@@ -222,10 +222,12 @@ class Session:
 
 async def stream_endpoint(ws: WebSocket) -> None:
     runtime: Runtime = ws.app.state.runtime
-    await ws.accept()
+    await ws.accept(subprotocol=websocket_subprotocol(ws))
     session = Session(ws, runtime)
-    if not bearer_ok(ws.headers, runtime.settings.auth_token):
-        await session.report(ProtocolError("unauthorized", "missing or wrong bearer token (Authorization: Bearer <token>)"))
+    if not websocket_token_ok(ws, runtime.settings.auth_token):
+        await session.report(ProtocolError(
+            "unauthorized", "missing or wrong bearer token (Authorization: Bearer <token>, or the subprotocol kneecast.bearer.<base64url token>)"
+        ))  # fmt: skip
         return
     if runtime.draining:
         await session.report(ProtocolError("shutting_down", "the server is shutting down"))
