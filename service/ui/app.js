@@ -424,6 +424,7 @@ window.kneecast = {
     serverTotalMs: { p50: percentile(state.serverTotalMs, 50), p99: percentile(state.serverTotalMs, 99) },
     roundTripMs: { p50: percentile(state.roundTripMs, 50), p99: percentile(state.roundTripMs, 99) },
     maxBehindFrames: state.maxBehindFrames, maxBufferedBytes: state.maxBufferedBytes,
+    plot: $("plot").getBoundingClientRect().toJSON(), // where the plot is on a screenshot
   }),
 };
 loadModels();
