@@ -49,6 +49,9 @@ ERROR_CODES: dict[str, ErrorCode] = {
     "idle_timeout": ErrorCode(1001, 408),
     "shutting_down": ErrorCode(1001, 503),
     "internal_error": ErrorCode(1011, 500),
+    # observer sockets (/v1/sessions/{id}/observe)
+    "unknown_session": ErrorCode(1008, 404),
+    "too_many_observers": ErrorCode(1013, 503),
     # HTTP only (/predict, KServe v2)
     "wrong_window_count": ErrorCode(None, 422),
     "wrong_frame_count": ErrorCode(None, 422),
@@ -212,6 +215,31 @@ class Error(BaseModel):
 
 # One parse for every server message: a missing or renamed field fails here, on the client, loudly.
 ServerMessage = TypeAdapter(Annotated[Union[Ready, Warming, Gap, Prediction, Error], Field(discriminator="type")])
+
+
+# --- observing a session (/v1/sessions, /v1/sessions/{id}/observe) ------------------------------
+
+
+class SessionInfo(BaseModel):
+    id: str
+    model: str
+    version: int
+    age_s: float = Field(description="seconds since the session's start")
+    frames_per_s: float = Field(description="frames received per second since the start (filled gap frames not counted)")
+    observers: int
+
+
+class SessionList(BaseModel):
+    sessions: list[SessionInfo]
+
+
+class Observing(BaseModel):
+    """An observer's first message: the observed session's `ready` and the channel that is forecast."""
+
+    type: Literal["observing"] = "observing"
+    session: str
+    target: str
+    ready: Ready
 
 
 # --- POST /predict -----------------------------------------------------------------------------

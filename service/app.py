@@ -7,7 +7,7 @@ from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
 
-from . import info_api, kserve_api, predict_api, ui_api
+from . import info_api, kserve_api, predict_api, sessions_api, ui_api
 from .auth import HttpMiddleware
 from .repository import LoadedModel
 from .runtime import Runtime, load_models
@@ -36,7 +36,7 @@ def create_app(settings: Settings | None = None, models: list[LoadedModel] | Non
         lifespan=lifespan,
     )
     app.state.runtime = runtime
-    routers = [api.router for api in (predict_api, info_api, kserve_api, ui_api)]
+    routers = [api.router for api in (predict_api, info_api, kserve_api, sessions_api, ui_api)]
     for router in routers:
         app.include_router(router)
     app.add_api_websocket_route("/v1/stream", stream_endpoint)

@@ -13,6 +13,7 @@ from starlette.routing import Match
 from .runtime import Runtime
 
 HEALTH_PATHS = frozenset({"/v2/health/live", "/v2/health/ready"})
+UNAUTHORIZED = "missing or wrong bearer token (Authorization: Bearer <token>, or the subprotocol kneecast.bearer.<base64url token>)"
 SUBPROTOCOL = "kneecast.v1"  # what the server answers to a browser that offers subprotocols (never the token one)
 TOKEN_SUBPROTOCOL = "kneecast.bearer."  # + base64url(token), unpadded: how a browser, which cannot set headers, sends it
 

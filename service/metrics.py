@@ -44,6 +44,10 @@ class Metrics:
         self.http = Counter(
             "kneecast_http_requests", "HTTP requests by route, method and status", ["route", "method", "status"], registry=registry
         )
+        self.observer_dropped = Counter(
+            "kneecast_observer_messages_dropped", "Messages an observer socket lost because it read slower than its session", MODEL,
+            registry=registry,
+        )  # fmt: skip
         self.sessions = Gauge("kneecast_active_sessions", "Open WebSocket sessions, by the model they stream to", MODEL, registry=registry)
         self.info = Gauge("kneecast_model_info", "A served model (value 1)", ["model", "version", "variant"], registry=registry)
         self.export_error_codes(NO_MODEL)
@@ -72,6 +76,7 @@ class ModelMetrics:
             for family in (metrics.inference_seconds, metrics.queue_wait_seconds, metrics.end_to_end_seconds,
                            metrics.batch_size, metrics.frames, metrics.stale, metrics.sessions)
         )  # fmt: skip
+        self.observer_dropped = metrics.observer_dropped.labels(*self.labels)
         self.stream_predictions = metrics.predictions.labels(*self.labels, "stream")
         self.predict_predictions = metrics.predictions.labels(*self.labels, "predict")
 

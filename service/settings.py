@@ -59,6 +59,7 @@ class Settings(BaseSettings):
     max_gap_frames: int = Field(100, ge=0)
     idle_timeout_s: float = Field(30.0, gt=0)
     predict_max_batch: int = Field(256, ge=1)
+    max_observers: int = Field(4, ge=0, description="read-only observer sockets per streaming session")
     auth_token: str | None = Field(None, description="when set, `Authorization: Bearer <token>` on every route but health")
 
     # How long shutdown waits for in-flight predictions before closing sessions.

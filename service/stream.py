@@ -16,12 +16,14 @@ from fastapi import WebSocket
 from pydantic import ValidationError
 
 from kneecast.protocol import (
-    ClientMessage, Error, Frames, Gap, Latency, Prediction, ProtocolError, Ready, Start, Warming, decode_binary_frames,
+    ClientMessage, Error, Frames, Gap, Latency, Prediction, ProtocolError, Ready, SessionInfo, Start, Warming,
+    decode_binary_frames, encode_binary_frames,
 )  # fmt: skip
 
-from .auth import websocket_subprotocol, websocket_token_ok
+from .auth import UNAUTHORIZED, websocket_subprotocol, websocket_token_ok
 from .engine import WindowContext, WorkItem
 from .frames import FrameBuffer
+from .observers import Observer
 from .runtime import ModelRuntime, Runtime
 from .slots import StreamSlot
 from .tensors import check_finite, decode_json_frames
@@ -52,6 +54,10 @@ class Session:
         self.slot: StreamSlot | None = None  # the session's place in that model's engine
         self.buffer: FrameBuffer | None = None
         self.start: Start | None = None
+        self.ready: Ready | None = None
+        self.started_at = 0.0  # time.monotonic() of the successful start
+        self.frames_received = 0
+        self.observers: set[Observer] = set()  # read-only mirrors (service.sessions_api)
         self.deliveries: set[asyncio.Task] = set()
         self.send_lock = asyncio.Lock()
         self.closed = False
@@ -59,6 +65,7 @@ class Session:
     # --- sending ---------------------------------------------------------------------------------
 
     async def send(self, text: str) -> None:
+        self.mirror(text)
         async with self.send_lock:
             if self.closed:
                 return
@@ -66,6 +73,15 @@ class Session:
                 await self.ws.send_text(text)
             except Exception:  # the client went away mid-send; the receive loop sees the disconnect
                 self.closed = True
+
+    def mirror(self, message: str | bytes) -> None:
+        for observer in self.observers:
+            observer.offer(message)
+
+    def info(self) -> SessionInfo:
+        age = time.monotonic() - self.started_at
+        return SessionInfo(id=self.id, model=self.served.model.name, version=self.served.model.version, age_s=age,
+                           frames_per_s=self.frames_received / age if age > 0 else 0.0, observers=len(self.observers))  # fmt: skip
 
     async def report(self, error: ProtocolError) -> None:
         """Send an error message; close the socket if the code is a closing one."""
@@ -153,12 +169,16 @@ class Session:
             sample_rate_hz=model.sample_rate_hz, seq_len=model.seq_len, pred_len=model.pred_len, stride=start.stride,
             horizons_ms=self.horizons_ms, trajectory=start.trajectory, encoding=start.encoding, limits=self.rt.limits,
         )  # fmt: skip
+        self.ready, self.started_at = ready, time.monotonic()
         await self.send(ready.model_dump_json())
 
     async def on_frames(self, seq: int, frames, received: float) -> None:
         """The session's one frame path: validated frames -> buffer -> completed window -> slot."""
         check_finite(frames, self.channels, seq)
         self.served.metrics.frames.inc(len(frames))
+        self.frames_received += len(frames)
+        if self.observers:
+            self.mirror(encode_binary_frames(seq, frames))
         result = self.buffer.append(seq, frames)
         if result.gap is not None:
             action, expected, count = result.gap
@@ -217,6 +237,8 @@ class Session:
             self.served.metrics.sessions.dec()
         for task in self.deliveries:
             task.cancel()
+        for observer in self.observers:
+            observer.end()
         self.closed = True
 
 
@@ -225,9 +247,7 @@ async def stream_endpoint(ws: WebSocket) -> None:
     await ws.accept(subprotocol=websocket_subprotocol(ws))
     session = Session(ws, runtime)
     if not websocket_token_ok(ws, runtime.settings.auth_token):
-        await session.report(ProtocolError(
-            "unauthorized", "missing or wrong bearer token (Authorization: Bearer <token>, or the subprotocol kneecast.bearer.<base64url token>)"
-        ))  # fmt: skip
+        await session.report(ProtocolError("unauthorized", UNAUTHORIZED))
         return
     if runtime.draining:
         await session.report(ProtocolError("shutting_down", "the server is shutting down"))
