@@ -114,23 +114,46 @@ class Chromium:
         return base64.b64decode((await self.call("Page.captureScreenshot", format="png"))["data"])
 
 
-async def play_page(base_url: str, token: str | None = None, seconds: float = 5.0, mode: str = "levelground",
-                    horizons_ms: str = "20,60,100", chromium: str | None = None) -> tuple[dict, bytes, list[str]]:
-    """Load /ui/, enter the token, play `seconds` of a synthetic recording to its end.
+async def open_page(browser: Chromium, base_url: str, token: str | None, fields: dict | None = None) -> None:
+    """Load /ui/, fill the form (`fields`: element id -> value), enter the token and list the models."""
+    await browser.goto(f"{base_url}/ui/")
+    fields = {"token": token or "", **(fields or {})}
+    await browser.evaluate(f"Object.entries({json.dumps(fields)}).forEach(([id, v]) => document.getElementById(id).value = v)")
+    await browser.evaluate("window.kneecast.loadModels()")
+    await browser.wait_for("document.getElementById('model').options.length > 0")
 
-    Returns (the page's snapshot, a PNG screenshot, the page's errors)."""
+
+def chromium_binary(chromium: str | None) -> str:
     binary = chromium or find_chromium()
     if binary is None:
         raise RuntimeError(f"no Chromium found (looked for {', '.join(BROWSERS)}); `make chromium` installs it")
-    async with Chromium(binary) as browser:
-        await browser.goto(f"{base_url}/ui/")
-        fields = {"token": token or "", "recording": mode, "seconds": str(seconds), "horizons": horizons_ms}
-        await browser.evaluate(f"Object.entries({json.dumps(fields)}).forEach(([id, v]) => document.getElementById(id).value = v)")
-        await browser.evaluate("window.kneecast.loadModels()")
-        await browser.wait_for("document.getElementById('model').options.length > 0")
-        await browser.evaluate("document.getElementById('play').click()")
-        await browser.wait_for("window.kneecast.snapshot().mode === 'done'", timeout_s=seconds + 60, poll_s=0.5)
-        await asyncio.sleep(0.5)  # a few animation frames with the final figures
-        snapshot = await browser.evaluate("window.kneecast.snapshot()")
-        return snapshot, await browser.screenshot(), browser.page_errors
+    return binary
 
+
+async def finished_page(browser: Chromium, timeout_s: float) -> tuple[dict, bytes, list[str]]:
+    """Wait for the page to finish; (its snapshot, a PNG screenshot, its errors)."""
+    await browser.wait_for("window.kneecast.snapshot().mode === 'done'", timeout_s=timeout_s, poll_s=0.5)
+    await asyncio.sleep(0.5)  # a few animation frames with the final figures
+    return await browser.evaluate("window.kneecast.snapshot()"), await browser.screenshot(), browser.page_errors
+
+
+async def play_page(base_url: str, token: str | None = None, seconds: float = 5.0, mode: str = "levelground",
+                    horizons_ms: str = "20,60,100", chromium: str | None = None) -> tuple[dict, bytes, list[str]]:
+    """Play `seconds` of a synthetic recording to its end: (the page's snapshot, a screenshot, its errors)."""
+    async with Chromium(chromium_binary(chromium)) as browser:
+        await open_page(browser, base_url, token, {"recording": mode, "seconds": str(seconds), "horizons": horizons_ms})
+        await browser.evaluate("document.getElementById('play').click()")
+        return await finished_page(browser, seconds + 60)
+
+
+async def watch_page(base_url: str, session_id: str, token: str | None = None, chromium: str | None = None,
+                     timeout_s: float = 60.0) -> tuple[dict, bytes, list[str]]:
+    """Watch an open session from the page's session list until it ends."""
+    async with Chromium(chromium_binary(chromium)) as browser:
+        await open_page(browser, base_url, token)
+        await browser.evaluate("document.getElementById('refresh-sessions').click()")
+        watch = f"[...document.querySelectorAll('#session-rows tr')].find(r => r.cells[0].textContent === {json.dumps(session_id)})"
+        await browser.wait_for(f"!!{watch}")
+        await browser.evaluate(f"{watch}.querySelector('button').click()")
+        await browser.wait_for("window.kneecast.snapshot().mode === 'observing'")
+        return await finished_page(browser, timeout_s)

@@ -11,6 +11,7 @@ import os
 import shutil
 import struct
 import subprocess
+import time
 import urllib.error
 import urllib.request
 from pathlib import Path
@@ -21,7 +22,9 @@ import websockets
 
 from kneecast.service.background import BackgroundServer
 from kneecast.service.settings import Settings
-from kneecast.service.ui_check import find_chromium, play_page
+from kneecast.gait.synth import generate_trials
+from kneecast.protocol import encode_binary_frames
+from kneecast.service.ui_check import find_chromium, play_page, watch_page
 
 REPO = Path(__file__).resolve().parent.parent
 TOKEN = "s3cret t0ken/+="  # a space and base64's own characters: the subprotocol must carry any token
@@ -139,3 +142,37 @@ def test_chromium_plays_the_page_and_draws_forecasts(server, chromium, tmp_path)
         assert plot_pixels(png, snapshot["plot"], colour) > 200, colour
     assert plot_pixels(png, snapshot["plot"], "#e6e8ee") > 200  # the knee angle
     assert plot_pixels(png, snapshot["plot"], "#12ab34") == 0  # a colour the page never draws: the count can fail
+
+
+async def stream_once_watched(server, frames: np.ndarray, session_id: asyncio.Future) -> list[dict]:
+    """A 1 kHz session (10 frames every 10 ms) that starts sending once someone observes it."""
+    headers = {"Authorization": f"Bearer {TOKEN}"}
+    async with websockets.connect(server.ws_url, additional_headers=headers) as ws:
+        await ws.send(json.dumps({"type": "start", "encoding": "binary"}))
+        ready = json.loads(await ws.recv())
+        session_id.set_result(ready["session"])
+        while not any(s["observers"] for s in json.loads((await asyncio.to_thread(get, f"{server.url}/v1/sessions", TOKEN))[1])["sessions"]):
+            await asyncio.sleep(0.1)
+        t0 = time.perf_counter()
+        for k, seq in enumerate(range(0, len(frames), 10)):
+            await asyncio.sleep(max(0.0, t0 + k / 100 - time.perf_counter()))
+            await ws.send(encode_binary_frames(seq, frames[seq : seq + 10]))
+        await asyncio.sleep(0.3)
+    return ready
+
+
+def test_chromium_watches_a_session_someone_else_opened(server, chromium):
+    frames = generate_trials(subjects=1, minutes=0.1, seed=8, modes=("ramp",))[0].data[:4000]
+
+    async def run():
+        session_id = asyncio.get_running_loop().create_future()
+        streaming = asyncio.create_task(stream_once_watched(server, frames, session_id))
+        watched = await watch_page(server.url, await session_id, TOKEN, chromium=chromium)
+        return await streaming, watched
+
+    ready, (snapshot, png, page_errors) = asyncio.run(run())
+    assert page_errors == [] and snapshot["error"] is None and snapshot["mode"] == "done"
+    assert snapshot["received"] == 4000 and snapshot["horizons_ms"] == ready["horizons_ms"]
+    assert snapshot["predictions"] >= 50 and snapshot["drawnForecastPoints"] > 0
+    assert all(mae is not None and np.isfinite(mae) and mae < 10 for mae in snapshot["mae"]), snapshot["mae"]
+    assert snapshot["sendLagMs"]["n"] == 0  # an observer sends nothing
