@@ -5,6 +5,8 @@ from this process, so the server's CPU (read from /proc) is the server's alone.
 
     kneecast service-bench frames                    # server CPU per 1000 frames, JSON and binary
     kneecast service-bench latency --sessions 1,8    # end-to-end p50/p99 of real-time sessions
+    kneecast service-bench observers --observers 4   # what read-only observers cost their session's p99
+    kneecast service-bench ui --seconds 60           # the live page in headless Chromium: frames sent on schedule?
 
 The full open-loop load test with HDR histograms is `kneecast loadtest` (loadtest/).
 """
@@ -144,8 +146,9 @@ def realtime_messages(data: np.ndarray, duration_s: float, stride: int, encoding
     return [encode(k * stride, data[(k * stride) % (len(data) - stride) :][:stride], encoding) for k in range(int(duration_s * 1000 / stride))]
 
 
-async def realtime_session(url: str, messages: list, stride: int, encoding: str, t0: float, offset_s: float):
-    """One 1 kHz session: a message of `stride` frames every stride ms on a fixed schedule (open loop)."""
+async def realtime_session(url: str, messages: list, stride: int, encoding: str, t0: float, offset_s: float, on_ready=None):
+    """One 1 kHz session: a message of `stride` frames every stride ms on a fixed schedule (open loop).
+    `on_ready(ready)`, when given, is awaited before the first message (which is due at t0 all the same)."""
     import websockets
 
     sent: dict[int, float] = {}  # message number -> scheduled send time
@@ -154,6 +157,8 @@ async def realtime_session(url: str, messages: list, stride: int, encoding: str,
         await ws.send(json.dumps({"type": "start", "encoding": encoding, "stride": stride}))
         ready = json.loads(await ws.recv())
         assert ready["type"] == "ready", ready
+        if on_ready is not None:
+            await on_ready(ready)
 
         async def receive():
             nonlocal stale
@@ -202,4 +207,82 @@ def latency_command(args) -> int:
             p = lambda x, q: float(np.percentile(x, q))  # noqa: E731
             print(f"{n:>8} {len(latencies):>9} {p(latencies, 50):>7.2f} {p(latencies, 99):>7.2f} {latencies.max():>7.2f} "
                   f"{p(server, 50):>10.2f} {p(server, 99):>10.2f} {stale:>5} {cpu:>12.0f}")  # fmt: skip
+    return 0
+
+
+async def observe_until_closed(url: str, session_id: str) -> int:
+    """A read-only observer reading everything its session mirrors; returns the messages it got."""
+    import websockets
+
+    received = 0
+    async with websockets.connect(f"{url.rsplit('/v1/', 1)[0]}/v1/sessions/{session_id}/observe", max_queue=None) as ws:
+        async for _ in ws:
+            received += 1
+    return received
+
+
+def observers_command(args) -> int:
+    """One real-time session's p99 without and with `--observers` observers, in interleaved rounds."""
+    print(f"one 1 kHz session, stride {args.stride}, binary, {args.duration:g} s per run, {args.rounds} rounds of "
+          f"(0, {args.observers}) observers interleaved; server flags: {args.server_args or '(defaults)'}")  # fmt: skip
+    results = {0: ([], []), args.observers: ([], [])}
+    mirrored = 0
+    with server_process(f"--max-observers {args.observers} {args.server_args}") as (process, url, model):
+        data = synthetic_frames(60_000, len(model["manifest"]["channels"]))
+        messages = realtime_messages(data, args.duration, args.stride, "binary")
+
+        async def run(observers: int):
+            tasks = []
+
+            async def attach(ready):
+                tasks.extend(asyncio.create_task(observe_until_closed(url, ready["session"])) for _ in range(observers))
+                await asyncio.sleep(0.3)  # connected before the first frames
+
+            latencies, server_total, _ = await realtime_session(url, messages, args.stride, "binary", time.perf_counter() + 1.0, 0, attach)
+            return latencies, server_total, sum(await asyncio.gather(*tasks))
+
+        for _ in range(args.rounds):
+            for observers in results:
+                latencies, server_total, got = asyncio.run(run(observers))
+                results[observers][0].extend(latencies)
+                results[observers][1].extend(server_total)
+                mirrored += got
+    print(f"{'observers':>9} {'forecasts':>9} {'p50 ms':>7} {'p99 ms':>7} {'server p50':>10} {'server p99':>10}")
+    p99 = {}
+    for observers, (latencies, server_total) in results.items():
+        latencies, server_total = np.array(latencies) * 1e3, np.array(server_total) * 1e3
+        p99[observers] = (np.percentile(latencies, 99), np.percentile(server_total, 99))
+        print(f"{observers:>9} {len(latencies):>9} {np.percentile(latencies, 50):>7.2f} {p99[observers][0]:>7.2f} "
+              f"{np.percentile(server_total, 50):>10.2f} {p99[observers][1]:>10.2f}")  # fmt: skip
+    (client_0, server_0), (client_n, server_n) = p99[0], p99[args.observers]
+    print(f"with {args.observers} observers: client p99 {100 * (client_n / client_0 - 1):+.1f}%, server p99 "
+          f"{100 * (server_n / server_0 - 1):+.1f}%; observers received {mirrored} messages")  # fmt: skip
+    return 0
+
+
+def ui_command(args) -> int:
+    """The live page in headless Chromium, played against a server subprocess: the page's own figures."""
+    from pathlib import Path
+
+    from .ui_check import play_page
+
+    with server_process(args.server_args) as (process, url, model):
+        base_url = "http" + url.removeprefix("ws").rsplit("/v1/", 1)[0]
+        before, start = cpu_seconds(process.pid), time.perf_counter()
+        snapshot, png, errors = asyncio.run(play_page(base_url, seconds=args.seconds, horizons_ms=args.horizons))
+        cpu = (cpu_seconds(process.pid) - before) / (time.perf_counter() - start) * 100
+    if args.screenshot:
+        Path(args.screenshot).write_bytes(png)
+    lag, total, round_trip = snapshot["sendLagMs"], snapshot["serverTotalMs"], snapshot["roundTripMs"]
+    print(f"headless Chromium played {args.seconds:g} s of a synthetic recording at 1 kHz (stride 10 = 100 Hz forecasts); "
+          f"server flags: {args.server_args or '(defaults)'}")  # fmt: skip
+    print(f"frames sent {snapshot['received']}, binary messages {lag['n']}, most frames due but unsent at a tick {snapshot['maxBehindFrames']}, "
+          f"largest socket backlog {snapshot['maxBufferedBytes']} bytes")  # fmt: skip
+    print(f"send lag (oldest frame of a message: sent - due) p50 {lag['p50']:.2f} ms, p99 {lag['p99']:.2f} ms, max {lag['max']:.2f} ms")
+    print(f"forecasts {snapshot['predictions']}, stale {snapshot['stale']}; server total p50 {total['p50']:.2f} / p99 {total['p99']:.2f} ms; "
+          f"page round trip p50 {round_trip['p50']:.2f} / p99 {round_trip['p99']:.2f} ms; server CPU {cpu:.0f}%")  # fmt: skip
+    print("MAE deg: " + ", ".join(f"{h:g} ms {m:.2f}" for h, m in zip(snapshot["horizons_ms"], snapshot["mae"])))
+    if errors or snapshot["error"]:
+        print(f"page errors: {errors or snapshot['error']}")
+        return 1
     return 0

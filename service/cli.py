@@ -52,6 +52,19 @@ def register(subparsers) -> None:
     latency.add_argument("--aligned", action="store_true", help="all sessions send at the same instant (default: staggered)")
     latency.add_argument("--server-args", default="", help="extra `kneecast serve` flags, e.g. '--max-batch 8'")
     latency.set_defaults(handler=lambda args: _bench("latency_command", args))
+    observers = kinds.add_parser("observers", help="one real-time session's p99 without and with read-only observers")
+    observers.add_argument("--observers", type=int, default=4, help="observers in the second configuration (also the server's cap)")
+    observers.add_argument("--duration", type=float, default=10.0, help="seconds per run")
+    observers.add_argument("--rounds", type=int, default=3, help="interleaved rounds of (0, N) observers")
+    observers.add_argument("--stride", type=int, default=10)
+    observers.add_argument("--server-args", default="", help="extra `kneecast serve` flags")
+    observers.set_defaults(handler=lambda args: _bench("observers_command", args))
+    ui = kinds.add_parser("ui", help="the live page in headless Chromium (`make chromium`): frames sent on schedule, its figures")
+    ui.add_argument("--seconds", type=float, default=60.0, help="seconds of recording played")
+    ui.add_argument("--horizons", default="20,60,100", help="horizons in ms, comma-separated")
+    ui.add_argument("--screenshot", help="write the page's final screenshot here (PNG)")
+    ui.add_argument("--server-args", default="", help="extra `kneecast serve` flags")
+    ui.set_defaults(handler=lambda args: _bench("ui_command", args))
 
 
 def settings_from_args(args: argparse.Namespace):

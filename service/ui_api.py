@@ -27,7 +27,7 @@ router = APIRouter()
 
 
 def mount(app) -> None:
-    """`/ui/` serves index.html, app.js, style.css; `/ui` redirects there so relative URLs resolve."""
+    """`/ui/` serves index.html, app.js, sender.js, style.css; `/ui` redirects there so relative URLs resolve."""
     app.mount("/ui/", StaticFiles(directory=UI_DIR, html=True), name="ui")
 
 

@@ -69,7 +69,7 @@ def token_subprotocol(token: str) -> str:
 def test_page_files_are_public_and_everything_else_keeps_the_token(server):
     status, body, headers = get(f"{server.url}/ui")  # redirected to /ui/
     assert status == 200 and b'<script src="app.js">' in body
-    for name, kind in (("app.js", "javascript"), ("style.css", "text/css")):
+    for name, kind in (("app.js", "javascript"), ("sender.js", "javascript"), ("style.css", "text/css")):
         status, body, headers = get(f"{server.url}/ui/{name}")
         assert status == 200 and kind in headers["content-type"] and body
     assert get(f"{server.url}/ui/nothing.js")[0] == 404

@@ -7,12 +7,14 @@ const $ = (id) => document.getElementById(id);
 const COLORS = ["#f72585", "#4cc9f0", "#ffd166", "#80ed99", "#b388eb", "#ff8c42"];
 const SHOWN_S = 4; // seconds of history on the plot
 const RING = 20000; // latency and send-lag samples kept for the percentiles (60 s of 4 ms ticks)
+const PLOT_EVERY_MS = 30; // ~30 frames a second: smooth enough, and half the CPU of 60 on a busy machine
 const STATS_EVERY_MS = 250; // the figures are re-sorted 4 times a second, not every animation frame
 
 // Everything the page knows, in one object; window.kneecast.snapshot() gives tests a plain copy.
 const state = {
   mode: "idle", // idle | playing | observing | done
-  ws: null,
+  sender: null, // the Worker that plays (sender.js)
+  observer: null, // the observer WebSocket while watching
   ready: null,
   knee: null, // Float32Array: the target channel, by seq offset from firstSeq
   firstSeq: 0,
@@ -50,12 +52,9 @@ function base64url(text) {
 }
 
 // Browsers cannot set headers on a WebSocket: the token travels as a subprotocol (docs/ui.md "Token").
-function openSocket(path) {
+function socketTarget(path) {
   const url = `${location.protocol === "https:" ? "wss" : "ws"}://${location.host}${path}`;
-  const protocols = ["kneecast.v1", ...(token() ? [`kneecast.bearer.${base64url(token())}`] : [])];
-  const ws = new WebSocket(url, protocols);
-  ws.binaryType = "arraybuffer";
-  return ws;
+  return { url, protocols: ["kneecast.v1", ...(token() ? [`kneecast.bearer.${base64url(token())}`] : [])] };
 }
 
 async function getJSON(path) {
@@ -123,7 +122,7 @@ function score() {
   });
 }
 
-function onServerMessage(message, receivedAt) {
+function onServerMessage(message) {
   switch (message.type) {
     case "prediction": {
       const perMs = state.ready.sample_rate_hz / 1000;
@@ -136,7 +135,7 @@ function onServerMessage(message, receivedAt) {
       state.predictions += 1;
       state.stale += message.stale_replaced;
       pushRing(state.serverTotalMs, message.latency_ms.total);
-      if (state.sentAt) pushRing(state.roundTripMs, receivedAt - state.sentAt[message.seq - state.firstSeq]);
+      if (message.round_trip_ms !== undefined) pushRing(state.roundTripMs, message.round_trip_ms);
       score();
       break;
     }
@@ -161,76 +160,45 @@ async function loadRecording(mode, seconds) {
   return { ...header, values };
 }
 
+// The sender worker (sender.js) streams; this thread only draws what it reports.
 async function play() {
   stop();
   const [name, version] = $("model").value.split(":");
   say("generating the synthetic recording ...");
   const recording = await loadRecording($("recording").value, Number($("seconds").value));
-  const horizons = $("horizons").value.split(",").map(Number);
-  const ws = openSocket("/v1/stream");
-  state.ws = ws;
-  ws.onopen = () =>
-    ws.send(JSON.stringify({
-      type: "start", model: name, version: Number(version), channels: recording.channels,
-      stride: Number($("stride").value), horizons_ms: horizons, encoding: "binary",
-    }));
-  ws.onmessage = (event) => {
-    const receivedAt = performance.now();
-    const message = JSON.parse(event.data);
-    if (message.type === "ready") return startSending(ws, message, recording);
-    onServerMessage(message, receivedAt);
+  const start = {
+    type: "start", model: name, version: Number(version), channels: recording.channels,
+    stride: Number($("stride").value), horizons_ms: $("horizons").value.split(",").map(Number), encoding: "binary",
   };
-  ws.onclose = (event) => finish(event.code === 1000 ? null : `socket closed (${event.code}) ${event.reason}`);
-}
-
-// Frame i is due at t0 + i / rate. Each tick sends every frame whose time has come in one binary
-// message (PROTOCOL §1.3); the lag of a message is how long its oldest frame waited.
-function startSending(ws, ready, recording) {
-  const channels = recording.channels.length;
-  const total = recording.frames;
-  resetSeries(ready, total, 0);
-  state.kneeIndex = ready.channels.indexOf(recording.target);
-  state.sentAt = new Float64Array(total);
-  state.mode = "playing";
-  const framePeriodMs = 1000 / ready.sample_rate_hz;
-  const maxFrames = ready.limits.max_frames_per_message;
-  const t0 = performance.now();
-  let sent = 0;
-  say(`playing ${recording.name} on ${ready.model} v${ready.version} (session ${ready.session})`);
-  state.timer = setInterval(() => {
-    const now = performance.now();
-    const due = Math.min(total, Math.floor((now - t0) / framePeriodMs) + 1);
-    state.maxBehindFrames = Math.max(state.maxBehindFrames, due - sent);
-    while (sent < due) {
-      const n = Math.min(due - sent, maxFrames);
-      const message = new ArrayBuffer(12 + 4 * n * channels);
-      const header = new DataView(message);
-      header.setBigUint64(0, BigInt(sent), true);
-      header.setUint32(8, n, true);
-      const values = recording.values.subarray(sent * channels, (sent + n) * channels);
-      new Float32Array(message, 12).set(values);
-      ws.send(message);
-      state.sentAt.fill(now, sent, sent + n);
-      pushRing(state.sendLagMs, now - (t0 + sent * framePeriodMs));
-      ingestFrames(sent, values, n);
-      sent += n;
+  state.sender = state.sender || new Worker("sender.js");
+  state.sender.onmessage = ({ data }) => {
+    if (data.type === "sent") {
+      const channels = recording.channels.length;
+      pushRing(state.sendLagMs, data.lagMs);
+      state.maxBehindFrames = Math.max(state.maxBehindFrames, data.behind);
+      state.maxBufferedBytes = Math.max(state.maxBufferedBytes, data.buffered);
+      ingestFrames(data.seq, recording.values.subarray(data.seq * channels, (data.seq + data.n) * channels), data.n);
+    } else if (data.type === "server" && data.message.type === "ready") {
+      resetSeries(data.message, recording.frames, 0);
+      state.kneeIndex = data.message.channels.indexOf(recording.target);
+      state.mode = "playing";
+      $("stop").disabled = false;
+      say(`playing ${recording.name} on ${data.message.model} v${data.message.version} (session ${data.message.session})`);
+    } else if (data.type === "server") {
+      onServerMessage(data.message);
+    } else if (data.type === "closed") {
+      finish(data.code === 1000 ? null : `socket closed (${data.code}) ${data.reason}`);
     }
-    state.maxBufferedBytes = Math.max(state.maxBufferedBytes, ws.bufferedAmount);
-    if (sent >= total) {
-      clearInterval(state.timer);
-      setTimeout(() => ws.close(1000), 300); // the last forecasts are still on their way
-    }
-  }, 1);
-  $("stop").disabled = false;
+  };
+  state.sender.postMessage({ type: "play", ...socketTarget("/v1/stream"), start, values: recording.values, frames: recording.frames });
 }
 
 function stop() {
-  clearInterval(state.timer);
-  if (state.ws && state.ws.readyState <= WebSocket.OPEN) state.ws.close(1000);
+  if (state.sender) state.sender.postMessage({ type: "stop" });
+  if (state.observer && state.observer.readyState <= WebSocket.OPEN) state.observer.close(1000);
 }
 
 function finish(problem) {
-  clearInterval(state.timer);
   state.mode = "done";
   $("stop").disabled = true;
   if (problem && !state.error) say(problem, true);
@@ -262,11 +230,11 @@ async function refreshSessions() {
 
 function observe(id) {
   stop();
-  const ws = openSocket(`/v1/sessions/${id}/observe`);
-  state.ws = ws;
-  state.sentAt = null;
+  const { url, protocols } = socketTarget(`/v1/sessions/${id}/observe`);
+  const ws = new WebSocket(url, protocols);
+  ws.binaryType = "arraybuffer";
+  state.observer = ws;
   ws.onmessage = (event) => {
-    const receivedAt = performance.now();
     if (event.data instanceof ArrayBuffer) {
       const header = new DataView(event.data);
       const n = header.getUint32(8, true);
@@ -280,7 +248,7 @@ function observe(id) {
       $("stop").disabled = false;
       return say(`watching session ${id} (${message.ready.model} v${message.ready.version}), read-only`);
     }
-    onServerMessage(message, receivedAt);
+    onServerMessage(message);
   };
   ws.onclose = (event) => finish(event.code === 1000 ? null : `observer closed (${event.code}) ${event.reason}`);
 }
@@ -383,9 +351,13 @@ function drawPlot() {
   g.fillText("knee angle", width - 70, 18 + 16 * state.ready.horizons_ms.length);
 }
 
+let plotDrawnAt = 0;
 let statsDrawnAt = 0;
 function frame(now) {
-  drawPlot();
+  if (now - plotDrawnAt >= PLOT_EVERY_MS) {
+    drawPlot();
+    plotDrawnAt = now;
+  }
   if (now - statsDrawnAt > STATS_EVERY_MS) {
     drawStats();
     statsDrawnAt = now;
