@@ -17,13 +17,13 @@ from pydantic import ValidationError
 
 from kneecast.protocol import (
     ClientMessage, Error, Frames, Gap, Latency, Prediction, ProtocolError, Ready, SessionInfo, Start, Warming,
-    decode_binary_frames, encode_binary_frames,
+    decode_binary_frames,
 )  # fmt: skip
 
 from .auth import UNAUTHORIZED, websocket_subprotocol, websocket_token_ok
 from .engine import WindowContext, WorkItem
 from .frames import FrameBuffer
-from .observers import Observer
+from .observers import Mirrored, Observer
 from .runtime import ModelRuntime, Runtime
 from .slots import StreamSlot
 from .tensors import check_finite, decode_json_frames
@@ -74,7 +74,7 @@ class Session:
             except Exception:  # the client went away mid-send; the receive loop sees the disconnect
                 self.closed = True
 
-    def mirror(self, message: str | bytes) -> None:
+    def mirror(self, message: Mirrored) -> None:
         for observer in self.observers:
             observer.offer(message)
 
@@ -177,8 +177,7 @@ class Session:
         check_finite(frames, self.channels, seq)
         self.served.metrics.frames.inc(len(frames))
         self.frames_received += len(frames)
-        if self.observers:
-            self.mirror(encode_binary_frames(seq, frames))
+        self.mirror((seq, frames))  # not copied: nothing writes into a decoded message's frames
         result = self.buffer.append(seq, frames)
         if result.gap is not None:
             action, expected, count = result.gap

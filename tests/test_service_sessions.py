@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import struct
 import time
 import urllib.error
 import urllib.request
@@ -17,7 +18,7 @@ from prometheus_client import CollectorRegistry, Counter
 from kneecast.gait.synth import generate_trials
 from kneecast.protocol import encode_binary_frames
 from kneecast.service.background import BackgroundServer
-from kneecast.service.observers import OUTBOX, Observer
+from kneecast.service.observers import OUTBOX, Observer, frame_runs
 from kneecast.service.settings import Settings
 
 REPO = Path(__file__).resolve().parent.parent
@@ -107,14 +108,18 @@ def test_observer_mirrors_frames_and_forecasts_and_closes_with_its_session(serve
         mirrored = []
         with pytest.raises(websockets.ConnectionClosedOK):
             while True:
-                mirrored.append(await recv(observer))
+                mirrored.append(await asyncio.wait_for(observer.recv(), TIMEOUT))  # raw: text messages are JSON lines
         return ready, observing, replies, mirrored, observer.close_code
 
     ready, observing, replies, mirrored, close_code = asyncio.run(run())
     assert observing == {"type": "observing", "session": ready["session"], "target": "knee_sagittal", "ready": ready}
     binary = [m for m in mirrored if isinstance(m, bytes)]
-    assert binary == [encode_binary_frames(seq, frames[seq : seq + 10]) for seq in range(0, len(frames), 10)]
-    assert [m for m in mirrored if not isinstance(m, bytes)] == replies  # warming, then every prediction, as sent
+    assert len(binary) < len(frames) // 10  # frames messages merged per flush
+    seqs = [struct.unpack_from("<QI", m) for m in binary]
+    assert [seq for seq, _ in seqs] == list(np.cumsum([0] + [n for _, n in seqs[:-1]]))  # contiguous runs, in order
+    assert b"".join(m[12:] for m in binary) == np.ascontiguousarray(frames, "<f4").tobytes()  # every frame, client order
+    lines = [json.loads(line) for m in mirrored if isinstance(m, str) for line in m.split("\n")]
+    assert lines == replies  # warming, then every prediction, as sent
     assert sum(r["type"] == "prediction" for r in replies) == (len(frames) - 128) // 10 + 1
     assert close_code == 1000
 
@@ -152,3 +157,9 @@ def test_a_full_outbox_drops_its_oldest_messages_and_counts_them():
     for i in range(OUTBOX + 7):
         observer.offer(f"m{i}")
     assert len(observer.outbox) == OUTBOX and observer.outbox[0] == "m7" and dropped._value.get() == 7
+
+
+def test_frame_runs_merge_contiguous_messages_only():
+    a, b, c = (np.full((n, 2), v, np.float32) for n, v in ((3, 1), (2, 2), (4, 3)))
+    runs = frame_runs([(10, a), (13, b), (20, c)])  # 15..19 missing: a new run
+    assert [(seq, block.tolist()) for seq, block in runs] == [(10, np.concatenate([a, b]).tolist()), (20, c.tolist())]

@@ -240,15 +240,18 @@ function observe(id) {
       const n = header.getUint32(8, true);
       return ingestFrames(Number(header.getBigUint64(0, true)), new Float32Array(event.data, 12), n);
     }
-    const message = JSON.parse(event.data);
-    if (message.type === "observing") {
-      resetSeries(message.ready, 60 * message.ready.sample_rate_hz, null);
-      state.kneeIndex = message.ready.channels.indexOf(message.target);
-      state.mode = "observing";
-      $("stop").disabled = false;
-      return say(`watching session ${id} (${message.ready.model} v${message.ready.version}), read-only`);
+    for (const line of event.data.split("\n")) { // an observer's text messages are JSON lines (PROTOCOL §5)
+      const message = JSON.parse(line);
+      if (message.type === "observing") {
+        resetSeries(message.ready, 60 * message.ready.sample_rate_hz, null);
+        state.kneeIndex = message.ready.channels.indexOf(message.target);
+        state.mode = "observing";
+        $("stop").disabled = false;
+        say(`watching session ${id} (${message.ready.model} v${message.ready.version}), read-only`);
+      } else {
+        onServerMessage(message);
+      }
     }
-    onServerMessage(message);
   };
   ws.onclose = (event) => finish(event.code === 1000 ? null : `observer closed (${event.code}) ${event.reason}`);
 }
