@@ -3,15 +3,15 @@
 Every model maps a NORMALISED input window [B, seq_len, C] to the NORMALISED future of the target
 channel [B, pred_len]. Models that need a decoder input build it from the window themselves (its last
 label_len frames followed by pred_len zeros), so training, evaluation and ONNX export treat every
-architecture alike. Builders are imported lazily so listing the zoo stays cheap.
+architecture alike. Builders are imported lazily so listing the zoo stays cheap; the models import
+`training.models.config`, never the zoo, so there is no import cycle between them.
 """
 
 from __future__ import annotations
 
 import importlib
-from dataclasses import dataclass, fields, replace
 
-from kneecast.gait.windows import WindowSpec
+from kneecast.training.models.config import ModelShape
 
 # name -> "module:builder". A builder is `build_x(shape: ModelShape, preset="compact", **overrides)
 # -> torch.nn.Module`; the module exposes `.config` (a dataclass whose fields the overrides replace).
@@ -34,34 +34,6 @@ ARCHITECTURES: dict[str, str] = {
 }
 ABLATIONS = ("focalgatednet", "focalgatednet-dcf-only", "focalgatednet-glu-only", "transformer")
 FLOORS = ("persistence", "constant-velocity")
-
-
-@dataclass(frozen=True)
-class ModelShape:
-    """What a model must know about the data: window lengths and which channel is the target."""
-
-    spec: WindowSpec
-    n_channels: int
-    target_index: int
-
-
-# Sizes that no architecture scales: the parameter-free floors and the single-size linear models.
-UNSIZED_PRESETS = {"compact": {}, "paper": {}}
-
-
-def make_config(config_cls, shape: ModelShape, presets: dict, preset: str, overrides: dict, **fixed):
-    """A model config from the window shape (the fields the config declares), a named preset and field
-    overrides, with errors that name the unknown preset or field."""
-    if preset not in presets:
-        raise ValueError(f"unknown preset {preset!r} for {config_cls.__name__}; known: {', '.join(presets)}")
-    known = {f.name for f in fields(config_cls)}
-    unknown = sorted(set(overrides) - known)
-    if unknown:
-        raise ValueError(f"unknown {config_cls.__name__} field(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
-    from_shape = dict(seq_len=shape.spec.seq_len, label_len=shape.spec.label_len, pred_len=shape.spec.pred_len,
-                      n_channels=shape.n_channels, target_index=shape.target_index)
-    config = config_cls(**{k: v for k, v in from_shape.items() if k in known}, **fixed, **presets[preset])
-    return replace(config, **overrides)
 
 
 def build(name: str, shape: ModelShape, preset: str = "compact", **overrides):

@@ -21,7 +21,7 @@ from torch import nn
 from kneecast.training.models.layers import (
     DataEmbedding, EncoderDecoderConfig, FeedForward, MultiHeadAttention, circular_pad, decoder_input,
 )
-from kneecast.training.zoo import ModelShape, make_config
+from kneecast.training.models.config import ModelShape, make_config
 
 
 @dataclass(frozen=True)

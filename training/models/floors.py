@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from kneecast.training.zoo import UNSIZED_PRESETS, ModelShape, make_config
+from kneecast.training.models.config import UNSIZED_PRESETS, ModelShape, make_config
 
 
 @dataclass(frozen=True)

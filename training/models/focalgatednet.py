@@ -18,7 +18,7 @@ from kneecast.training.models.layers import (
     DataEmbedding, DecoderLayer, EncoderDecoderConfig, EncoderLayer, FeedForward, FullAttention, MultiHeadAttention,
     causal_mask, decoder_input, merge_heads, split_heads,
 )
-from kneecast.training.zoo import ModelShape, make_config
+from kneecast.training.models.config import ModelShape, make_config
 
 
 @dataclass(frozen=True)

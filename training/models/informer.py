@@ -20,7 +20,7 @@ from kneecast.training.models.layers import (
     DataEmbedding, DecoderLayer, EncoderDecoderConfig, EncoderLayer, FeedForward, FullAttention,
     MultiHeadAttention, circular_pad, decoder_input,
 )
-from kneecast.training.zoo import ModelShape, make_config
+from kneecast.training.models.config import ModelShape, make_config
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from kneecast.training.zoo import UNSIZED_PRESETS, ModelShape, make_config
+from kneecast.training.models.config import UNSIZED_PRESETS, ModelShape, make_config
 
 
 @dataclass(frozen=True)

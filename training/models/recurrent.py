@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from kneecast.training.zoo import ModelShape, make_config
+from kneecast.training.models.config import ModelShape, make_config
 
 
 @dataclass(frozen=True)
