@@ -2,8 +2,8 @@
 
 Nothing is written that was not checked: the fp32 graph must match PyTorch eager on real evaluation
 windows within `tolerance_deg` or the export fails; the int8 variant's accuracy cost is measured on the
-same windows against the true future and recorded; the manifest is validated by the service's own
-loader code before it is written.
+same windows against the true future and recorded; the manifest is the typed model the service loads
+through, validated before it is written.
 """
 
 from __future__ import annotations
@@ -14,9 +14,10 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
-from kneecast.export.manifest import REPORT_HORIZONS_MS, build_manifest, write_manifest
+from kneecast.export.manifest import build_manifest, write_manifest
 from kneecast.export.onnx_export import DEFAULT_OPSET, RawUnitsModel, eager_forecast, export_onnx, onnx_forecast
 from kneecast.export.quantize import accuracy_delta, quantize_int8
+from kneecast.training.evaluate import fitting_horizons
 
 FP32_FILE = "model.onnx"
 INT8_FILE = "model.int8.onnx"
@@ -73,7 +74,8 @@ def export_checkpoint(
     min_parity_windows: int = MIN_PARITY_WINDOWS,
     recipe: dict | None = None,
 ) -> dict:
-    """Export `checkpoint` (training.checkpoint.Checkpoint) into `out_dir`; returns the manifest.
+    """Export `checkpoint` (training.checkpoint.Checkpoint) into `out_dir`; returns the manifest as written
+    (JSON-ready data).
 
     `version` defaults to `out_dir`'s name (models/<name>/<version>/), `name` to the architecture;
     `recipe` (how to rebuild this artifact) is recorded in the manifest when given."""
@@ -121,7 +123,7 @@ def export_checkpoint(
         quantization = quantize_int8(fp32_path, int8_path, int8_method, windows.calibration)
         int8_session = ort.InferenceSession(str(int8_path), options, providers=["CPUExecutionProvider"])
         horizons = [(k + 1) * 1000.0 / schema.sample_rate_hz for k in range(spec.pred_len)]
-        report = [h for h in REPORT_HORIZONS_MS if h <= horizons[-1] + 1e-9]
+        report = fitting_horizons(spec.pred_len, schema.sample_rate_hz)
         quantization["accuracy"] = accuracy_delta(fp32, onnx_forecast(int8_session, windows.eval_windows),
                                                   windows.eval_future_deg, horizons, report)
         quantization["accuracy"]["split"] = windows.split
@@ -133,7 +135,7 @@ def export_checkpoint(
         parity=parity, exporter=exporter_info, quantization=quantization, recipe=recipe,
     )
     write_manifest(manifest, out_dir)
-    return manifest
+    return manifest.document()
 
 
 def jsonable(value):

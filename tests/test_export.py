@@ -24,7 +24,8 @@ from kneecast.export.artifact import ExportError, export_checkpoint, windows_fro
 from kneecast.export.onnx_export import eager_forecast
 from kneecast.gait.synth import generate_trials
 from kneecast.gait.windows import WindowSpec
-from kneecast.service.repository import SCHEMA_PATH, ModelRepository
+from kneecast.manifest import SCHEMA_PATH
+from kneecast.service.repository import ModelRepository
 from kneecast.training.checkpoint import Checkpoint
 from kneecast.training.data import DataConfig, build_dataset
 from kneecast.training.train import TrainConfig, train_model

@@ -10,10 +10,12 @@ import json
 import shutil
 from pathlib import Path
 
+import jsonschema
 import numpy as np
 import onnxruntime as ort
 import pytest
 
+from kneecast.manifest import SCHEMA_PATH, ManifestError, load_manifest, parse_manifest, schema_text
 from kneecast.service.repository import ModelArtifactError, ModelRepository
 
 BUNDLED = Path(__file__).resolve().parent.parent / "models" / "focalgatednet" / "1"
@@ -189,4 +191,47 @@ def test_manifest_graph_mismatch_fixed_batch(repo):
 def test_file_path_outside_the_model_folder(repo):
     edit_manifest(repo, lambda m: m["files"]["fp32"].update(path="../../elsewhere.onnx"))
     with pytest.raises(ModelArtifactError, match=r"files.fp32.path '../../elsewhere.onnx' leaves the model folder"):
+        repo.load("focalgatednet")
+
+
+# --- the typed manifest ------------------------------------------------------------------------
+
+def test_bundled_manifest_round_trips_byte_for_byte_through_the_model():
+    path = BUNDLED / "manifest.json"
+    manifest = load_manifest(path)
+    assert manifest.to_json() == path.read_text()  # what export writes for the same values: the same bytes
+    assert manifest.channels[0].rate_hz == 1000 and isinstance(manifest.channels[0].rate_hz, int)
+    assert manifest.serving is None and manifest.quantization.method == "static"
+
+
+def test_committed_json_schema_is_the_one_the_model_generates():
+    assert SCHEMA_PATH.read_text() == schema_text(), "run `python -m kneecast.manifest` to regenerate it"
+    schema = json.loads(SCHEMA_PATH.read_text())
+    jsonschema.validate(json.loads((BUNDLED / "manifest.json").read_text()), schema)
+    broken = json.loads((BUNDLED / "manifest.json").read_text()) | {"serving": {"max_bach": 4}}
+    with pytest.raises(jsonschema.ValidationError):  # the schema and the model refuse the same typo
+        jsonschema.validate(broken, schema)
+    with pytest.raises(ManifestError, match=r"invalid manifest at \$\.serving\.max_bach: Extra inputs are not permitted"):
+        parse_manifest(broken)
+
+
+def test_serving_block_and_preprocessing_are_read_and_unknown_top_level_keys_refused(repo):
+    edit_manifest(repo, lambda m: m.update(serving={"max_batch": 4, "variant": "int8"},
+                                           preprocessing=[{"kind": "envelope", "channels": ["rectusfemoris"]}]))
+    model = repo.load("focalgatednet")
+    assert (model.serving.max_batch, model.serving.variant, model.serving.inference_workers) == (4, "int8", None)
+    assert model.manifest.preprocessing == [{"kind": "envelope", "channels": ["rectusfemoris"]}]
+    assert model.document()["serving"] == {"max_batch": 4, "variant": "int8"}
+    assert model.channels[0] == {"name": "gastrocmed", "group": "emg", "unit": "mV", "rate_hz": 1000, "note": "band-pass 20-400 Hz"}
+    edit_manifest(repo, lambda m: m.update(serving={"max_batch": 0}))
+    with pytest.raises(ModelArtifactError, match=r"manifest.json: invalid manifest at \$\.serving\.max_batch: .*greater than or equal to 1"):
+        repo.load("focalgatednet")
+    edit_manifest(repo, lambda m: m.pop("serving") and m.update(servign={"max_batch": 4}))
+    with pytest.raises(ModelArtifactError, match=r"manifest.json: invalid manifest at \$\.servign: Extra inputs are not permitted"):
+        repo.load("focalgatednet")
+
+
+def test_manifest_target_must_be_an_input_channel(repo):
+    edit_manifest(repo, lambda m: m["target"].update(channel="knee"))
+    with pytest.raises(ModelArtifactError, match=r"inconsistent manifest: target channel 'knee' is not an input channel"):
         repo.load("focalgatednet")
