@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import json
 import logging
-from dataclasses import dataclass, field, fields
+from dataclasses import MISSING, dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -44,18 +44,34 @@ class TextFormat:
             raise ValueError("give exactly one of time_column or sample_rate_hz")
 
     @classmethod
-    def load(cls, name_or_path: str | Path) -> "TextFormat":
-        """A bundled format by name (`uci_lowerlimb`) or a user's JSON file by path."""
+    def load(cls, name_or_path: str | Path, **overrides) -> "TextFormat":
+        """A bundled format by name (`uci_lowerlimb`) or a user's JSON file by path, with `overrides`
+        (e.g. the command line's schema or knee_flexion) replacing its keys. A relative `schema` path
+        inside the file is relative to the file, not to the current directory."""
         path = Path(name_or_path)
         if not path.suffix:
             path = FORMAT_DIR / f"{name_or_path}.json"
-        with open(path) as f:
-            data = json.load(f)
+        if not path.is_file():
+            bundled = sorted(p.stem for p in FORMAT_DIR.glob("*.json"))
+            raise ValueError(f"{path}: no such format file (bundled formats: {', '.join(bundled)})")
+        try:
+            data = json.loads(path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as error:
+            raise ValueError(f"{path}: format is not valid JSON ({error})") from None
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(data) - known)
         if unknown:
             raise ValueError(f"{path}: unknown format keys {unknown} (known: {sorted(known)})")
-        return cls(**data)
+        if Path(data.get("schema", "")).suffix and not Path(data["schema"]).is_absolute():
+            data["schema"] = str(path.parent / data["schema"])
+        data |= overrides
+        missing = sorted(f.name for f in fields(cls) if f.name not in data and f.default is MISSING)
+        if missing:
+            raise ValueError(f"{path}: format lacks the required keys {missing}")
+        try:
+            return cls(**data)
+        except ValueError as error:
+            raise ValueError(f"{path}: {error}") from None
 
 
 def _split(line: str, delimiter: str | None) -> list[str]:

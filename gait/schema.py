@@ -93,8 +93,15 @@ class ChannelSchema:
         path = Path(name_or_path)
         if not path.suffix:
             path = SCHEMA_DIR / f"{name_or_path}.json"
-        with open(path) as f:
-            return cls.from_dict(json.load(f))
+        if not path.is_file():
+            bundled = sorted(p.stem for p in SCHEMA_DIR.glob("*.json"))
+            raise ValueError(f"{path}: no such schema file (bundled schemas: {', '.join(bundled)})")
+        try:
+            return cls.from_dict(json.loads(path.read_text()))
+        except (json.JSONDecodeError, KeyError, TypeError) as error:
+            raise ValueError(f"{path}: not a channel schema ({type(error).__name__}: {error})") from None
+        except ValueError as error:
+            raise ValueError(f"{path}: {error}") from None
 
 
 def paper_schema() -> ChannelSchema:

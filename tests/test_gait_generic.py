@@ -118,3 +118,19 @@ def test_real_camargo_swing_segments_load_flexion_positive():
     peaks = np.array([s.target.max() for s in swings])
     assert 50.0 < np.median(peaks) < 80.0  # swing flexion peak, now positive (IK stores it negative)
     assert all(np.abs(np.diff(s.target)).max() < 20.0 for s in swings)  # cut exactly at the joins
+
+
+def test_relative_schema_path_in_a_format_resolves_against_the_format_file(tmp_path, monkeypatch):
+    rows = [f"{2 * i};{-i};0.0" for i in range(10)]
+    path, fmt = _user_files(tmp_path, rows)
+    config = json.loads(fmt.read_text())
+    fmt.write_text(json.dumps({**config, "schema": "two.json"}))  # beside the format, not the current directory
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    assert TextFormat.load(fmt).schema == str(tmp_path / "two.json")
+    assert load_text(path, fmt).schema.name == "two"
+    assert TextFormat.load(fmt, knee_flexion="positive").knee_flexion == "positive"  # a command-line override
+    fmt.write_text(json.dumps({**config, "schema": "missing.json"}))
+    with pytest.raises(ValueError, match=r"missing\.json: no such schema file \(bundled schemas: .*paper40.*\)"):
+        load_text(path, fmt)
