@@ -44,21 +44,22 @@ def build_bundled(out_dir: str | Path, recipe: Recipe = Recipe(), checkpoint_pat
 
     from kneecast.export.artifact import export_checkpoint, windows_from_dataset
     from kneecast.gait.windows import WindowSpec
-    from kneecast.training.data import DataConfig, build_dataset, load_trials
-    from kneecast.training.train import TrainConfig, train_model
+    from kneecast.training.config import DataConfig, TrainConfig
+    from kneecast.training.data import build_dataset, load_trials
+    from kneecast.training.train import train_model
 
     out_dir = Path(out_dir)
     torch.set_num_threads(recipe.torch_threads)
-    trials = load_trials(recipe.data, recipe.subjects, recipe.minutes, recipe.data_seed)
+    data = DataConfig(data=(recipe.data,), subjects=recipe.subjects, minutes=recipe.minutes, data_seed=recipe.data_seed,
+                      protocol=recipe.protocol, train_stride=recipe.train_stride, eval_stride=recipe.eval_stride)
+    trials = load_trials(data)
     spec = WindowSpec()  # the paper's contract: 128 in, label 64, 100 out
-    data = DataConfig(protocol=recipe.protocol, train_stride=recipe.train_stride, eval_stride=recipe.eval_stride)
     train = TrainConfig(epochs=recipe.epochs, lr=recipe.lr, runs=recipe.runs, seed=recipe.seed, max_train_windows=recipe.max_train_windows,
                         max_val_windows=recipe.max_val_windows, device="cpu", progress=progress)
-    source = f"{recipe.data} (subjects={recipe.subjects}, minutes={recipe.minutes}, seed={recipe.data_seed})"
     with tempfile.TemporaryDirectory() as tmp:
         checkpoint = train_model(recipe.arch, trials, spec, recipe.preset, train, data,
-                                 out_checkpoint=checkpoint_path or Path(tmp) / "checkpoint.pt", source=source)
-    dataset = build_dataset(trials, spec, data, source=source)
+                                 out_checkpoint=checkpoint_path or Path(tmp) / "checkpoint.pt")
+    dataset = build_dataset(trials, spec, data, source=data.describe())
     return export_checkpoint(
         checkpoint, out_dir, windows_from_dataset(dataset), name=recipe.arch, int8_method=recipe.int8_method,
         recipe={"command": "make model", **asdict(recipe)},

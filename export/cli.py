@@ -18,12 +18,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="dynamic (weights only) or static (activations calibrated on training windows)")
     p.add_argument("--exporter", choices=("dynamo", "torchscript"), default="dynamo")
     p.add_argument("--opset", type=int, default=18)
-    p.add_argument("--data", default=None,
-                   help="data the checkpoint was trained on, to rebuild its evaluation split: 'synthetic', a "
-                        "Camargo-layout directory or a recording file (default: the checkpoint's source)")
-    p.add_argument("--subjects", type=int, default=2, help="synthetic: subjects (as at training)")
-    p.add_argument("--minutes", type=float, default=2.0, help="synthetic: minutes of every mode (as at training)")
-    p.add_argument("--data-seed", type=int, default=0, help="synthetic: generator seed (as at training)")
+    p.add_argument("--data", nargs="+", default=None,
+                   help="where the checkpoint's recordings are now, if they moved (default: as recorded at training; "
+                        "every other data setting always comes from the checkpoint)")
     p.set_defaults(handler=_export)
 
     m = subparsers.add_parser("model", help="rebuild the bundled default model bit-for-bit",
@@ -38,23 +35,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _export(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
     from kneecast.export.artifact import export_checkpoint, windows_from_dataset
     from kneecast.training.checkpoint import Checkpoint
-    from kneecast.training.data import DataConfig, build_dataset, load_trials
 
     checkpoint = Checkpoint.load(args.checkpoint)
-    summary = checkpoint.data_summary
-    source = args.data or summary.get("source") or "synthetic"
-    trials = load_trials(source, args.subjects, args.minutes, args.data_seed)
-    # The evaluation split the checkpoint was tested on, rebuilt from its data summary.
-    protocol = summary.get("protocol", "paper")
-    subject = (summary.get("held_out") or [None])[0] if protocol == "loso" else (summary.get("subjects") or [None])[0]
-    data = DataConfig(protocol=protocol, subject=subject, train_stride=summary.get("train_stride", 1),
-                      eval_stride=summary.get("eval_stride", 1))
-    dataset = build_dataset(trials, checkpoint.spec, data, source=source)
-    if dataset.schema.names != checkpoint.schema.names:
-        raise SystemExit(f"kneecast export: --data {source!r} has channels {dataset.schema.names}, "
-                         f"the checkpoint was trained on {checkpoint.schema.names}")
+    moved = replace(checkpoint.data, data=tuple(args.data)) if args.data and checkpoint.data else None
+    try:  # the evaluation split the checkpoint was tested on, rebuilt from its data configuration
+        dataset = checkpoint.rebuild_dataset(moved)
+    except ValueError as error:
+        raise SystemExit(f"kneecast export: {args.checkpoint}: {error}") from None
     manifest = export_checkpoint(checkpoint, args.out, windows_from_dataset(dataset), name=args.name, version=args.version,
                                  int8=args.int8, int8_method=args.int8_method, exporter=args.exporter, opset=args.opset)
     _print_summary(manifest, args.out)

@@ -124,6 +124,21 @@ def test_models_follow_the_interface_and_every_parameter_learns(arch):
     assert torch.allclose(model(x[2:3]), model(x)[2:3], atol=1e-5)  # no dependence on batch neighbours
 
 
+def test_models_do_not_import_the_zoo_and_the_zoo_imports_no_model():
+    """No import cycle: each model module loads on its own, and importing the zoo loads none of them."""
+    from kneecast.training.zoo import ARCHITECTURES
+
+    modules = sorted({spec.split(":")[0] for spec in ARCHITECTURES.values()})
+    code = ("import sys, importlib\n"
+            "import kneecast.training.zoo\n"
+            "assert not [m for m in sys.modules if m.startswith('kneecast.training.models.') and m != 'kneecast.training.models.config'], sys.modules\n"
+            "del sys.modules['kneecast.training.zoo']\n"
+            f"for name in {modules!r}:\n"
+            "    importlib.import_module(name)\n"
+            "assert 'kneecast.training.zoo' not in sys.modules, 'a model imports the zoo'\n")
+    subprocess.run([sys.executable, "-c", code], cwd=ROOT, check=True, capture_output=True, text=True)
+
+
 # --- training -----------------------------------------------------------------------------------
 
 
@@ -170,7 +185,7 @@ def test_an_interrupted_training_resumes_to_the_same_weights(tmp_path):
     from kneecast.training.data import load_trials
 
     resumed = Checkpoint.load(out)
-    reference = train_model("lstm", load_trials("synthetic", subjects=1, minutes=0.2), WindowSpec(32, 16, 20),
+    reference = train_model("lstm", load_trials(DataConfig(subjects=1, minutes=0.2)), WindowSpec(32, 16, 20),
                             config=TrainConfig(epochs=3, max_train_windows=512, progress=False),
                             data=DataConfig(train_stride=10, eval_stride=200), source="synthetic")
     assert resumed.data_summary["training"]["runs"][0]["epochs"] == 3

@@ -52,7 +52,7 @@ def test_tiny_experiment_writes_every_table_figure_and_number(tmp_path):
 @pytest.mark.skipif(not UCI.exists(), reason="real UCI recording not present")
 def test_real_uci_recording_trains_through_the_same_command(tmp_path):
     out = tmp_path / "uci"
-    kneecast("experiment", "--tiny", "--data", str(UCI), "--archs", "nlinear,persistence,constant-velocity",
+    kneecast("experiment", "--tiny", "--data", str(UCI), "--format", "uci_lowerlimb", "--archs", "nlinear,persistence,constant-velocity",
              "--out", str(out))
     results = json.loads((out / "results.json").read_text())
     assert results["schema"] == "uci4emg" and results["data"]["windows"]["test"] > 0

@@ -2,7 +2,8 @@
 
 A checkpoint holds the architecture name, preset and config overrides (enough to rebuild the module
 through the zoo), the weights, the normaliser fitted on training frames, the channel schema, the window
-spec, a summary of the training data and the evaluation metrics.
+spec, the data configuration it was trained on (enough to rebuild its test split), a summary of the
+training data and the evaluation metrics.
 """
 
 from __future__ import annotations
@@ -14,7 +15,9 @@ import torch
 
 from kneecast.gait.schema import ChannelSchema
 from kneecast.gait.windows import Normalizer, WindowSpec
-from kneecast.training.zoo import ModelShape, build
+from kneecast.training.config import DataConfig
+from kneecast.training.models.config import ModelShape
+from kneecast.training.zoo import build
 
 
 @dataclass
@@ -28,6 +31,7 @@ class Checkpoint:
     state_dict: dict
     data_summary: dict = field(default_factory=dict)  # source, subjects, windows per split, seed
     metrics: dict = field(default_factory=dict)  # evaluation figures per horizon (degrees)
+    data: DataConfig | None = None  # the data it was trained on; None in checkpoints written before it was kept
 
     @property
     def shape(self) -> ModelShape:
@@ -38,6 +42,21 @@ class Checkpoint:
         model = build(self.arch, self.shape, preset=self.preset, **self.overrides)
         model.load_state_dict(self.state_dict)
         return model.eval()
+
+    def rebuild_dataset(self, data: DataConfig | None = None):
+        """The training.data.Dataset this model was trained and tested on, rebuilt from the recorded data
+        configuration (`data` replaces it, e.g. with the recordings' new location)."""
+        from kneecast.training.data import build_dataset, load_trials
+
+        data = data or self.data
+        if data is None:
+            raise ValueError("this checkpoint records no data configuration (it predates kneecast keeping one); "
+                             "retrain it with `kneecast train`")
+        dataset = build_dataset(load_trials(data), self.spec, data, source=self.data_summary.get("source", data.describe()))
+        if dataset.schema.names != self.schema.names:
+            raise ValueError(f"data {data.describe()!r} has channels {dataset.schema.names}, "
+                             f"the checkpoint was trained on {self.schema.names}")
+        return dataset
 
     def save(self, path: str | Path) -> None:
         payload = {
@@ -51,6 +70,7 @@ class Checkpoint:
             "state_dict": self.state_dict,
             "data_summary": self.data_summary,
             "metrics": self.metrics,
+            "data": asdict(self.data) if self.data is not None else None,
         }
         Path(path).parent.mkdir(parents=True, exist_ok=True)
         torch.save(payload, path)
@@ -70,4 +90,5 @@ class Checkpoint:
             state_dict=payload["state_dict"],
             data_summary=payload["data_summary"],
             metrics=payload["metrics"],
+            data=DataConfig(**payload["data"]) if payload.get("data") else None,
         )

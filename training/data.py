@@ -13,22 +13,10 @@ from pathlib import Path
 
 import numpy as np
 
-from kneecast.gait.schema import ChannelSchema
+from kneecast.gait.schema import KNEE_FLEXION_POSITIVE, ChannelSchema
 from kneecast.gait.windows import Normalizer, Split, WindowSet, WindowSpec, chronological_split, leave_one_subject_out
-from kneecast.training.zoo import ModelShape
-
-PROTOCOLS = ("paper", "loso")
-
-
-@dataclass(frozen=True)
-class DataConfig:
-    protocol: str = "paper"  # "paper": one subject, chronological split; "loso": hold one subject out
-    subject: str | None = None  # paper: the subject used (default: the first); loso: the one held out
-    train_frac: float = 0.8  # paper protocol: first 80% of each trial trains, last 20% tests
-    val_frac: float = 0.1  # validation: this fraction of each trial, taken from the end of train
-    train_stride: int = 1  # frames between training windows (a reduction knob: 1 = every window)
-    eval_stride: int = 1  # frames between validation/test windows
-
+from kneecast.training.config import PROTOCOLS, DataConfig
+from kneecast.training.models.config import ModelShape
 
 @dataclass
 class Dataset:
@@ -110,20 +98,65 @@ def build_dataset(trials: list, spec: WindowSpec, config: DataConfig = DataConfi
     return Dataset(schema, replace(spec, stride=1), normalizer, sets["train"], sets["val"], sets["test"], summary)
 
 
-def load_trials(source: str, subjects: int = 2, minutes: float = 2.0, seed: int = 0) -> list:
-    """Trials from `source`: "synthetic" (the fixed-seed generator: `subjects` x `minutes` of every
-    mode), a Camargo-layout directory, or a generic recording file (the UCI lower-limb format)."""
-    if source == "synthetic":
+TEXT_SUFFIXES = (".txt", ".csv", ".tsv", ".dat")
+
+
+def load_trials(config: DataConfig = DataConfig()) -> list:
+    """The trials `config.data` names: "synthetic" (the fixed-seed generator: `subjects` x `minutes` of
+    every mode), or any mix of recording files and directories (a Camargo-layout tree, a folder of C3D
+    files, or a folder of delimited-text files of `config.format`)."""
+    schema = ChannelSchema.load(config.schema) if config.schema else None
+    if config.synthetic:
         from kneecast.gait.synth import generate_trials
 
-        return generate_trials(subjects=subjects, minutes=minutes, seed=seed)
-    path = Path(source)
-    if path.is_dir():
-        from kneecast.gait.camargo import load_camargo
+        return generate_trials(subjects=config.subjects, minutes=config.minutes, seed=config.data_seed, schema=schema)
+    if "synthetic" in config.data:
+        raise ValueError(f"--data {' '.join(config.data)}: 'synthetic' cannot be mixed with recordings")
+    trials, c3d, text = [], [], []
+    for item in map(Path, config.data):
+        if item.is_dir():
+            if any(item.glob("*.c3d")):
+                c3d += sorted(item.glob("*.c3d"))
+            elif any(p.is_dir() for p in item.iterdir()):
+                from kneecast.gait.camargo import load_camargo
 
-        return load_camargo(path)
-    if path.is_file():
-        from kneecast.gait.generic import load_uci_lowerlimb
+                trials += load_camargo(item, schema, knee_flexion=config.knee_flexion or KNEE_FLEXION_POSITIVE)
+            else:
+                found = sorted(p for p in item.iterdir() if p.suffix.lower() in TEXT_SUFFIXES)
+                if not found:
+                    raise ValueError(f"--data {item}: no recordings in it (C3D files, a Camargo-layout tree, or "
+                                     f"text files ending {', '.join(TEXT_SUFFIXES)})")
+                text += found
+        elif item.is_file():
+            (c3d if item.suffix.lower() == ".c3d" else text).append(item)
+        else:
+            raise ValueError(f"--data {item}: no such file or directory (nor 'synthetic')")
+    if c3d:
+        trials += _load_c3d(c3d, schema, config)
+    if text:
+        trials += _load_text_files(text, config)
+    return trials
 
-        return [load_uci_lowerlimb(path)]
-    raise ValueError(f"--data {source!r}: not 'synthetic', a Camargo-layout directory or a recording file")
+
+def _load_text_files(paths: list[Path], config: DataConfig) -> list:
+    from kneecast.gait.generic import TextFormat, load_text
+
+    if config.format is None:
+        raise ValueError(f"--data {paths[0]}: a delimited-text recording needs --format FORMAT.json (which columns "
+                         "are which channels, the rate and the knee sign; bundled: uci_lowerlimb)")
+    overrides = {k: v for k, v in (("schema", config.schema), ("knee_flexion", config.knee_flexion)) if v is not None}
+    fmt = TextFormat.load(config.format, **overrides)
+    return [load_text(path, fmt) for path in paths]
+
+
+def _load_c3d(paths: list[Path], schema: ChannelSchema | None, config: DataConfig) -> list:
+    if config.knee_flexion is not None:
+        raise ValueError(f"--data {paths[0]}: --knee-flexion applies to text and Camargo recordings; the C3D loader "
+                         "maps the file's knee angle to kneecast's convention itself")
+    try:
+        from kneecast.gait.c3d import load_c3d
+    except ModuleNotFoundError as error:
+        if error.name != "kneecast.gait.c3d":
+            raise ValueError(f"--data {paths[0]}: reading C3D files needs the {error.name!r} package") from None
+        raise ValueError(f"--data {paths[0]}: this kneecast has no C3D loader (kneecast.gait.c3d)") from None
+    return load_c3d(paths, schema=schema)

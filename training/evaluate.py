@@ -1,6 +1,8 @@
 """Metrics in degrees on the knee, per horizon, and batch-1 inference time.
 
-Horizons follow the paper (1, 20, 40, 60, 80, 100 ms). Each is reported two ways: averaged over
+Horizons follow the paper (1, 20, 40, 60, 80, 100 ms), as many as land on a whole output step of the
+recording's clock, and always the first step: at 100 Hz they are 10, 20, 40, 60, 80 and 100 ms (1 ms
+is no step there), at 200 Hz 5, 20, ... ms. Each is reported two ways: averaged over
 forecast steps 1..h (the thuml convention the paper's code uses: the metric over the whole predicted
 segment up to h) and at step h alone (what a controller that needs "the angle h ms from now" gets).
 
@@ -11,6 +13,7 @@ MAPE is a fraction, as in the paper's tables. Knee angles cross zero near full e
 
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
@@ -53,7 +56,12 @@ def metrics(pred: np.ndarray, true: np.ndarray, mape_floor: float = MAPE_FLOOR_D
 
 
 def horizon_steps(horizon_ms: float, sample_rate_hz: float) -> int:
-    return max(1, int(round(horizon_ms * sample_rate_hz / 1000.0)))
+    """The output step (1-based) that forecasts `horizon_ms` ahead; the horizon must be a whole step."""
+    steps = horizon_ms * sample_rate_hz / 1000.0
+    if round(steps) < 1 or not math.isclose(steps, round(steps), rel_tol=1e-6):
+        raise ValueError(f"horizon {horizon_ms} ms is not a whole output step at {sample_rate_hz:g} Hz "
+                         f"(one step is {1000.0 / sample_rate_hz:g} ms)")
+    return int(round(steps))
 
 
 def horizon_metrics(pred_deg: np.ndarray, true_deg: np.ndarray, sample_rate_hz: float,
@@ -86,8 +94,16 @@ def inference_time_ms(model: torch.nn.Module, seq_len: int, n_channels: int, run
 
 
 def fitting_horizons(pred_len: int, sample_rate_hz: float, horizons_ms=HORIZONS_MS) -> list:
-    """The paper's horizons that a forecast of `pred_len` steps reaches."""
-    return [h for h in horizons_ms if horizon_steps(h, sample_rate_hz) <= pred_len]
+    """The horizons (ms) reported for a forecast of `pred_len` steps at `sample_rate_hz`: the first
+    step's, then those of `horizons_ms` that fall on a whole step within reach."""
+    first = 1000.0 / sample_rate_hz
+    first = int(first) if first.is_integer() else round(first, 6)
+    fitting = []
+    for h in (first, *horizons_ms):
+        steps = h * sample_rate_hz / 1000.0
+        if 1 <= round(steps) <= pred_len and math.isclose(steps, round(steps), rel_tol=1e-6) and h not in fitting:
+            fitting.append(h)
+    return sorted(fitting)
 
 
 def evaluate(model: torch.nn.Module, dataset, split: str = "test", horizons_ms=None, limit: int | None = None,

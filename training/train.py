@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -27,26 +27,10 @@ from tqdm import tqdm
 
 from kneecast.gait.windows import WindowSpec
 from kneecast.training.checkpoint import Checkpoint
-from kneecast.training.data import DataConfig, Dataset, build_dataset
+from kneecast.training.config import DataConfig, TrainConfig
+from kneecast.training.data import Dataset, build_dataset
 from kneecast.training.evaluate import evaluate, predict
 from kneecast.training.zoo import build
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    epochs: int = 10
-    lr: float = 1e-4
-    lr_decay: float = 0.5  # multiplies the learning rate after every epoch
-    patience: int = 3  # epochs without validation improvement before stopping
-    batch_size: int = 32
-    runs: int = 1  # independent seeds; the best by validation loss is kept (paper: 10)
-    seed: int = 0
-    max_train_windows: int | None = None  # per epoch, a fresh random subset of this many (None: all)
-    max_val_windows: int | None = None  # a fixed evenly spaced subset for validation (None: all)
-    device: str = "auto"  # "auto": CUDA when present, else CPU
-    bf16: bool = False  # bf16 autocast (CPU AMX or GPU); off by default, keep only if metrics hold
-    progress: bool = True  # tqdm bar with loss and windows/s
-    overrides: dict = field(default_factory=dict)  # model config overrides (passed to the builder)
 
 
 def resolve_device(device: str) -> str:
@@ -164,11 +148,12 @@ def fit(arch: str, dataset: Dataset, preset: str = "compact", config: TrainConfi
 
 def train_model(arch: str, trials: list, spec: WindowSpec = WindowSpec(), preset: str = "compact",
                 config: TrainConfig = TrainConfig(), data: DataConfig = DataConfig(),
-                out_checkpoint: str | Path | None = None, source: str = "",
+                out_checkpoint: str | Path | None = None, source: str | None = None,
                 eval_limit: int | None = None) -> Checkpoint:
-    """Split and normalise `trials`, train `arch`, evaluate on the test split (degrees, every paper
-    horizon), and return (and save, when `out_checkpoint` is given) the Checkpoint export reads."""
-    dataset = build_dataset(trials, spec, data, source=source)
+    """Split and normalise `trials` (loaded by `data`, which the checkpoint records), train `arch`,
+    evaluate on the test split (degrees, every paper horizon), and return (and save, when
+    `out_checkpoint` is given) the Checkpoint export reads. `source` defaults to `data.describe()`."""
+    dataset = build_dataset(trials, spec, data, source=data.describe() if source is None else source)
     state_path = Path(str(out_checkpoint) + ".state") if out_checkpoint else None
     model, log = fit(arch, dataset, preset, config, state_path)
     test_metrics, _, _ = evaluate(model, dataset, "test", limit=eval_limit)
@@ -176,7 +161,7 @@ def train_model(arch: str, trials: list, spec: WindowSpec = WindowSpec(), preset
         arch=arch, preset=preset, overrides=dict(config.overrides), schema=dataset.schema, spec=dataset.spec,
         normalizer=dataset.normalizer, state_dict=model.state_dict(),
         data_summary=dataset.summary | {"seed": config.seed, "runs": config.runs, "training": log},
-        metrics={"test": test_metrics},
+        metrics={"test": test_metrics}, data=data,
     )
     if out_checkpoint:
         checkpoint.save(out_checkpoint)

@@ -1,0 +1,196 @@
+"""What a training run is made of, as dataclasses, and the command-line flags generated from them.
+
+`kneecast train` and `kneecast experiment` take one flag per field (`max_train_windows` becomes
+`--max-train-windows`, a bool `progress` becomes `--progress/--no-progress`), so every default lives in
+one place: the dataclass. A checkpoint records its `DataConfig`, which is all that `kneecast export`
+needs to rebuild the exact windows the model was tested on. Torch-free: building the command line
+never imports torch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import types
+import typing
+from dataclasses import dataclass, field, fields, replace
+
+from kneecast.gait.windows import WindowSpec
+from kneecast.training.zoo import ARCHITECTURES
+
+PROTOCOLS = ("paper", "loso")
+KNEE_FLEXION = ("positive", "negative")
+
+
+def option(default, help: str, **argparse_kwargs):
+    """A dataclass field with the help text (and argparse extras such as `choices`) of its flag."""
+    return field(default=default, metadata={"help": help, **argparse_kwargs})
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """Which recordings, how to read them and how to split them: enough to rebuild every window."""
+
+    data: tuple[str, ...] = option(("synthetic",), "'synthetic' (the fixed-seed benchmark), recording files, or "
+                                   "directories: Camargo layout, C3D files, or text files of one --format")
+    format: str | None = option(None, "delimited-text format: a FORMAT.json file or a bundled name (uci_lowerlimb)")
+    schema: str | None = option(None, "channel schema: a SCHEMA.json file or a bundled name (paper40, uci4emg, ...); "
+                                "default: the format's, or paper40")
+    knee_flexion: str | None = option(None, "sign of knee flexion in the recordings (default: the format's; "
+                                      "Camargo: positive)", choices=KNEE_FLEXION)
+    subjects: int = option(2, "synthetic: subjects to generate")
+    minutes: float = option(2.0, "synthetic: minutes of every mode per subject")
+    data_seed: int = option(0, "synthetic: generator seed")
+    protocol: str = option("paper", "paper: one subject, chronological split; loso: leave one subject out",
+                           choices=PROTOCOLS)
+    subject: str | None = option(None, "paper: the subject used (default: the first); loso: the one held out "
+                                 "(default: the last)")
+    train_frac: float = option(0.8, "paper protocol: the first fraction of each trial trains, the rest tests")
+    val_frac: float = option(0.1, "validation: this fraction of each trial, taken from the end of train")
+    train_stride: int = option(1, "frames between training windows (1: every window)")
+    eval_stride: int = option(1, "frames between validation/test windows")
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "data", tuple(self.data))  # a checkpoint or JSON may hand back a list
+
+    @property
+    def synthetic(self) -> bool:
+        return self.data == ("synthetic",)
+
+    def describe(self) -> str:
+        """The data source in words (a checkpoint's and a manifest's `training_data.source`)."""
+        if self.synthetic:
+            return f"synthetic (subjects={self.subjects}, minutes={self.minutes}, seed={self.data_seed})"
+        return ", ".join(self.data)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    epochs: int = option(10, "at most this many epochs")
+    lr: float = option(1e-4, "initial learning rate (paper: 1e-4)")
+    lr_decay: float = option(0.5, "multiplies the learning rate after every epoch")
+    patience: int = option(3, "epochs without validation improvement before stopping")
+    batch_size: int = option(32, "windows per step")
+    runs: int = option(1, "independent seeds; the best by validation loss is kept (paper: 10)")
+    seed: int = option(0, "training seed")
+    max_train_windows: int | None = option(None, "a fresh random subset of this many windows per epoch (default: all)")
+    max_val_windows: int | None = option(None, "a fixed evenly spaced subset for validation (default: all)")
+    device: str = option("auto", "auto (CUDA when present) | cpu | cuda")
+    bf16: bool = option(False, "bf16 autocast (CPU AMX or GPU); keep only if metrics hold")
+    progress: bool = option(True, "progress bar with loss and windows/s")
+    overrides: dict = field(default_factory=dict)  # model config overrides (passed to the builder); no flag
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    data_config: DataConfig = DataConfig(train_stride=10, eval_stride=25)
+    spec: WindowSpec = WindowSpec(128, 64, 100)
+    preset: str = option("compact", "model size preset: compact | paper")
+    archs: tuple[str, ...] = option(tuple(ARCHITECTURES), "architectures to compare (space- or comma-separated)",
+                                    separator=",")
+    train: TrainConfig = TrainConfig(epochs=4, runs=1, max_train_windows=3200, max_val_windows=512)
+    test_windows: int | None = option(2000, "evenly spaced test windows evaluated (default: all)")
+    timing_runs: int = option(200, "batch-1 forward passes timed per model")
+    threads: int | None = option(None, "torch intra-op threads (default: torch's choice)")
+    plot_seconds: float = option(1.5, "length of the predicted-vs-true stretch in the figure")
+
+    @classmethod
+    def tiny(cls) -> "ExperimentConfig":
+        """Seconds on 2 cores: for the test suite and a smoke check, not for conclusions."""
+        return cls(data_config=DataConfig(subjects=1, minutes=0.1, train_stride=20, eval_stride=50),
+                   spec=WindowSpec(32, 16, 100),
+                   train=TrainConfig(epochs=1, max_train_windows=64, max_val_windows=64, progress=False),
+                   test_windows=64, timing_runs=5, plot_seconds=0.5, threads=1)
+
+    def with_(self, **changes) -> "ExperimentConfig":
+        """A copy with fields changed by name: its own, or those of its data, window or training config."""
+        for name in ("data_config", "spec", "train"):
+            nested = getattr(self, name)
+            mine = {k: changes.pop(k) for k in [f.name for f in fields(nested)] if k in changes}
+            changes[name] = replace(nested, **mine)
+        if "archs" in changes:
+            changes["archs"] = tuple(changes["archs"])
+        return replace(self, **changes)
+
+    def reductions(self, dataset) -> list[str]:
+        """What this run does differently from the paper's experiment on `dataset` (a training.data.Dataset), in words."""
+        out = []
+        if self.preset != "paper":
+            out.append(f"`{self.preset}` preset instead of the paper's sizes (d_model 512, 8 heads, 3+2 layers, d_ff 2048)")
+        out.append("one model per architecture trained at pred_len 100 and evaluated at every horizon "
+                   "(the paper trained one model per horizon)")
+        t, d = self.train, self.data_config
+        if t.runs < 10:
+            out.append(f"{t.runs} run(s) per model instead of 10 (best by validation)")
+        if t.epochs < 10:
+            out.append(f"at most {t.epochs} epoch(s) instead of 10 (the learning rate halves every epoch, so the "
+                       f"skipped epochs {t.epochs + 1}-10 would add {100 * sum(0.5**e for e in range(t.epochs, 10)) / sum(0.5**e for e in range(10)):.0f}% "
+                       "of the paper's summed learning rate)")
+        if d.train_stride > 1:
+            out.append(f"training windows every {d.train_stride} frames instead of every frame")
+        if t.max_train_windows is not None:
+            out.append(f"{t.max_train_windows} random training windows per epoch "
+                       f"(of {dataset.summary['windows']['train']} at that stride)")
+        if t.max_val_windows is not None:
+            out.append(f"validation on {t.max_val_windows} evenly spaced windows")
+        if d.eval_stride > 1 or self.test_windows is not None:
+            out.append(f"test windows every {d.eval_stride} frames"
+                       + (f", {self.test_windows} of them evenly spaced" if self.test_windows else ""))
+        if dataset.schema.n_channels != 40:
+            out.append(f"{dataset.schema.n_channels} input channels ({', '.join(dataset.schema.names)}) instead of the paper's 40")
+        if d.synthetic:
+            out.append(f"synthetic gait (kneecast synth: {d.subjects} subjects x {d.minutes} min of every mode, "
+                       f"seed {d.data_seed}) instead of the Camargo recordings")
+        return out
+
+
+# --- flags ----------------------------------------------------------------------------------------
+
+def add_flags(parser: argparse.ArgumentParser, config, skip: tuple[str, ...] = (), helps: dict | None = None) -> None:
+    """One `--flag` per init field of dataclass instance `config` (whose values the help shows as the
+    defaults); nested dataclasses, dicts and `skip` get none. A flag not given leaves its field alone."""
+    hints = typing.get_type_hints(type(config))
+    for f in fields(config):
+        kind = _without_none(hints[f.name])
+        if f.name in skip or not f.init or not (kind in (int, float, str, bool) or typing.get_origin(kind) is tuple):
+            continue
+        meta = dict(f.metadata)
+        meta.pop("separator", None)
+        help_text = meta.pop("help", (helps or {}).get(f.name, ""))
+        if "default" not in help_text:
+            help_text = f"{help_text} (default: {_shown(getattr(config, f.name))})"
+        kwargs = dict(default=argparse.SUPPRESS, help=help_text, **meta)
+        if kind is bool:
+            kwargs["action"] = argparse.BooleanOptionalAction
+        elif typing.get_origin(kind) is tuple:
+            kwargs.update(nargs="+", type=typing.get_args(kind)[0])
+        else:
+            kwargs["type"] = kind
+        parser.add_argument("--" + f.name.replace("_", "-"), dest=f.name, **kwargs)
+
+
+def given(args: argparse.Namespace, config_cls) -> dict:
+    """The fields of `config_cls` set on the command line, as keyword arguments for `replace`."""
+    out = {}
+    for f in fields(config_cls):
+        if hasattr(args, f.name):
+            value = getattr(args, f.name)
+            separator = f.metadata.get("separator")
+            if separator:
+                value = tuple(part for item in value for part in item.split(separator) if part)
+            out[f.name] = tuple(value) if isinstance(value, list) else value
+    return out
+
+
+def _without_none(kind):
+    """`int | None` -> int; other types unchanged."""
+    if typing.get_origin(kind) in (typing.Union, types.UnionType):
+        return next(a for a in typing.get_args(kind) if a is not type(None))
+    return kind
+
+
+def _shown(value) -> str:
+    if value is None:
+        return "none"
+    if isinstance(value, tuple):
+        return " ".join(map(str, value)) if len(value) <= 4 else f"all {len(value)}"
+    return str(value)
