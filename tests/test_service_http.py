@@ -145,7 +145,7 @@ def test_kserve_v2(http, reference, windows):
 
 def test_models_docs_and_stream_route(http, reference):
     models = http.get("/v1/models").json()["models"]
-    assert models[0]["manifest"] == reference.manifest and models[0]["ready"] is True
+    assert models[0]["manifest"] == reference.document() and models[0]["ready"] is True
     assert http.get("/docs").status_code == 200
     paths = http.get("/openapi.json").json()["paths"]
     for route in ["/predict", "/v1/models", "/v1/stream", "/metrics", "/v2/health/live", "/v2/health/ready",
