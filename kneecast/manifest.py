@@ -24,6 +24,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 MANIFEST_FILE = "manifest.json"
 SCHEMA_PATH = Path(__file__).with_name("manifest.schema.json")
+UNION_MEMBERS = {"int", "float", "str"}  # how pydantic names a union member in an error's location
 Number = int | float  # keeps 1000 as 1000 and 1000.0 as 1000.0, so a manifest round-trips byte for byte
 
 
@@ -239,7 +240,7 @@ def parse_manifest(data: Any, where: str | Path = MANIFEST_FILE) -> Manifest:
     try:
         return Manifest.model_validate(data)
     except ValidationError as error:
-        raise ManifestError(f"{where}: {describe(error.errors()[0])}") from None
+        raise ManifestError(f"{where}: {describe(error.errors())}") from None
 
 
 def load_manifest(path: str | Path) -> Manifest:
@@ -254,8 +255,9 @@ def load_manifest(path: str | Path) -> Manifest:
     return parse_manifest(data, path)
 
 
-def describe(error: dict) -> str:
-    """One pydantic error in the manifest's terms: a JSON path and what is wrong there."""
+def describe(errors: list[dict]) -> str:
+    """The first pydantic error in the manifest's terms: a JSON path and what is wrong there."""
+    error = errors[0]
     loc = list(error["loc"])
     if error["type"] == "value_error" and not loc:  # a model validator: its own message says it all
         return str(error["ctx"]["error"])
@@ -263,6 +265,9 @@ def describe(error: dict) -> str:
         return f"invalid manifest at {json_path(loc[:-1])}: {loc[-1]!r} is a required property"
     if error["type"] == "string_pattern_mismatch":
         return f"invalid manifest at {json_path(loc)}: {error['input']!r} does not match {error['ctx']['pattern']!r}"
+    if loc and loc[-1] in UNION_MEMBERS:  # pydantic tried each member of a union (`Number`, a shape dim)
+        tried = [e["loc"][-1] for e in errors if list(e["loc"][:-1]) == loc[:-1]]
+        return f"invalid manifest at {json_path(loc[:-1])}: should be {' or '.join(tried)} (got {error['input']!r})"
     return f"invalid manifest at {json_path(loc)}: {error['msg']} (got {error['input']!r})"
 
 

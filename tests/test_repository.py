@@ -231,6 +231,15 @@ def test_serving_block_and_preprocessing_are_read_and_unknown_top_level_keys_ref
         repo.load("focalgatednet")
 
 
+def test_a_wrong_type_in_a_union_field_names_the_field_and_the_types(repo):
+    edit_manifest(repo, lambda m: m.update(sample_rate_hz="fast"))
+    with pytest.raises(ModelArtifactError, match=r"invalid manifest at \$\.sample_rate_hz: should be int or float \(got 'fast'\)"):
+        repo.load("focalgatednet")
+    edit_manifest(repo, lambda m: m.update(sample_rate_hz=1000.0) or m["io"]["input"]["shape"].__setitem__(0, 1.5))
+    with pytest.raises(ModelArtifactError, match=r"invalid manifest at \$\.io\.input\.shape\[0\]: should be int or str \(got 1\.5\)"):
+        repo.load("focalgatednet")
+
+
 def test_manifest_target_must_be_an_input_channel(repo):
     edit_manifest(repo, lambda m: m["target"].update(channel="knee"))
     with pytest.raises(ModelArtifactError, match=r"inconsistent manifest: target channel 'knee' is not an input channel"):
