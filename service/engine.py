@@ -19,13 +19,12 @@ from dataclasses import dataclass
 
 import numpy as np
 import onnxruntime as ort
-from pydantic import ValidationError
 
 from kneecast.manifest import ServingPolicy
 
 from .batching import next_batch, wait_s
 from .metrics import ModelMetrics
-from .repository import MANIFEST, LoadedModel, ModelArtifactError, ModelRepository
+from .repository import LoadedModel, ModelRepository
 from .settings import ModelServing, Settings, resolve_serving
 
 GRAPH_LEVELS = {
@@ -53,14 +52,8 @@ def session_options(serving: ModelServing | Settings) -> ort.SessionOptions:
 
 def manifest_policy(repository: ModelRepository, name: str, version: int | None) -> ServingPolicy:
     """A model's `serving` block, read before loading (its variant picks the file to verify and open).
-    The one place that reads the block from a manifest; LoadedModel.serving gives it after loading."""
-    manifest = repository.manifest(name, version)
-    try:
-        return ServingPolicy.model_validate(manifest.get("serving") or {})
-    except ValidationError as error:
-        path = repository.resolve(name, version) / MANIFEST
-        problems = "; ".join(f"serving.{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in error.errors(include_url=False))
-        raise ModelArtifactError(f"{path}: invalid serving block: {problems}") from None
+    The manifest model validates the block: a bad one is a ModelArtifactError naming the file."""
+    return repository.manifest(name, version).serving or ServingPolicy()
 
 
 def load_model(settings: Settings, name: str, version: int | None = None) -> LoadedModel:

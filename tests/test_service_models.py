@@ -151,8 +151,8 @@ def test_a_bad_serving_block_refuses_the_start_naming_the_file(two_models, tmp_p
     shutil.copytree(two_models / "small", root / "small")
     manifest_path = root / "small" / "1" / "manifest.json"
     manifest = json.loads(manifest_path.read_text())
-    manifest["serving"] = {"max_batch": 0, "variant": "fp16"}
-    manifest_path.write_text(json.dumps(manifest))
-    with pytest.raises(ModelArtifactError) as error:
-        load_models(Settings(model_repository=root))
-    assert str(manifest_path) in str(error.value) and "serving.max_batch" in str(error.value) and "serving.variant" in str(error.value)
+    for field, bad in (("max_batch", 0), ("variant", "fp16")):
+        manifest_path.write_text(json.dumps({**manifest, "serving": {field: bad}}))
+        with pytest.raises(ModelArtifactError) as error:
+            load_models(Settings(model_repository=root))
+        assert str(manifest_path) in str(error.value) and f"serving.{field}" in str(error.value)
