@@ -1,0 +1,9 @@
+"""Measurement: the one package that times models and loads the service (`kneecast bench`, `kneecast loadtest`).
+
+- `model_timing`: `kneecast bench`, every model-timing figure (batch 1, per window by batch size, zoo archs).
+- `load_generator`: open-loop streaming sessions on a fixed clock, latency from the schedule.
+- `stream_load`: `kneecast loadtest`, measured runs and sweeps with the server's own metrics and CPU.
+- `frame_cost`: `kneecast loadtest --frames-cost`, the server's CPU per 1000 frames.
+- `server_process`: `kneecast serve` in a subprocess, and the one CPU accounting of all the figures.
+- `server_metrics`: /metrics scrapes and their difference; `report`: JSON, Markdown and plots.
+"""

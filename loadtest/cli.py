@@ -1,4 +1,5 @@
-"""`kneecast loadtest` (open-loop streaming load, sweep mode) and `kneecast bench` (the 2.98 ms check)."""
+"""`kneecast loadtest` (stream load: open-loop sessions, sweep, per-frame server CPU) and `kneecast
+bench` (model timing: the 2.98 ms check, cost per window by batch size, zoo architectures)."""
 
 from __future__ import annotations
 
@@ -6,12 +7,18 @@ import argparse
 import shlex
 from pathlib import Path
 
+# The pyproject extra each subcommand needs beyond the serving install (kneecast/cli.py hides a
+# command whose extra is not installed).
+EXTRAS = {"loadtest": "tools", "bench": "train"}
+
 
 def register(subparsers) -> None:
     load = subparsers.add_parser(
         "loadtest", help="open-loop streaming load test against a server (or one it starts on 127.0.0.1)",
         description="N sessions stream frames on a fixed clock; each forecast is timed from the scheduled send "
-                    "of the frame that completed its window. Writes loadtest.json/.md/.png (or sweep.*) to --out.")
+                    "of the frame that completed its window. Writes loadtest.json/.md/.png (or sweep.*) to --out. "
+                    "--frames-cost instead streams flat out to its own server and reports the server's CPU time "
+                    "per 1000 frames, JSON and binary, with and without inference (frame_cost.json/.md).")
     load.add_argument("--sessions", type=int, default=1, help="concurrent sessions (default 1)")
     load.add_argument("--duration", type=float, default=10.0, help="seconds of sending per run (default 10)")
     load.add_argument("--out", type=Path, required=True, help="report folder")
@@ -28,30 +35,53 @@ def register(subparsers) -> None:
     load.add_argument("--budget-ms", type=float, default=10.0, help="sweep p99 budget in ms (default 10)")
     load.add_argument("--max-sessions", type=int, default=64, help="sweep upper bound (default 64)")
     load.add_argument("--retries", type=int, default=1, help="sweep: reruns of a failing level before it counts (default 1)")
+    load.add_argument("--aligned", action="store_true",
+                      help="all sessions send in the same instant (worst case; default: staggered over a message period)")
+    load.add_argument("--frames-cost", action="store_true",
+                      help="server CPU per 1000 frames of the per-frame path, streamed flat out (its own server only)")
+    load.add_argument("--frames", type=int, default=200_000, help="--frames-cost: frames per run (default 200000)")
     load.set_defaults(handler=run_loadtest)
 
     bench = subparsers.add_parser(
-        "bench", help="batch-1 inference timing: PyTorch eager vs onnxruntime fp32/int8, paper preset and bundled model",
-        description="Checks the paper's 2.98 ms inference claim on this CPU. Writes bench.json and bench.md to --out.")
+        "bench", help="model timing: PyTorch eager vs onnxruntime fp32/int8, batch 1 and by batch size",
+        description="Checks the paper's 2.98 ms inference claim on this CPU: the paper preset and the bundled "
+                    "model at batch 1, and the cost per window at each --batches size (what batching can gain). "
+                    "--arch adds zoo architectures. Writes bench.json and bench.md to --out.")
     bench.add_argument("--runs", type=int, default=1000, help="timed batch-1 runs per variant after warm-up (default 1000)")
     bench.add_argument("--warmup", type=int, default=20, help="untimed runs first (default 20)")
-    bench.add_argument("--batch-runs", type=int, default=20, help="timed batch-8 runs per variant (default 20)")
+    bench.add_argument("--batch-runs", type=int, default=20, help="interleaved rounds per batch size (default 20)")
+    bench.add_argument("--batches", default="8", help="comma-separated batch sizes timed per window (default 8), "
+                                                      "e.g. 1,2,4,8,16")
     bench.add_argument("--threads", type=int, default=2, help="intra-op threads for torch and onnxruntime (default 2)")
+    bench.add_argument("--graph-level", choices=("disable", "basic", "extended", "all"),
+                       help="onnxruntime graph optimisation (default: as kneecast serve, basic for fp32, all for int8)")
+    bench.add_argument("--arch", help="also time these zoo architectures, comma-separated; 'attention' = the "
+                                      "paper's ablations, Informer and Autoformer")
+    bench.add_argument("--preset", default="compact", help="--arch: the size preset (default compact)")
     bench.add_argument("--models", default="models", help="model repository holding the bundled model")
     bench.add_argument("--out", type=Path, required=True, help="report folder")
     bench.set_defaults(handler=run_bench)
 
 
 def run_loadtest(args: argparse.Namespace) -> int:
-    from kneecast.loadtest.loadtest import loadtest, sweep
+    from kneecast.loadtest.load_generator import LoadConfig
     from kneecast.loadtest.report import run_markdown, sweep_markdown
-    from kneecast.loadtest.run import LoadConfig
+    from kneecast.loadtest.stream_load import loadtest, sweep
 
+    server_args = shlex.split(args.server_args)
+    if args.frames_cost:
+        from kneecast.loadtest.frame_cost import frame_cost, markdown
+
+        if args.url or args.sweep:
+            raise SystemExit("kneecast loadtest: --frames-cost starts its own server (its CPU is the figure); "
+                             "it takes neither --url nor --sweep")
+        print(markdown(frame_cost(args.frames, args.chunk, args.out, server_args)))
+        print(f"reports in {args.out}/")
+        return 0
     horizons = tuple(float(h) for h in args.horizons.split(",")) if args.horizons else None
     config = LoadConfig(url=args.url or "", sessions=args.sessions, duration_s=args.duration, chunk=args.chunk,
                         rate_hz=args.rate, stride=args.stride, encoding=args.encoding, horizons_ms=horizons,
-                        drain_s=args.drain, token=args.token)
-    server_args = shlex.split(args.server_args)
+                        drain_s=args.drain, token=args.token, aligned=args.aligned)
     if args.url and not args.url.startswith(("ws://", "wss://")):
         raise SystemExit(f"--url must be a ws:// or wss:// URL of /v1/stream, got {args.url!r}")
     if args.sweep:
@@ -63,8 +93,13 @@ def run_loadtest(args: argparse.Namespace) -> int:
 
 
 def run_bench(args: argparse.Namespace) -> int:
-    from kneecast.loadtest.bench import bench
+    from kneecast.loadtest.model_timing import bench, parse_archs
 
+    try:
+        batches = tuple(int(b) for b in args.batches.split(","))
+    except ValueError:
+        raise SystemExit(f"kneecast bench: --batches must be comma-separated integers, got {args.batches!r}") from None
     bench(runs=args.runs, warmup=args.warmup, batch_runs=args.batch_runs, threads=args.threads,
-          models_root=Path(args.models), out_dir=args.out)
+          models_root=Path(args.models), out_dir=args.out, batches=batches, archs=parse_archs(args.arch),
+          preset=args.preset, graph_level=args.graph_level)
     return 0

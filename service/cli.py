@@ -1,4 +1,4 @@
-"""`kneecast serve` (the service) and `kneecast service-bench` (hot-path and latency figures).
+"""`kneecast serve`: the service (its measurements are `kneecast loadtest` and `kneecast bench`).
 
 Every Settings field is also a flag (`--max-batch 16` = `KNEECAST_MAX_BATCH=16`); a flag wins over
 the environment. Heavy imports stay inside the handlers.
@@ -28,27 +28,6 @@ def register(subparsers) -> None:
     serve.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"])
     serve.set_defaults(handler=serve_command)
 
-    bench = subparsers.add_parser("service-bench", help="measure the service: per-frame CPU cost, streaming latency")
-    kinds = bench.add_subparsers(dest="kind", required=True)
-    frames = kinds.add_parser("frames", help="CPU time of the per-frame path per 1000 frames, JSON and binary")
-    frames.add_argument("--frames", type=int, default=200_000, help="frames per encoding")
-    frames.add_argument("--frames-per-message", type=int, default=10)
-    frames.set_defaults(handler=lambda args: _bench("frames_command", args))
-    engine = kinds.add_parser("engine", help="onnxruntime time per window by batch size (what batching can gain)")
-    engine.add_argument("--batches", default="1,2,4,8,16")
-    engine.add_argument("--rounds", type=int, default=20)
-    engine.add_argument("--threads", type=int, default=2)
-    engine.add_argument("--variant", default="fp32", choices=["fp32", "int8"])
-    engine.set_defaults(handler=lambda args: _bench("engine_command", args))
-    latency = kinds.add_parser("latency", help="end-to-end latency of N real-time 1 kHz sessions against a server subprocess")
-    latency.add_argument("--sessions", default="1,8", help="comma-separated session counts")
-    latency.add_argument("--duration", type=float, default=10.0, help="seconds per run")
-    latency.add_argument("--stride", type=int, default=10)
-    latency.add_argument("--encoding", choices=["json", "binary"], default="binary")
-    latency.add_argument("--aligned", action="store_true", help="all sessions send at the same instant (default: staggered)")
-    latency.add_argument("--server-args", default="", help="extra `kneecast serve` flags, e.g. '--max-batch 8'")
-    latency.set_defaults(handler=lambda args: _bench("latency_command", args))
-
 
 def settings_from_args(args: argparse.Namespace):
     """Settings from KNEECAST_* environment variables, overridden by the flags given on the command line."""
@@ -75,8 +54,3 @@ def serve_command(args: argparse.Namespace) -> int:
     server.run()
     return 0 if server.started else 1
 
-
-def _bench(name: str, args: argparse.Namespace) -> int:
-    from . import bench
-
-    return getattr(bench, name)(args)

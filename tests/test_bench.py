@@ -35,3 +35,27 @@ def test_short_bench_reports(tmp_path, capsys):
     assert "2.98 ms" in report["verdict"]
     markdown = (tmp_path / "bench.md").read_text()
     assert "| min ms | p50 / eager | p99 / eager |" in markdown and markdown.count("| onnxruntime int8") == 2
+
+
+def test_bench_by_batch_size_and_zoo_architecture(tmp_path):
+    if not (MODELS / "focalgatednet").is_dir():
+        pytest.skip(f"no model repository at {MODELS} (set KNEECAST_TEST_MODELS)")
+    assert kneecast(["bench", "--runs", "2", "--warmup", "1", "--batch-runs", "2", "--batches", "1,2",
+                     "--arch", "transformer", "--threads", "1", "--models", str(MODELS), "--out", str(tmp_path)]) == 0
+    report = json.loads((tmp_path / "bench.json").read_text())
+    assert report["batches"] == [1, 2] and report["threads"] == 1
+    rows = report["results"]
+    for r in rows:
+        assert set(r["ms_per_window_by_batch"]) == {"1", "2"} and min(r["ms_per_window_by_batch"].values()) > 0
+        assert r["batch8_windows_per_s"] is None and r["params"] > 0
+    transformer = [r for r in rows if r["model"].startswith("transformer compact preset")]
+    assert [r["runtime"] for r in transformer] == ["pytorch eager fp32", "onnxruntime fp32"]  # 1 thread: no extra row
+    assert "| ms/window @1 | ms/window @2 |" in (tmp_path / "bench.md").read_text()
+
+
+@pytest.mark.parametrize("argv, message", [(["--batches", "1,x"], "comma-separated integers"),
+                                           (["--batches", "0"], "must be >= 1"),
+                                           (["--arch", "nonesuch"], "unknown --arch nonesuch")])
+def test_bench_refuses_bad_options(tmp_path, argv, message):
+    with pytest.raises(SystemExit, match=message):
+        kneecast(["bench", *argv, "--out", str(tmp_path)])

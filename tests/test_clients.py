@@ -24,7 +24,7 @@ from kneecast.clients.http import models
 from kneecast.clients.replay import load_recording, replay
 from kneecast.gait.synth import generate_trials
 from kneecast.cli import main as kneecast
-from kneecast.loadtest.server import ServerProcess
+from kneecast.loadtest.server_process import ServerProcess
 from kneecast.service.background import free_port
 
 REPO = Path(__file__).resolve().parent.parent

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from kneecast.cli import main as kneecast
-from kneecast.loadtest.metrics import bucket_quantile
-from kneecast.loadtest.run import FramePayloads, LoadConfig
+from kneecast.loadtest.server_metrics import bucket_quantile
+from kneecast.loadtest.load_generator import FramePayloads, LoadConfig
 
 REPO = Path(__file__).resolve().parent.parent
 MODELS = Path(os.environ.get("KNEECAST_TEST_MODELS", REPO / "models"))
@@ -96,3 +96,29 @@ def test_config_rejects_nonsense():
         LoadConfig(url="ws://127.0.0.1:1/v1/stream", sessions=0)
     with pytest.raises(ValueError):
         LoadConfig(url="ws://127.0.0.1:1/v1/stream", encoding="xml")
+
+
+def test_frames_cost_reports_server_cpu_per_encoding_and_stride(server_args, tmp_path):
+    assert kneecast(["loadtest", "--frames-cost", "--frames", "3000", "--out", str(tmp_path),
+                     "--server-args", server_args]) == 0
+    report = json.loads((tmp_path / "frame_cost.json").read_text())
+    rows = {(r["encoding"], r["stride"]): r for r in report["results"]}
+    assert set(rows) == {(e, s) for e in ("json", "binary") for s in (10_000, 10)}
+    for r in rows.values():
+        assert r["frames"] == 3000 and r["server_cpu_ms_per_1000_frames"] > 0 and r["frames_per_s"] > 0
+        assert r["server_cpu"]["pid"] == report["results"][0]["server_cpu"]["pid"]  # one server for every row
+    for encoding in ("json", "binary"):  # stride 10 forecasts (most windows replaced as stale); 10000 at most once
+        assert rows[(encoding, 10)]["predictions"] >= 1 and rows[(encoding, 10_000)]["predictions"] <= 1
+    assert "| binary | 10 | 3000 |" in (tmp_path / "frame_cost.md").read_text()
+
+
+def test_frames_cost_refuses_a_url(tmp_path):
+    with pytest.raises(SystemExit, match="starts its own server"):
+        kneecast(["loadtest", "--frames-cost", "--url", "ws://127.0.0.1:1/v1/stream", "--out", str(tmp_path)])
+
+
+def test_aligned_sessions_start_on_the_same_clock(server_args, tmp_path):
+    assert kneecast(["loadtest", "--sessions", "2", "--duration", "1", "--aligned", "--out", str(tmp_path),
+                     "--server-args", server_args]) == 0
+    report = json.loads((tmp_path / "loadtest.json").read_text())
+    assert report["config"]["aligned"] is True and report["errors"] == {} and report["forecasts"] > 0

@@ -1,7 +1,8 @@
-"""A kneecast server in a subprocess on 127.0.0.1, and what the load test reads from it.
+"""A kneecast server in a subprocess on 127.0.0.1, and the one CPU accounting every figure uses.
 
-The load test starts its own server so that every figure comes with the server's CPU use (from
-/proc of the subprocess) and a known configuration; `--url` targets a running one instead.
+The load test and the frame-cost run start their own server so that every figure comes with the
+server's CPU use (from /proc of the subprocess) and a known configuration; `--url` targets a
+running one instead. The server goes through its command line only (`python -m kneecast serve`).
 """
 
 from __future__ import annotations
@@ -22,7 +23,9 @@ CLOCK_TICKS = os.sysconf("SC_CLK_TCK")
 
 
 def cpu_seconds(pid: int) -> float:
-    """User + system CPU time of a process (and its reaped children), from /proc/PID/stat."""
+    """User + system CPU time of a process, all its threads and its reaped children, from /proc/PID/stat.
+
+    Children count so that a server that forks workers is charged for them too."""
     with open(f"/proc/{pid}/stat") as f:
         fields = f.read().rsplit(")", 1)[1].split()
     # After the ")" that ends the command name: field 14 (utime) is index 11, then stime, cutime, cstime.

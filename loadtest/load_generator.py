@@ -6,8 +6,8 @@ it sends at once, and the lateness counts against the latency. A forecast for fr
 from the scheduled send time of the message that carried frame `seq` (the frame that completed the
 window) to the forecast's arrival here, or from its actual send when the event loop woke up early
 and sent it before its scheduled time: always the earlier, so the figure never flatters. Sessions
-are phase-shifted evenly over one message period, as independent devices would be, rather than all
-sending in the same millisecond.
+are phase-shifted evenly over one message period, as independent devices would be, unless `aligned`
+asks for the worst case of all sending in the same millisecond.
 
 Bounded: every session sends exactly `duration * rate / chunk` messages, then waits at most `drain_s`
 for the forecasts still due; the whole run has a hard deadline on top of that.
@@ -43,6 +43,7 @@ class LoadConfig:
     horizons_ms: tuple[float, ...] | None = None
     drain_s: float = 2.0
     token: str | None = None
+    aligned: bool = False  # every session sends at the same instant (default: staggered over a period)
 
     def __post_init__(self) -> None:
         if self.sessions < 1 or self.duration_s <= 0 or self.chunk < 1 or self.rate_hz <= 0 or self.stride < 1:
@@ -182,7 +183,8 @@ async def run_load(config: LoadConfig, frames: np.ndarray) -> dict:
     payloads = FramePayloads(frames, config.chunk, config.encoding)
     latency, server_latency = new_histogram(), new_histogram()
     start_at = time.perf_counter() + 0.5  # time for every session to connect before the clock starts
-    offsets = [start_at + i * config.period_s / config.sessions for i in range(config.sessions)]
+    stagger = 0.0 if config.aligned else config.period_s / config.sessions
+    offsets = [start_at + i * stagger for i in range(config.sessions)]
     deadline = config.duration_s + config.drain_s + 30.0
     wall0 = time.perf_counter()
     results = await asyncio.wait_for(

@@ -1,7 +1,7 @@
 """`kneecast loadtest`: one measured run, or a sweep over session counts, with reports.
 
 A measured run = scrape /metrics, start the server CPU meter, run the open-loop load
-(`loadtest.run`), scrape again; the report holds the client's histogram, the server's histograms
+(`load_generator`), scrape again; the report holds the client's histogram, the server's histograms
 and counters over exactly that interval, and the server's CPU use.
 """
 
@@ -14,9 +14,9 @@ import os
 from pathlib import Path
 
 from kneecast.clients.http import http_base, models
-from kneecast.loadtest import metrics, report
-from kneecast.loadtest.run import LoadConfig, frame_data, run_load
-from kneecast.loadtest.server import CpuMeter, ServerProcess
+from kneecast.loadtest import report, server_metrics
+from kneecast.loadtest.load_generator import LoadConfig, frame_data, run_load
+from kneecast.loadtest.server_process import CpuMeter, ServerProcess
 
 # A sweep level "holds" only if it also delivers nearly every forecast: a server that drops most
 # windows as stale would otherwise look fast.
@@ -37,7 +37,7 @@ def measure(config: LoadConfig, frames, server_pid: int | None) -> dict:
     """One run against `config.url`; `server_pid` (when local) adds its CPU use. The load
     generator's own CPU use is reported too, since on one machine it competes with the server."""
     base = http_base(config.url)
-    before = metrics.scrape(base, config.token)
+    before = server_metrics.scrape(base, config.token)
     meter = CpuMeter(server_pid) if server_pid else None
     own = CpuMeter(os.getpid())
     if meter:
@@ -46,8 +46,8 @@ def measure(config: LoadConfig, frames, server_pid: int | None) -> dict:
     result = event_loop_runner()(run_load(config, frames))
     client_cpu = own.stop()
     cpu = meter.stop() if meter else None
-    after = metrics.scrape(base, config.token)
-    result["server_metrics"] = metrics.difference(before, after)
+    after = server_metrics.scrape(base, config.token)
+    result["server_metrics"] = server_metrics.difference(before, after)
     result["server_cpu"] = cpu
     result["client_cpu"] = client_cpu
     result["machine"] = report.machine()
