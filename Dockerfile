@@ -1,4 +1,7 @@
-# The serving image: onnxruntime + FastAPI, no torch. Build from the repository root:
+# The serving image: onnxruntime + FastAPI, no torch, and only the code serving needs (the service,
+# the kneecast/ command and shared modules, the client library and gait, which replay reads
+# recordings with): no training/, export/ or loadtest/, so `kneecast --help` lists what works here.
+# setup.py installs the packages present. Build from the repository root:
 #   docker build -t kneecast . && docker run -p 8000:8000 kneecast
 FROM python:3.11-slim
 
@@ -6,14 +9,11 @@ ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_DISABLE_PIP_VERSION_CHECK=1
 WORKDIR /app
 
 # serving-install:begin  tests/test_service_install.py replays exactly these steps in a fresh venv.
-COPY pyproject.toml README.md ./
+COPY pyproject.toml setup.py README.md ./
 COPY kneecast/ kneecast/
 COPY gait/ gait/
-COPY training/ training/
-COPY export/ export/
 COPY service/ service/
 COPY clients/ clients/
-COPY loadtest/ loadtest/
 RUN python -m pip install --no-cache-dir --no-compile .
 # serving-install:end
 

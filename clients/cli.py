@@ -11,7 +11,8 @@ def register(subparsers) -> None:
         "replay", help="stream a recording (Camargo tree, UCI/generic file, or 'synthetic') to a server",
         description="Streams RECORDING to the server's /v1/stream, prints a line per second (frames sent, "
                     "forecasts, latency p50/p99), then writes forecasts.csv and forecasts.png (true knee angle "
-                    "against the forecasts, each drawn at the time it predicts) to --out.")
+                    "against the forecasts, each drawn at the time it predicts; needs matplotlib, the 'tools' extra) "
+                    "to --out.")
     p.add_argument("recording", help="'synthetic', a Camargo-layout folder, or a recording file (UCI format "
                                      "recognised; others need --format)")
     p.add_argument("--url", default="ws://127.0.0.1:8000/v1/stream", help="server WebSocket URL")

@@ -15,6 +15,9 @@ Pacing: `--realtime` (default) sends `chunk` frames every chunk/rate seconds, as
 `--fast` sends in lock-step instead: one message, then wait for the server's answer to it, so every
 window is forecast (an unpaced burst would have most windows replaced as stale, by the protocol's
 freshest-window-wins policy).
+
+The plot needs matplotlib (the `tools` extra), which the serving install lacks: replay checks for it
+before streaming, says so in one line, and writes the CSV alone.
 """
 
 from __future__ import annotations
@@ -260,11 +263,21 @@ def plot(path: Path, log: ReplayLog, knee: np.ndarray, sample_rate_hz: float, ti
     plt.close(fig)
 
 
+def plotting_available() -> bool:
+    """Whether matplotlib imports here (the `tools` extra); checked before streaming, not after."""
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
 def replay(recording: str, url: str, out_dir: Path, *, realtime: bool = True, fmt: str | None = None,
            trial: str | None = None, seconds: float | None = None, fill_missing: str | None = None,
            chunk: int | None = None, stride: int = 10, horizons_ms: list[float] | None = None,
            encoding: str = "binary", token: str | None = None, seed: int = 0, quiet: bool = False) -> dict:
-    """Load, map channels, stream, write `forecasts.csv` and `forecasts.png`; returns a summary."""
+    """Load, map channels, stream, write `forecasts.csv` and `forecasts.png` (when matplotlib is
+    installed); returns a summary."""
     from kneecast.clients.http import models
 
     loaded = load_recording(recording, fmt=fmt, trial=trial, seconds=seconds, seed=seed)
@@ -283,9 +296,13 @@ def replay(recording: str, url: str, out_dir: Path, *, realtime: bool = True, fm
                      f"streamed as 0.0: {', '.join(filled)}")
     if dropped:
         notes.append(f"recording channels the model does not read (not sent): {', '.join(dropped)}")
+    can_plot = plotting_available()
     if not quiet:
         for note in notes:
             print(note, flush=True)
+        if not can_plot:
+            print("note: matplotlib is not installed, so forecasts.csv only, no forecasts.png "
+                  "(pip install 'kneecast[tools]' for the plot)", flush=True)
     log, ready = asyncio.run(stream(url, frames, realtime=realtime, chunk=chunk or stride, stride=stride,
                                     horizons_ms=horizons_ms, encoding=encoding, token=token, quiet=quiet))
     if not log.predictions:
@@ -298,14 +315,15 @@ def replay(recording: str, url: str, out_dir: Path, *, realtime: bool = True, fm
     title = (f"{manifest['name']} v{manifest['version']} on {loaded.name} ({recording})"
              + (f"\n{len(filled)} of {len(model_channels)} channels missing, streamed as 0.0" if filled else "")
              + "\nMAE " + ", ".join(f"{h:g} ms: {e:.2f} deg" for h, e in mae.items()))
-    plot(out_dir / "forecasts.png", log, knee, loaded.sample_rate_hz, title)
+    if can_plot:
+        plot(out_dir / "forecasts.png", log, knee, loaded.sample_rate_hz, title)
     lat = np.asarray(log.latencies_ms)
     summary = {"recording": recording, "trial": loaded.name, "frames": int(len(frames)),
                "forecasts": len(log.predictions), "stale_replaced": log.stale, "errors": log.errors,
                "latency_ms": {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99))},
                "mae_deg": {f"{h:g}": e for h, e in mae.items()}, "filled_channels": filled,
-               "csv": str(out_dir / "forecasts.csv"), "png": str(out_dir / "forecasts.png")}
+               "csv": str(out_dir / "forecasts.csv"), "png": str(out_dir / "forecasts.png") if can_plot else None}
     if not quiet:
         print(notes[-1])
-        print(f"wrote {summary['csv']} and {summary['png']}")
+        print(f"wrote {summary['csv']}" + (f" and {summary['png']}" if can_plot else ""))
     return summary

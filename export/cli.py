@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import argparse
 
+# The pyproject extra each subcommand needs (kneecast/cli.py hides a command whose extra is missing).
+EXTRAS = {"export": "train", "model": "train"}
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("export", help="export a checkpoint to ONNX (fp32 + int8) with its manifest",

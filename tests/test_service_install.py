@@ -1,9 +1,14 @@
-"""The serving install (the Dockerfile's steps, replayed in a fresh venv without torch) and start-up refusal."""
+"""The serving install (the Dockerfile's steps, replayed in a fresh venv without torch) and start-up refusal.
+
+In that venv: `kneecast --help` lists only the commands that work there, `kneecast replay` writes its
+CSV without matplotlib, and a full checkout installed without its extras hides the commands that
+need them and names the extra to install."""
 
 from __future__ import annotations
 
 import json
 import os
+import re
 import shlex
 import shutil
 import signal
@@ -31,6 +36,12 @@ def dockerfile_install_steps() -> list[tuple[str, list[str]]]:
             instruction, rest = line.split(maxsplit=1)
             steps.append((instruction, shlex.split(rest) if instruction == "COPY" else [rest]))
     return steps
+
+
+def listed_commands(kneecast: Path, cwd: Path, env: dict) -> set[str]:
+    """The subcommands `kneecast --help` lists (argparse indents each by four spaces)."""
+    help_text = subprocess.run([str(kneecast), "--help"], cwd=cwd, env=env, capture_output=True, text=True, check=True).stdout
+    return set(re.findall(r"^    ([a-z][a-z-]*)", help_text, flags=re.MULTILINE))
 
 
 def wait_ready(url: str, process: subprocess.Popen, timeout_s: float = 60) -> None:
@@ -68,9 +79,14 @@ def test_serving_install_has_no_torch_and_serves(tmp_path):
             assert kind == "RUN", kind
             subprocess.run(["bash", "-c", args[0]], cwd=app, env=env, check=True, capture_output=True, timeout=600)
 
-    python = venv / "bin" / "python"
+    python, kneecast = venv / "bin" / "python", venv / "bin" / "kneecast"
     no_torch = subprocess.run([str(python), "-c", "import torch"], cwd=tmp_path, env=env, capture_output=True, text=True)
     assert no_torch.returncode != 0 and "No module named 'torch'" in no_torch.stderr
+    for package in ("training", "export", "loadtest"):  # not in the image
+        absent = subprocess.run([str(python), "-c", f"import kneecast.{package}"], cwd=tmp_path, env=env, capture_output=True)
+        assert absent.returncode != 0, package
+    commands = listed_commands(kneecast, tmp_path, env)
+    assert {"serve", "replay"} <= commands and not commands & {"train", "experiment", "export", "model", "bench", "loadtest"}
 
     port = free_port()
     url = f"http://127.0.0.1:{port}"
@@ -87,11 +103,36 @@ def test_serving_install_has_no_torch_and_serves(tmp_path):
         modules = subprocess.run([str(python), "-c", "import kneecast.service.app, sys; print('torch' in sys.modules)"],
                                  cwd=tmp_path, env=env, capture_output=True, text=True, check=True)  # fmt: skip
         assert modules.stdout.strip() == "False"
+
+        # replay without matplotlib: said before streaming, the CSV written, no traceback
+        replay = subprocess.run([str(kneecast), "replay", "synthetic", "--seconds", "3", "--url", f"ws://127.0.0.1:{port}/v1/stream",
+                                 "--out", str(tmp_path / "replay")], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)  # fmt: skip
+        assert replay.returncode == 0, replay.stderr
+        assert "pip install 'kneecast[tools]'" in replay.stdout and "Traceback" not in replay.stderr
+        assert replay.stdout.index("kneecast[tools]") < replay.stdout.index("frames sent")  # before streaming
+        rows = [line for line in (tmp_path / "replay" / "forecasts.csv").read_text().splitlines() if not line.startswith("#")]
+        assert len(rows) > 100 and not (tmp_path / "replay" / "forecasts.png").exists()
     finally:
         server.terminate()
         server.wait(timeout=30)
     # uvicorn re-raises the SIGTERM it handled once shutdown is done, hence -15 rather than 0
     assert server.returncode in (0, -signal.SIGTERM) and "Application shutdown complete" in server.stdout.read()
+
+    # The full checkout in the same venv, without extras (what `make serve`'s venv holds): the
+    # packages are there, torch, matplotlib and hdrhistogram are not, so their commands are hidden.
+    full = tmp_path / "full"
+    for folder in ("kneecast", "gait", "training", "export", "service", "clients", "loadtest"):
+        shutil.copytree(REPO / folder, full / folder, ignore=shutil.ignore_patterns("__pycache__"))
+    for name in ("pyproject.toml", "setup.py", "README.md"):
+        shutil.copy(REPO / name, full / name)
+    subprocess.run([str(python), "-m", "pip", "install", "--no-deps", "--no-compile", "--quiet", str(full)],
+                   cwd=tmp_path, env=env, check=True, capture_output=True, timeout=600)  # fmt: skip
+    subprocess.run([str(python), "-c", "import kneecast.training.cli, kneecast.loadtest.cli"], cwd=tmp_path, env=env, check=True)
+    commands = listed_commands(kneecast, tmp_path, env)
+    assert {"serve", "replay", "synth"} <= commands and not commands & {"train", "experiment", "export", "model", "bench", "loadtest"}
+    for command, extra in (("train", "train"), ("bench", "train"), ("loadtest", "tools")):
+        refused = subprocess.run([str(kneecast), command, "--out", "x"], cwd=tmp_path, env=env, capture_output=True, text=True)
+        assert refused.returncode == 2 and f"pip install 'kneecast[{extra}]'" in refused.stderr and "Traceback" not in refused.stderr
 
 
 def test_refuses_to_start_on_a_broken_model(tmp_path):

@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import argparse
 
+# The pyproject extra each subcommand needs (kneecast/cli.py hides a command whose extra is missing).
+EXTRAS = {"train": "train", "experiment": "train"}
+
 
 def _add_data_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", default="synthetic",
