@@ -25,7 +25,8 @@ EXTRA_MARKER = re.compile(r"""extra\s*==\s*["']([^"']+)["']""")
 
 def missing_distributions(extra: str) -> list[str]:
     """The distributions pyproject's `extra` lists (nested `kneecast[...]` extras included) that are
-    not installed; none when kneecast itself runs uninstalled and its metadata cannot be read."""
+    not installed; none when kneecast itself runs uninstalled and its metadata cannot be read.
+    An extra pyproject does not define is an error, so that a misspelt `EXTRAS` never hides nothing."""
     try:
         requirements = metadata.requires("kneecast") or []
     except metadata.PackageNotFoundError:
@@ -36,6 +37,8 @@ def missing_distributions(extra: str) -> list[str]:
         name, nested = REQUIREMENT_NAME.match(requirement).groups()
         if marker:
             by_extra.setdefault(marker.group(1), []).append((name, nested or ""))
+    if extra not in by_extra:
+        raise ValueError(f"{extra!r} is not an extra of kneecast; pyproject defines {', '.join(sorted(by_extra))}")
     missing, pending, seen = [], [extra], set()
     while pending:
         current = pending.pop()
