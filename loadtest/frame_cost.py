@@ -21,25 +21,36 @@ from kneecast.loadtest.server_process import CpuMeter, ServerProcess
 
 STRIDES = (10_000, 10)  # frame path only; frame path + windows + inference
 ENCODINGS = ("json", "binary")
+RECEIVE_TIMEOUT_S = 30.0  # a server that stops answering ends the run with an error, not a hang
+DRAIN_S = 0.5  # quiet time after which no prediction is still in flight
 
 
-async def stream_flat_out(url: str, payloads: FramePayloads, n_messages: int, stride: int) -> int:
-    """Send `n_messages` as fast as the socket takes them; returns the predictions received.
+async def stream_flat_out(url: str, payloads: FramePayloads, n_messages: int, stride: int) -> tuple[int, float]:
+    """Send `n_messages` as fast as the socket takes them; returns (predictions received, seconds
+    until the server had handled every message).
 
-    A second `start` after the frames is answered with `already_started` once the server has handled
-    every message before it, which marks the end of the server's work for this run."""
+    A second `start` after the frames is answered with `already_started` once every message before
+    it is handled; predictions still in flight then are waited for until none came for DRAIN_S, so
+    that their inference is in the CPU figure too."""
     async with StreamClient(url) as client:
         await client.start(stride=stride, encoding=payloads.encoding)
+        t0 = time.perf_counter()
 
-        async def receive() -> int:
-            predictions = 0
+        async def receive() -> tuple[int, float]:
+            predictions, handled_s = 0, None
             while True:
                 try:
-                    predictions += isinstance(await client.recv(), Prediction)
+                    message = await client.recv(timeout=DRAIN_S if handled_s is not None else RECEIVE_TIMEOUT_S)
+                except asyncio.TimeoutError:
+                    if handled_s is None:
+                        raise
+                    return predictions, handled_s
                 except KneecastError as error:
-                    if error.code == "already_started":
-                        return predictions
-                    raise
+                    if error.code != "already_started":
+                        raise
+                    handled_s = time.perf_counter() - t0
+                    continue
+                predictions += isinstance(message, Prediction)
 
         receiver = asyncio.create_task(receive())  # read while sending, so replies never back up
         for k in range(n_messages):
@@ -62,13 +73,11 @@ def frame_cost(n_frames: int, chunk: int, out_dir: Path, server_args: list[str])
                 payloads = FramePayloads(frames, chunk, encoding)
                 meter = CpuMeter(server.pid)
                 meter.start()
-                wall0 = time.perf_counter()
-                predictions = asyncio.run(stream_flat_out(server.ws_url, payloads, n_messages, stride))
-                wall = time.perf_counter() - wall0
+                predictions, handled_s = asyncio.run(stream_flat_out(server.ws_url, payloads, n_messages, stride))
                 cpu = meter.stop()
                 rows.append({"encoding": encoding, "stride": stride, "frames": n_messages * chunk,
                              "server_cpu_ms_per_1000_frames": 1e6 * cpu["cpu_seconds"] / (n_messages * chunk),
-                             "frames_per_s": n_messages * chunk / wall, "predictions": predictions,
+                             "frames_per_s": n_messages * chunk / handled_s, "predictions": predictions,
                              "server_cpu": cpu})
     result = {"chunk": chunk, "n_channels": frames.shape[1], "machine": machine(), "results": rows}
     write_json(result, out_dir / "frame_cost.json")

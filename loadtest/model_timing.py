@@ -157,9 +157,11 @@ def bundled_variants(folder: Path, threads: int, graph_level: str | None) -> lis
              f"{manifest['parameters'] / 1e6:.2f} M params)")
     variants = eager_variants(label, graph, params, threads, "pytorch eager fp32 (same architecture, untrained)")
     method = quantization_method(folder)
+    served_level = (manifest.get("serving") or {}).get("graph_optimization")  # the manifest's policy, as serve reads it
     for variant, entry in manifest["files"].items():
         name = f"onnxruntime {variant}" + (f" ({method})" if variant == "int8" and method else "")
-        variants.append(Variant(label, name, ort_runner(folder / entry["path"], threads, variant, graph_level), params))
+        runner = ort_runner(folder / entry["path"], threads, variant, graph_level or served_level)
+        variants.append(Variant(label, name, runner, params))
     return variants
 
 
