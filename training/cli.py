@@ -8,6 +8,9 @@ from __future__ import annotations
 
 import argparse
 
+# The pyproject extra each subcommand needs (kneecast/cli.py hides a command whose extra is missing).
+EXTRAS = {"train": "train", "experiment": "train"}
+
 WINDOW_HELP = {"seq_len": "input frames per window", "label_len": "decoder overlap: the last label_len input frames",
                "pred_len": "future target frames forecast (steps of the schema's clock)"}
 
