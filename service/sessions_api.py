@@ -59,7 +59,7 @@ async def observe(ws: WebSocket, session_id: str) -> None:
         await ws.send_text(Error(code=error.code, message=error.message).model_dump_json())
         await ws.close(error.close_code)
         return
-    target = session.served.model.manifest["target"]["channel"]
+    target = session.served.model.manifest.target.channel
     await ws.send_text(Observing(session=session.id, target=target, ready=session.ready).model_dump_json())
     observer = Observer(ws, session.served.metrics.observer_dropped)
     session.observers.add(observer)
