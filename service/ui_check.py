@@ -1,6 +1,6 @@
 """Headless Chromium playing the live page (`/ui/`), driven over the DevTools protocol.
 
-The one browser driver of tests/test_ui.py and `kneecast service-bench ui`: it loads the page, enters
+The one browser driver of tests/test_ui.py and `kneecast loadtest --page`: it loads the page, enters
 the token, presses play and reads the page's own state (`window.kneecast.snapshot()`) and a screenshot.
 It needs the Debian package `chromium` (`make chromium`); nothing here is used by the serving path.
 """
