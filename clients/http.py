@@ -52,13 +52,17 @@ def error_from_response(response: httpx.Response) -> KneecastError:
 
 
 def predict(url: str, windows: np.ndarray | Sequence, horizons_ms: Sequence[float] | None = None, *,
-            trajectory: bool = False, token: str | None = None, timeout: float = 30.0) -> PredictResult:
+            model: str | None = None, version: int | None = None, trajectory: bool = False,
+            token: str | None = None, timeout: float = 30.0) -> PredictResult:
     """Forecast a batch of raw-sensor windows [B, seq_len, N] (channel order of `GET /v1/models`).
 
-    `url` is any URL of the server (`http://127.0.0.1:8000`, `.../predict`, `ws://.../v1/stream`). Raises
-    `KneecastError` carrying the server's code on any non-2xx answer.
+    `url` is any URL of the server (`http://127.0.0.1:8000`, `.../predict`, `ws://.../v1/stream`).
+    `model` and `version` pin the served model (`/predict?model=&version=`); a controller should pin
+    the one it was validated with rather than rely on the server's default. Raises `KneecastError`
+    carrying the server's code on any non-2xx answer (`unknown_model` for a name or version not served).
     """
     endpoint = f"{http_base(url)}/predict"
+    params = {k: v for k, v in (("model", model), ("version", version)) if v is not None}
     body: dict[str, Any] = {"windows": np.asarray(windows, dtype=np.float32).tolist()}
     if horizons_ms is not None:
         body["horizons_ms"] = list(horizons_ms)
@@ -66,7 +70,7 @@ def predict(url: str, windows: np.ndarray | Sequence, horizons_ms: Sequence[floa
         body["trajectory"] = True
     headers = {"Authorization": f"Bearer {token}"} if token else {}
     try:
-        response = httpx.post(endpoint, json=body, headers=headers, timeout=timeout)
+        response = httpx.post(endpoint, params=params, json=body, headers=headers, timeout=timeout)
     except httpx.HTTPError as error:
         raise KneecastError("connection_failed", f"POST {endpoint}: {error}") from error
     if response.status_code >= 400:

@@ -2,7 +2,8 @@
 
 Checks: streamed forecasts equal /predict on the same windows, JSON and binary; server errors
 arrive as KneecastError with the protocol's code and the session survives recoverable ones;
-/predict errors carry the status and the validation type; the README's example bodies work;
+/predict errors carry the status and the validation type; `predict(model=, version=)` picks among
+served models; the README's example bodies work;
 replay writes a CSV and a PNG for the real UCI recording and for a synthetic trial.
 """
 
@@ -12,6 +13,7 @@ import asyncio
 import csv
 import json
 import os
+import shutil
 import subprocess
 from pathlib import Path
 
@@ -26,6 +28,7 @@ from kneecast.gait.synth import generate_trials
 from kneecast.cli import main as kneecast
 from kneecast.loadtest.server_process import ServerProcess
 from kneecast.service.background import free_port
+from kneecast.service.repository import ModelRepository
 
 REPO = Path(__file__).resolve().parent.parent
 MODELS = Path(os.environ.get("KNEECAST_TEST_MODELS", REPO / "models"))
@@ -144,6 +147,49 @@ def test_predict_errors_carry_status_and_validation_type(server, frames):
     with pytest.raises(KneecastError) as horizon:
         predict(server.http_url, frames[None, :128], horizons_ms=[3.5])
     assert horizon.value.status == 422 and horizon.value.code == "unsupported_horizon"
+
+
+@pytest.fixture(scope="module")
+def two_versions(tmp_path_factory) -> Path:
+    """focalgatednet version 1 as it ships, and a version 2 of the same files served as int8 (its
+    manifest's `serving` block), so that each (model, version) choice gives a different answer."""
+    if not (MODELS / "focalgatednet").is_dir():
+        pytest.skip(f"no model repository at {MODELS} (set KNEECAST_TEST_MODELS)")
+    root = tmp_path_factory.mktemp("repository")
+    for version in (1, 2):
+        shutil.copytree(MODELS / "focalgatednet" / "1", root / "focalgatednet" / str(version))
+    manifest_path = root / "focalgatednet" / "2" / "manifest.json"
+    manifest = json.loads(manifest_path.read_text())
+    manifest["version"], manifest["serving"] = 2, {"variant": "int8"}
+    manifest_path.write_text(json.dumps(manifest))
+    return root
+
+
+def test_predict_pins_the_model_and_version(two_versions, frames):
+    windows = np.stack([frames[:128], frames[100:228]])
+    references = {(1, "fp32"): ModelRepository(two_versions).load("focalgatednet", 1, "fp32").run(windows),
+                  (2, "int8"): ModelRepository(two_versions).load("focalgatednet", 2, "int8").run(windows)}  # fmt: skip
+    args = ["--model-repository", str(two_versions), "--model", "focalgatednet:1", "--model", "focalgatednet:2",
+            "--default-model", "focalgatednet:1", "--warmup-runs", "1"]
+    with ServerProcess(args) as running:
+        chosen = {
+            "default": predict(running.http_url, windows, trajectory=True),
+            "name only: highest served version": predict(running.http_url, windows, model="focalgatednet", trajectory=True),
+            "name and version": predict(running.http_url, windows, model="focalgatednet", version=1, trajectory=True),
+            "version of the default model": predict(running.http_url, windows, version=2, trajectory=True),
+        }
+        with pytest.raises(KneecastError) as unknown:
+            predict(running.http_url, windows, model="focalgatednet", version=3)
+        with pytest.raises(KneecastError) as other:
+            predict(running.http_url, windows, model="nope")
+    expected = {"default": (1, "fp32"), "name only: highest served version": (2, "int8"),
+                "name and version": (1, "fp32"), "version of the default model": (2, "int8")}  # fmt: skip
+    for case, result in chosen.items():
+        assert (result.model, result.version, result.variant) == ("focalgatednet", *expected[case]), case
+        np.testing.assert_allclose(result.trajectory, references[expected[case]], atol=1e-4, rtol=0, err_msg=case)
+    assert not np.allclose(references[(1, "fp32")], references[(2, "int8")], atol=1e-4)  # the choice is visible
+    assert unknown.value.status == 404 and unknown.value.code == "unknown_model" and "version 3" in unknown.value.message
+    assert other.value.status == 404 and other.value.code == "unknown_model" and "'nope'" in other.value.message
 
 
 def test_example_bodies_work_and_agree(server):
