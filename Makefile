@@ -27,7 +27,7 @@ serve: $(VENV)/.serve-installed
 test: $(VENV)/.dev-installed
 	$(BIN)/python -m pytest
 
-# Rebuild the bundled default model bit-for-bit (see README "The bundled model").
+# Rebuild the bundled default model bit-for-bit (see docs/models.md, "The bundled model").
 model: $(VENV)/.dev-installed
 	$(BIN)/kneecast model --out models/focalgatednet/1
 

@@ -30,7 +30,7 @@ from kneecast.loadtest.report import fmt, machine, write_json
 
 PAPER_CLAIM_MS = 2.98  # FocalGatedNet's average inference time in the paper (a desktop GPU)
 BLOCK = 50  # timed runs per variant per round
-DEFAULT_BATCHES = (8,)  # the README's batch-8 throughput column
+DEFAULT_BATCHES = (8,)  # docs/performance.md's batch-8 throughput column
 SHAPE_FIELDS = ("seq_len", "label_len", "pred_len", "n_channels", "target_index")
 GRAPH_LEVELS = ("disable", "basic", "extended", "all")
 # `kneecast serve`'s default level per variant: the extended/all fusions made the fp32 model slower,

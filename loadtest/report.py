@@ -1,4 +1,4 @@
-"""Load-test and sweep reports: JSON (for machines), Markdown (for the README), PNG (for people)."""
+"""Load-test and sweep reports: JSON (for machines), Markdown (pasted into docs/performance.md), PNG (for people)."""
 
 from __future__ import annotations
 

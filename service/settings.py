@@ -1,7 +1,8 @@
 """The service's one settings object: every knob, from `KNEECAST_*` environment variables or CLI flags.
 
 Defaults are for the bundled model on a 2-core machine; the batching defaults come from the
-measurement in README "Serving" (`kneecast loadtest --server-args ...`, 8 sessions, interleaved).
+measurements in docs/serving.md, "Inference workers" (`kneecast loadtest --server-args ...`, 8
+sessions, interleaved).
 
 The per-model serving fields (SERVING_FIELDS) can also come from a manifest's `serving` block:
 a flag or environment variable given explicitly wins, then the manifest, then the default here.
@@ -41,7 +42,7 @@ class Settings(BaseSettings):
     inter_op_threads: int = Field(1, ge=1)
     spinning: bool = False
     # Default: "basic" for fp32 (the extended/all fusions made the bundled model ~9% slower per batch
-    # on this CPU, README "Serving"), "all" for int8 (its QDQ -> int8-kernel fusion is an extended one).
+    # on this CPU, docs/serving.md), "all" for int8 (its QDQ -> int8-kernel fusion is an extended one).
     graph_optimization: Literal["disable", "basic", "extended", "all"] | None = Field(
         None, description="None: basic for fp32, all for int8"
     )
