@@ -33,7 +33,7 @@ chromium:
 		&& DEBIAN_FRONTEND=noninteractive apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium; } \
 		|| echo "chromium not installed (needs root and apt-get): tests/test_ui.py's browser test will skip"
 
-# Rebuild the bundled default model bit-for-bit (see README "The bundled model").
+# Rebuild the bundled default model bit-for-bit (see docs/models.md, "The bundled model").
 model: $(VENV)/.dev-installed
 	$(BIN)/kneecast model --out models/focalgatednet/1
 
