@@ -40,6 +40,12 @@ def register(subparsers) -> None:
     load.add_argument("--frames-cost", action="store_true",
                       help="server CPU per 1000 frames of the per-frame path, streamed flat out (its own server only)")
     load.add_argument("--frames", type=int, default=200_000, help="--frames-cost: frames per run (default 200000)")
+    load.add_argument("--page", action="store_true",
+                      help="play the live page /ui/ in headless Chromium (`make chromium`) for --duration s against its own "
+                           "server: the page's own send lag, forecasts, latency and MAE (page.json, ui.png)")
+    load.add_argument("--observer-cost", type=int, metavar="N",
+                      help="one session's p99 without and with N read-only observers, --rounds interleaved (its own server)")
+    load.add_argument("--rounds", type=int, default=3, help="--observer-cost: rounds of (0, N) observers (default 3)")
     load.set_defaults(handler=run_loadtest)
 
     bench = subparsers.add_parser(
@@ -69,6 +75,17 @@ def run_loadtest(args: argparse.Namespace) -> int:
     from kneecast.loadtest.stream_load import loadtest, sweep
 
     server_args = shlex.split(args.server_args)
+    if args.page or args.observer_cost:
+        from kneecast.loadtest import page_load
+
+        if args.url or args.sweep:
+            raise SystemExit("kneecast loadtest: --page and --observer-cost start their own server; they take neither --url nor --sweep")
+        if args.page:
+            print(page_load.page_markdown(page_load.page(args.duration, args.horizons or "20,60,100", args.out, server_args)))
+        else:
+            print(page_load.observer_markdown(page_load.observer_cost(args.observer_cost, args.duration, args.rounds, args.out, server_args)))
+        print(f"reports in {args.out}/")
+        return 0
     if args.frames_cost:
         from kneecast.loadtest.frame_cost import frame_cost, markdown
 
