@@ -16,7 +16,7 @@ from kneecast.protocol import DEFAULT_HORIZONS_MS, Limits, ProtocolError
 from .engine import InferenceEngine, load_model
 from .metrics import Metrics
 from .repository import LoadedModel, ModelArtifactError, ModelRepository
-from .settings import Settings, parse_model_ref, resolve_serving
+from .settings import BUNDLED_DEFAULT_MODEL, Settings, parse_model_ref, resolve_serving
 
 
 def load_models(settings: Settings) -> list[LoadedModel]:
@@ -102,9 +102,13 @@ class Runtime:
         )
 
     def find_default(self) -> ModelRuntime | None:
-        """`--default-model`, else the only model; None with several and no default (requests must name one)."""
+        """`--default-model`, else the only model, else the bundled demonstration model when it is among
+        those served (so `make serve` answers unnamed requests); None otherwise (requests must name one)."""
         if self.settings.default_model is None:
-            return self.models[0] if len(self.models) == 1 else None
+            if len(self.models) == 1:
+                return self.models[0]
+            bundled = [s for s in self.models if s.model.name == BUNDLED_DEFAULT_MODEL]
+            return max(bundled, key=lambda s: s.model.version) if bundled else None
         try:
             return self.pick(*parse_model_ref(self.settings.default_model))
         except (ValueError, ProtocolError) as error:

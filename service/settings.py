@@ -20,6 +20,10 @@ from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 from kneecast.manifest import ServingPolicy
 
 
+# The bundled demonstration model: the default for requests that name no model when several are served.
+BUNDLED_DEFAULT_MODEL = "focalgatednet"
+
+
 class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="KNEECAST_", protected_namespaces=())
 
@@ -31,7 +35,9 @@ class Settings(BaseSettings):
     model: Annotated[list[str], NoDecode] = Field(
         [], description="NAME[:VERSION] to serve (repeatable; env: comma-separated); none: every model, each at its highest version"
     )
-    default_model: str | None = Field(None, description="NAME[:VERSION] for requests that name none; default: the only model")
+    default_model: str | None = Field(
+        None, description=f"NAME[:VERSION] for requests that name none; default: the only model, else {BUNDLED_DEFAULT_MODEL} when served"
+    )
     variant: Literal["fp32", "int8"] = "fp32"
 
     # onnxruntime: two cores shared with the event loop, so no spinning by default (a spinning

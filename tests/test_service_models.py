@@ -29,14 +29,17 @@ SMALL_SERVING = {"variant": "int8", "max_batch": 1, "inference_workers": 1, "gra
 
 @pytest.fixture(scope="module")
 def two_models(tmp_path_factory) -> Path:
-    """focalgatednet as it ships, and a copy named `small` whose manifest asks for its own serving policy."""
+    """The bundled model copied as `big` (as it ships, but under another name: neither is the bundled
+    default) and as `small`, whose manifest asks for its own serving policy."""
     root = tmp_path_factory.mktemp("repository")
-    shutil.copytree(MODELS / "focalgatednet", root / "focalgatednet")
-    shutil.copytree(MODELS / "focalgatednet", root / "small")
-    manifest_path = root / "small" / "1" / "manifest.json"
-    manifest = json.loads(manifest_path.read_text())
-    manifest["name"], manifest["serving"] = "small", SMALL_SERVING
-    manifest_path.write_text(json.dumps(manifest))
+    for name, serving in (("big", None), ("small", SMALL_SERVING)):
+        shutil.copytree(MODELS / "focalgatednet", root / name)
+        manifest_path = root / name / "1" / "manifest.json"
+        manifest = json.loads(manifest_path.read_text())
+        manifest["name"] = name
+        if serving is not None:
+            manifest["serving"] = serving
+        manifest_path.write_text(json.dumps(manifest))
     return root
 
 
@@ -52,7 +55,7 @@ def trial():
 
 
 def test_manifest_serving_block_sets_that_models_engine(two_models, server):
-    big, small = server.runtime.pick("focalgatednet"), server.runtime.pick("small")
+    big, small = server.runtime.pick("big"), server.runtime.pick("small")
     assert (small.serving.variant, small.serving.max_batch, small.serving.inference_workers) == ("int8", 1, 1)
     assert small.model.variant == "int8" and small.engine.max_batch == 1 and small.serving.graph_optimization == "extended"
     assert (big.serving.variant, big.serving.max_batch, big.serving.inference_workers) == ("fp32", 2, 2)
@@ -67,7 +70,7 @@ def test_manifest_serving_block_sets_that_models_engine(two_models, server):
 
 
 def test_streams_to_both_models_at_once(two_models, server, trial):
-    references = {"focalgatednet": ModelRepository(two_models).load("focalgatednet"),
+    references = {"big": ModelRepository(two_models).load("big"),
                   "small": ModelRepository(two_models).load("small", variant="int8")}  # fmt: skip
 
     async def session(model: str, scale: float):
@@ -83,7 +86,7 @@ def test_streams_to_both_models_at_once(two_models, server, trial):
             return ready, data, predictions
 
     async def main():
-        return await asyncio.gather(*(session(model, 1 + 0.1 * i) for i, model in enumerate(["focalgatednet", "small"] * 2)))
+        return await asyncio.gather(*(session(model, 1 + 0.1 * i) for i, model in enumerate(["big", "small"] * 2)))
 
     for ready, data, predictions in asyncio.run(main()):
         reference = references[ready.model]
@@ -92,7 +95,7 @@ def test_streams_to_both_models_at_once(two_models, server, trial):
         np.testing.assert_allclose([p.trajectory for p in predictions], reference.run(windows), atol=1e-4, rtol=0)
         assert all(p.batch_size <= (1 if ready.model == "small" else 2) for p in predictions)
     metrics = urllib.request.urlopen(f"{server.url}/metrics", timeout=10).read().decode()
-    for model in ("focalgatednet", "small"):
+    for model in ("big", "small"):
         assert f'kneecast_predictions_sent_total{{model="{model}",source="stream",version="1"}}' in metrics
 
 
@@ -101,16 +104,16 @@ def test_every_route_picks_a_model_and_none_means_unknown_model(two_models, serv
     small = ModelRepository(two_models).load("small", variant="int8")
     with httpx.Client(base_url=server.url, timeout=10) as http:
         listed = http.get("/v1/models").json()["models"]
-        assert sorted((m["name"], m["variant"]) for m in listed) == [("focalgatednet", "fp32"), ("small", "int8")]
+        assert sorted((m["name"], m["variant"]) for m in listed) == [("big", "fp32"), ("small", "int8")]
         assert {m["name"]: m["manifest"]["serving"] for m in listed if m["name"] == "small"} == {"small": SMALL_SERVING}
         r = http.post("/predict", params={"model": "small", "version": 1}, json={"windows": window.tolist(), "trajectory": True})
         assert r.status_code == 200 and r.json()["model"] == "small", r.text
         np.testing.assert_allclose(r.json()["trajectory"], small.run(window), atol=1e-4, rtol=0)
         unnamed = http.post("/predict", json={"windows": window.tolist()})
         assert unnamed.status_code == 404 and unnamed.json()["detail"][0]["type"] == "unknown_model"
-        assert "'focalgatednet' version 1, 'small' version 1" in unnamed.json()["detail"][0]["msg"]
+        assert "'big' version 1, 'small' version 1" in unnamed.json()["detail"][0]["msg"]
         assert http.post("/predict", params={"model": "nope"}, json={"windows": window.tolist()}).status_code == 404
-        for name in ("focalgatednet", "small"):
+        for name in ("big", "small"):
             assert http.get(f"/v2/models/{name}").json()["name"] == name
             assert http.get(f"/v2/models/{name}/versions/1/ready").json()["ready"] is True
         assert http.get("/v2/models/small/versions/2").status_code == 404
@@ -130,8 +133,8 @@ def test_model_selection_flags_env_and_default(two_models, monkeypatch):
     args = build_parser().parse_args(["serve", "--model", "small", "--model", "focalgatednet:1", "--default-model", "small"])
     settings = settings_from_args(args)
     assert settings.model == ["small", "focalgatednet:1"] and settings.default_model == "small"
-    monkeypatch.setenv("KNEECAST_MODEL", "small:1,focalgatednet")
-    assert settings_from_args(build_parser().parse_args(["serve"])).model == ["small:1", "focalgatednet"]
+    monkeypatch.setenv("KNEECAST_MODEL", "small:1,big")
+    assert settings_from_args(build_parser().parse_args(["serve"])).model == ["small:1", "big"]
     assert [parse_model_ref(r) for r in ("a", "a:3")] == [("a", None), ("a", 3)]
     with pytest.raises(ValueError, match="'a:x'"):
         parse_model_ref("a:x")
@@ -156,3 +159,12 @@ def test_a_bad_serving_block_refuses_the_start_naming_the_file(two_models, tmp_p
         with pytest.raises(ModelArtifactError) as error:
             load_models(Settings(model_repository=root))
         assert str(manifest_path) in str(error.value) and f"serving.{field}" in str(error.value)
+
+
+def test_the_bundled_model_answers_unnamed_requests_among_several(two_models, tmp_path):
+    root = tmp_path / "models"
+    shutil.copytree(two_models / "small", root / "small")
+    shutil.copytree(MODELS / "focalgatednet", root / "focalgatednet")
+    with BackgroundServer(Settings(model_repository=root, warmup_runs=1)) as running:
+        window = np.zeros((1, 128, 40), np.float32).tolist()
+        assert httpx.post(f"{running.url}/predict", json={"windows": window}, timeout=10).json()["model"] == "focalgatednet"
