@@ -21,6 +21,9 @@ ARCHITECTURES: dict[str, str] = {
     "focalgatednet-dcf-only": "kneecast.training.models.focalgatednet:build_dcf_only",
     "focalgatednet-glu-only": "kneecast.training.models.focalgatednet:build_glu_only",
     "transformer": "kneecast.training.models.focalgatednet:build_transformer",
+    # FocalGatedNet as a correction over a floor (training/models/anchored.py): issue 10's fix.
+    "focalgatednet-anchored": "kneecast.training.models.anchored:build_anchored",
+    "focalgatednet-anchored-persistence": "kneecast.training.models.anchored:build_anchored_persistence",
     # The paper's comparison set.
     "informer": "kneecast.training.models.informer:build_informer",
     "autoformer": "kneecast.training.models.autoformer:build_autoformer",

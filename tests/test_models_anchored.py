@@ -1,0 +1,70 @@
+"""The anchored FocalGatedNet: untrained it IS its floor, it is a function of its own window, it is
+level-invariant in the knee, and it learns (the correction head gets a gradient). Tiny configs, seconds."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from kneecast.gait.windows import WindowSpec
+from kneecast.training.zoo import ModelShape, build
+
+SHAPE = ModelShape(WindowSpec(seq_len=24, label_len=8, pred_len=12), n_channels=3, target_index=1)
+TINY = dict(d_model=16, n_heads=2, d_ff=32)
+VARIANTS = {"focalgatednet-anchored": "constant-velocity", "focalgatednet-anchored-persistence": "persistence"}
+
+
+def window(batch: int, seed: int = 1) -> torch.Tensor:
+    return torch.randn(batch, SHAPE.spec.seq_len, SHAPE.n_channels, generator=torch.Generator().manual_seed(seed))
+
+
+def tiny(name: str, **overrides) -> torch.nn.Module:
+    torch.manual_seed(0)
+    return build(name, SHAPE, **TINY, **overrides)
+
+
+@pytest.mark.parametrize("name,floor", VARIANTS.items())
+def test_untrained_model_is_its_floor(name, floor):
+    x = window(5)
+    with torch.no_grad():
+        anchored, expected = tiny(name).eval()(x), build(floor, SHAPE).eval()(x)
+    assert anchored.shape == (5, SHAPE.spec.pred_len)
+    torch.testing.assert_close(anchored, expected, atol=0, rtol=0)
+
+
+@pytest.mark.parametrize("name", VARIANTS)
+def test_batch_independence_and_knee_level_invariance(name):
+    model = tiny(name).eval()
+    torch.nn.init.normal_(model.core.head.weight, std=0.5)  # a non-trivial correction
+    x = window(6)
+    with torch.no_grad():
+        together = model(x)
+        alone = torch.cat([model(x[i : i + 1]) for i in range(len(x))])
+        shifted = x.clone()
+        shifted[:, :, SHAPE.target_index] += 3.0  # the same gait at another knee level
+        moved = model(shifted)
+    torch.testing.assert_close(together, alone, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(moved, together + 3.0, atol=1e-4, rtol=1e-5)
+    assert not torch.allclose(together, build(VARIANTS[name], SHAPE)(x))  # the correction acts
+
+
+def test_correction_learns_from_the_floor():
+    """One optimiser step on a target the floor gets wrong moves the forecast off the floor and lowers the loss."""
+    model = tiny("focalgatednet-anchored", dropout=0.0)
+    x = window(16)
+    y = x[:, -1:, SHAPE.target_index].expand(-1, SHAPE.spec.pred_len) + 0.5  # a constant offset from persistence
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-2)
+    losses = []
+    for _ in range(5):
+        loss = torch.nn.functional.mse_loss(model(x), y)
+        optimizer.zero_grad()
+        loss.backward()
+        assert model.core.head.weight.grad.abs().sum() > 0
+        optimizer.step()
+        losses.append(loss.item())
+    assert losses[-1] < losses[0]
+
+
+def test_unknown_anchor_is_named():
+    with pytest.raises(ValueError, match="anchor must be one of"):
+        tiny("focalgatednet-anchored", anchor="mean")

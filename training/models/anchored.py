@@ -1,0 +1,76 @@
+"""FocalGatedNet anchored to the last observation: a learned correction on top of a floor.
+
+Why: the paper-faithful model predicts the knee angle itself, in normalised units around the training
+mean. At 1-20 ms the future is almost the present, and a model that must rebuild the present level
+from attention over 128 frames makes a level error (degrees at 1 ms, where persistence makes tenths).
+NLinear avoids that by subtracting the last value; this variant does the same for FocalGatedNet:
+
+    knee_rel = knee - knee[-1]                 (the window's knee seen relative to its last sample)
+    forecast = floor(window) + FocalGatedNet(window with knee_rel)
+
+`floor` is persistence or constant velocity (training/models/floors.py), and the output head of the
+FocalGatedNet core is initialised to zero, so an untrained model IS the floor and training can only
+learn corrections that lower the loss. Subtracting the last value also fixes the decoder input: its
+pred_len zero placeholders now mean "hold the last angle" instead of "the training mean".
+The core is the paper's model, unchanged (docs/FIDELITY.md), with the same DCF/GLU switches.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import torch
+from torch import nn
+
+from kneecast.training.models.floors import ConstantVelocity, FloorConfig, Persistence
+from kneecast.training.models.focalgatednet import PRESETS, FocalGatedNet, FocalGatedNetConfig
+from kneecast.training.zoo import ModelShape, make_config
+
+ANCHORS = ("persistence", "constant-velocity")
+
+
+@dataclass(frozen=True)
+class AnchoredConfig(FocalGatedNetConfig):
+    anchor: str = "constant-velocity"  # the floor the correction is added to: see ANCHORS
+    fit_len: int = 10  # constant velocity: samples its slope is fitted on
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.anchor not in ANCHORS:
+            raise ValueError(f"anchor must be one of {', '.join(ANCHORS)}, got {self.anchor!r}")
+        if not 2 <= self.fit_len <= self.seq_len:
+            raise ValueError(f"fit_len must be in 2..seq_len ({self.seq_len}), got {self.fit_len}")
+
+
+class AnchoredFocalGatedNet(nn.Module):
+    def __init__(self, config: AnchoredConfig):
+        super().__init__()
+        self.config = c = config
+        floor = FloorConfig(kind=c.anchor, pred_len=c.pred_len, target_index=c.target_index, fit_len=c.fit_len)
+        self.floor = Persistence(floor) if c.anchor == "persistence" else ConstantVelocity(floor)
+        core_fields = {k: getattr(c, k) for k in FocalGatedNetConfig.__dataclass_fields__}
+        self.core = FocalGatedNet(FocalGatedNetConfig(**core_fields))
+        nn.init.zeros_(self.core.head.weight)  # untrained model == the floor
+        nn.init.zeros_(self.core.head.bias)
+        target = torch.zeros(c.n_channels)
+        target[c.target_index] = 1.0
+        self.register_buffer("target_mask", target, persistent=False)  # [C] one-hot of the knee
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # [B, seq_len, C] -> [B, pred_len]
+        last = x[:, -1:, self.config.target_index : self.config.target_index + 1]  # [B, 1, 1]
+        relative = x - last * self.target_mask  # knee relative to its last sample, other channels as is
+        return self.floor(x) + self.core(relative)  # [B, pred_len]
+
+
+def _build(shape: ModelShape, preset: str, overrides: dict, **switches) -> AnchoredFocalGatedNet:
+    return AnchoredFocalGatedNet(make_config(AnchoredConfig, shape, PRESETS, preset, {**switches, **overrides}))
+
+
+def build_anchored(shape: ModelShape, preset: str = "compact", **overrides) -> AnchoredFocalGatedNet:
+    """FocalGatedNet (DCF + GLU) as a correction over constant velocity."""
+    return _build(shape, preset, overrides, dcf=True, glu=True, anchor="constant-velocity")
+
+
+def build_anchored_persistence(shape: ModelShape, preset: str = "compact", **overrides) -> AnchoredFocalGatedNet:
+    """FocalGatedNet (DCF + GLU) as a correction over persistence (NLinear's subtract-last, add-back)."""
+    return _build(shape, preset, overrides, dcf=True, glu=True, anchor="persistence")
