@@ -1,0 +1,152 @@
+"""Issue 10's evaluation: zoo models and both floors, several seeds, paper protocol or leave-one-subject-out,
+MAE and RMSE at forecast step h (1, 10, 20, 40, 60, 80, 100 ms), with the spread across seeds and folds.
+
+Each (fold, arch, seed) result is stored as it completes (`runs/*.json`), so a re-run with the same
+arguments resumes. The floors are deterministic and run once per fold.
+
+    python docs/report/accuracy/compare.py --data synthetic --archs focalgatednet-anchored,... \
+        --seeds 0,1,2 --lr 1e-3 --out docs/report/accuracy/synthetic
+    python docs/report/accuracy/compare.py --data ../shared/data/real/biomechzoo --protocol loso \
+        --held-out HC030,HC038,HC044 ...
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from kneecast.gait.windows import WindowSpec
+from kneecast.training.data import DataConfig, build_dataset, load_trials
+from kneecast.training.evaluate import evaluate
+from kneecast.training.train import TrainConfig, fit
+from kneecast.training.zoo import FLOORS
+
+HORIZONS = (1, 10, 20, 40, 60, 80, 100)
+TABLE_HORIZONS = (1, 10, 20, 40, 60, 80, 100)
+
+
+def load(source: str, envelope: bool) -> list:
+    path = Path(source)
+    if path.is_dir() and any(path.glob("*.c3d")):
+        from kneecast.gait.c3d import load_c3d
+
+        trials = load_c3d(sorted(path.glob("*.c3d")))
+    else:
+        trials = load_trials(source)
+    if envelope:
+        from kneecast.gait.transforms import emg_envelope, transform_trial
+
+        schema = trials[0].schema
+        specs = emg_envelope([c.name for c in schema.by_group("emg")], schema.sample_rate_hz)
+        trials = [transform_trial(t, specs) for t in trials]
+    return trials
+
+
+def run_one(arch, dataset, args, seed, path: Path) -> dict:
+    if path.exists():
+        return json.loads(path.read_text())
+    config = TrainConfig(epochs=args.epochs, lr=args.lr, seed=seed, max_train_windows=args.max_train_windows,
+                         max_val_windows=512, progress=False)
+    started = time.perf_counter()
+    model, log = fit(arch, dataset, "compact", config)
+    metrics, _, _ = evaluate(model, dataset, "test", horizons_ms=HORIZONS, limit=args.test_windows)
+    result = {"arch": arch, "seed": seed, "seconds": time.perf_counter() - started, "at": metrics["at"],
+              "val_loss": log["best_val_loss"], "epochs": log["runs"][0]["epochs"]}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(result))
+    a = result["at"]
+    print(f"  {arch} seed {seed}: {result['seconds']:.0f} s, MAE at 1/20/60/100: "
+          + " / ".join(f"{a[h]['mae']:.3f}" for h in ("1", "20", "60", "100")), flush=True)
+    return result
+
+
+def summarise(runs: list[dict], archs: list[str]) -> dict:
+    """Per arch and horizon: mean MAE/RMSE over every (fold, seed), the std across seeds (the mean over
+    folds of each seed, then std of those), and the std across folds (mean over seeds, then std)."""
+    out = {}
+    for arch in archs:
+        mine = [r for r in runs if r["arch"] == arch]
+        out[arch] = {}
+        for h in map(str, HORIZONS):
+            mae = np.array([r["at"][h]["mae"] for r in mine])
+            rmse = np.array([r["at"][h]["rmse"] for r in mine])
+            seeds = sorted({r["seed"] for r in mine})
+            folds = sorted({r["fold"] for r in mine})
+            per_seed = [np.mean([r["at"][h]["mae"] for r in mine if r["seed"] == s]) for s in seeds]
+            per_fold = [np.mean([r["at"][h]["mae"] for r in mine if r["fold"] == f]) for f in folds]
+            out[arch][h] = {"mae": float(mae.mean()), "rmse": float(rmse.mean()),
+                            "mae_seed_std": float(np.std(per_seed)), "mae_fold_std": float(np.std(per_fold)),
+                            "n": len(mine)}
+    return out
+
+
+def table(summary: dict, metric: str = "mae") -> str:
+    head = "| Model | " + " | ".join(f"{h} ms" for h in TABLE_HORIZONS) + " |"
+    lines = [head, "|---|" + "---:|" * len(TABLE_HORIZONS)]
+    best = {h: min(s[str(h)][metric] for s in summary.values()) for h in TABLE_HORIZONS}
+    for arch, s in summary.items():
+        cells = []
+        for h in TABLE_HORIZONS:
+            v = s[str(h)]
+            cell = f"{v[metric]:.3f}"
+            if metric == "mae" and v["n"] > 1 and (v["mae_seed_std"] > 0 or v["mae_fold_std"] > 0):
+                cell += f" ±{max(v['mae_seed_std'], v['mae_fold_std']):.3f}"
+            cells.append(f"**{cell}**" if v[metric] == best[h] else cell)
+        lines.append(f"| {arch}{' (floor)' if arch in FLOORS else ''} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--data", default="synthetic")
+    p.add_argument("--protocol", default="paper", choices=("paper", "loso"))
+    p.add_argument("--held-out", default="", help="loso: comma-separated subjects held out, one fold each")
+    p.add_argument("--archs", required=True)
+    p.add_argument("--seeds", default="0,1,2")
+    p.add_argument("--epochs", type=int, default=4)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--max-train-windows", type=int, default=3200)
+    p.add_argument("--train-stride", type=int, default=10)
+    p.add_argument("--eval-stride", type=int, default=25)
+    p.add_argument("--test-windows", type=int, default=2000)
+    p.add_argument("--envelope", action="store_true", help="EMG band-pass, rectify, low-pass first (gait/transforms.py)")
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--out", required=True)
+    args = p.parse_args()
+    torch.set_num_threads(args.threads)
+    out = Path(args.out)
+    started = time.perf_counter()
+    trials = load(args.data, args.envelope)
+    archs, seeds = args.archs.split(","), [int(s) for s in args.seeds.split(",")]
+    folds = args.held_out.split(",") if args.protocol == "loso" else [None]
+    runs, summaries = [], []
+    for fold in folds:
+        data = DataConfig(protocol=args.protocol, subject=fold, train_stride=args.train_stride, eval_stride=args.eval_stride)
+        dataset = build_dataset(trials, WindowSpec(128, 64, 100), data, source=args.data)
+        summaries.append(dataset.summary)
+        print(f"fold {fold}: {dataset.summary['windows']}", flush=True)
+        for arch in archs:
+            for seed in ([0] if arch in FLOORS else seeds):
+                result = run_one(arch, dataset, args, seed, out / "runs" / f"{fold or 'paper'}-{arch}-{seed}.json")
+                runs.append(result | {"fold": fold or "paper"})
+    summary = summarise(runs, archs)
+    (out / "summary.json").write_text(json.dumps({"args": vars(args), "data": summaries, "summary": summary}, indent=1))
+    spread = "seeds" if args.protocol == "paper" else "seeds or held-out subjects, whichever is larger"
+    report = [f"# {args.data}, protocol {args.protocol}" + (f" (held out: {args.held_out})" if fold else ""), "",
+              f"Seeds {args.seeds}; {args.epochs} epochs x {args.max_train_windows} windows, lr {args.lr} halved per epoch; "
+              f"train stride {args.train_stride}, eval stride {args.eval_stride}, {args.test_windows} test windows"
+              f"{'; EMG envelope' if args.envelope else ''}. Generated by `compare.py` in "
+              f"{(time.perf_counter() - started) / 60:.1f} min (this invocation).", "",
+              f"## MAE (deg) at step h, mean ± std across {spread}", "", table(summary), "",
+              "## RMSE (deg) at step h", "", table(summary, "rmse"), ""]
+    (out / "report.md").write_text("\n".join(report))
+    print("\n".join(report))
+
+
+if __name__ == "__main__":
+    main()

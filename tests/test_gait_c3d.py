@@ -1,0 +1,91 @@
+"""The C3D loader on the real biomechZoo files: channel mapping, one clock, disconnected-EMG detection
+checked against the recording's own channel summary, subjects, and clear errors."""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from kneecast.gait.c3d import C3D_SOURCES, CONNECTED_STD_MV, load_c3d, scan_c3d, subject_of
+from kneecast.gait.schema import ChannelSchema
+
+pytest.importorskip("ezc3d")
+ZOO = Path(__file__).parents[1] / ".." / "shared" / "data" / "real" / "biomechzoo"
+pytestmark = pytest.mark.skipif(not ZOO.exists(), reason="real data ../shared/data/real/biomechzoo not present")
+SCHEMA = ChannelSchema.load("biomechzoo4emg")
+EMG_LABELS = [C3D_SOURCES[c.name][1] for c in SCHEMA.by_group("emg")]
+
+
+def summary() -> dict[str, set[str]]:
+    """channel_summary.txt: file -> the EMG labels its authors found connected (std > 5 mV)."""
+    lines = (ZOO / "channel_summary.txt").read_text().splitlines()[1:]
+    return {f: set(filter(None, cols.split(","))) for f, *_, cols in (line.split("\t") for line in lines)}
+
+
+@pytest.fixture(scope="module")
+def scanned():
+    return scan_c3d(sorted(ZOO.glob("*.c3d")))
+
+
+def test_detection_agrees_with_the_channel_summary(scanned):
+    trials, skipped = scanned
+    connected = summary()
+    kept = {(t.notes["file"], t.notes["side"]) for t in trials}
+    walking = [p for p in sorted(ZOO.glob("*.c3d")) if p.name.startswith(("Straight_", "Turn_"))]
+    assert len(walking) == 33
+    for path in walking:
+        for side in "LR":
+            needed = {label.format(side=side) for label in EMG_LABELS}
+            assert ((path.name, side) in kept) == (needed <= connected[path.name]), (path.name, side)
+    for s in skipped:
+        if s.side:  # the reason names exactly the channels the summary lacks
+            missing = {label.format(side=s.side) for label in EMG_LABELS} - connected[s.path.name]
+            named = {part.split(" (std")[0] for part in s.reason.split(": ", 1)[1].split(" < ")[0].split(", ")}
+            assert named == missing, s
+    assert all(s.side is None and "Static" in s.reason for s in skipped if s.path.name.startswith("Static_"))
+
+
+def test_trials_on_the_emg_clock_with_the_knee_interpolated(scanned):
+    import ezc3d
+
+    trials, _ = scanned
+    assert len(trials) == 33 and len({t.subject for t in trials}) == 13
+    assert not any(t.name.startswith("Static_") for t in trials)
+    trial = next(t for t in trials if t.name == "Straight_HC003B08_R")
+    assert trial.subject == "HC003" and trial.mode == "straight" and trial.sample_rate_hz == 1000
+    assert trial.schema.names == SCHEMA.names and trial.data.dtype == np.float32
+    raw = ezc3d.c3d(str(ZOO / "Straight_HC003B08.c3d"))
+    labels = [s.strip() for s in raw["parameters"]["POINT"]["LABELS"]["value"]]
+    knee_100hz = raw["data"]["points"][0, labels.index("RKneeAngles")]
+    assert len(trial) == (len(knee_100hz) - 1) * 10 + 1  # up to the last knee sample, no extrapolation
+    np.testing.assert_allclose(trial.target[::10], knee_100hz, atol=1e-4)  # point frames land on the samples
+    np.testing.assert_allclose(trial.target[5::10], (knee_100hz[:-1] + knee_100hz[1:]) / 2, atol=1e-4)  # linear
+    assert 50 < trial.target.max() < 70 and trial.target.min() < 10  # flexion positive, a walking knee
+    analog_labels = [s.strip() for s in raw["parameters"]["ANALOG"]["LABELS"]["value"]]
+    rect_volts = raw["data"]["analogs"][0, analog_labels.index("R Rect"), : len(trial)]
+    np.testing.assert_allclose(trial.channel("rectusfemoris"), rect_volts * 1000, rtol=1e-5, atol=1e-4)  # mV
+    assert all(t.data[:, :4].std(axis=0).min() > CONNECTED_STD_MV for t in trials)
+
+
+def test_load_warns_about_skips_and_subjects_come_from_names():
+    files = [ZOO / "Straight_HC040A14.c3d", ZOO / "Turn_HC002D25.c3d", ZOO / "Static_HC030A01.c3d"]
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        trials = load_c3d(files)
+    assert [t.name for t in trials] == ["Turn_HC002D25_R"]
+    text = str(caught[0].message)
+    assert "Straight_HC040A14.c3d/L: EMG not connected: L Rect" in text and "Static_HC030A01.c3d: Static trial" in text
+    assert subject_of(Path("Turn_HC21A23.c3d")) == ("HC21", "Turn")
+    with pytest.warns(UserWarning, match="skipped"), pytest.raises(ValueError, match="no usable trial in 1 C3D file"):
+        load_c3d([ZOO / "Straight_HC040A14.c3d"])
+    with pytest.raises(ValueError, match=r"bad_name\.c3d: file name does not follow"):
+        subject_of(Path("bad_name.c3d"))
+
+
+def test_schema_channel_without_a_c3d_source_is_named():
+    schema = ChannelSchema.load("uci4emg")
+    with pytest.raises(ValueError, match=r"channel\(s\) \['bicepsfemoris', 'vastusmedialis', 'semitendinosus'\] have no C3D source"):
+        load_c3d([ZOO / "Turn_HC002D25.c3d"], schema)
