@@ -68,3 +68,15 @@ def test_correction_learns_from_the_floor():
 def test_unknown_anchor_is_named():
     with pytest.raises(ValueError, match="anchor must be one of"):
         tiny("focalgatednet-anchored", anchor="mean")
+
+
+def test_correction_ramps_from_zero_at_the_present():
+    """With the ramp the correction at step h is h/pred_len of the unramped one (same weights)."""
+    ramped, flat = tiny("focalgatednet-anchored").eval(), tiny("focalgatednet-anchored", ramp=False).eval()
+    torch.nn.init.normal_(ramped.core.head.weight, std=0.5)
+    flat.load_state_dict(ramped.state_dict())
+    x = window(4)
+    floor = build("constant-velocity", SHAPE)(x)
+    with torch.no_grad():
+        steps = torch.arange(1, SHAPE.spec.pred_len + 1) / SHAPE.spec.pred_len
+        torch.testing.assert_close(ramped(x) - floor, (flat(x) - floor) * steps, atol=1e-5, rtol=1e-4)

@@ -6,11 +6,13 @@ from attention over 128 frames makes a level error (degrees at 1 ms, where persi
 NLinear avoids that by subtracting the last value; this variant does the same for FocalGatedNet:
 
     knee_rel = knee - knee[-1]                 (the window's knee seen relative to its last sample)
-    forecast = floor(window) + FocalGatedNet(window with knee_rel)
+    forecast = floor(window) + ramp * FocalGatedNet(window with knee_rel),   ramp[h] = h / pred_len
 
 `floor` is persistence or constant velocity (training/models/floors.py), and the output head of the
 FocalGatedNet core is initialised to zero, so an untrained model IS the floor and training can only
-learn corrections that lower the loss. Subtracting the last value also fixes the decoder input: its
+learn corrections that lower the loss. The ramp says that the future starts at the present: the
+correction must vanish as the horizon does. Without it (measured, docs/report/accuracy.md) the shared
+output head adds ~0.2 deg of noise at 1 ms, where the floors are nearly exact. Subtracting the last value also fixes the decoder input: its
 pred_len zero placeholders now mean "hold the last angle" instead of "the training mean".
 The core is the paper's model, unchanged (docs/FIDELITY.md), with the same DCF/GLU switches.
 """
@@ -33,6 +35,7 @@ ANCHORS = ("persistence", "constant-velocity")
 class AnchoredConfig(FocalGatedNetConfig):
     anchor: str = "constant-velocity"  # the floor the correction is added to: see ANCHORS
     fit_len: int = 10  # constant velocity: samples its slope is fitted on
+    ramp: bool = True  # scale the correction at step h by h / pred_len (zero at the present)
 
     def __post_init__(self):
         super().__post_init__()
@@ -55,11 +58,13 @@ class AnchoredFocalGatedNet(nn.Module):
         target = torch.zeros(c.n_channels)
         target[c.target_index] = 1.0
         self.register_buffer("target_mask", target, persistent=False)  # [C] one-hot of the knee
+        steps = torch.arange(1, c.pred_len + 1, dtype=torch.float32) / c.pred_len
+        self.register_buffer("ramp", steps if c.ramp else torch.ones(c.pred_len), persistent=False)  # [pred_len]
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # [B, seq_len, C] -> [B, pred_len]
         last = x[:, -1:, self.config.target_index : self.config.target_index + 1]  # [B, 1, 1]
         relative = x - last * self.target_mask  # knee relative to its last sample, other channels as is
-        return self.floor(x) + self.core(relative)  # [B, pred_len]
+        return self.floor(x) + self.ramp * self.core(relative)  # [B, pred_len]
 
 
 def _build(shape: ModelShape, preset: str, overrides: dict, **switches) -> AnchoredFocalGatedNet:
