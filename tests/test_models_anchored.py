@@ -12,6 +12,7 @@ from kneecast.training.zoo import ModelShape, build
 SHAPE = ModelShape(WindowSpec(seq_len=24, label_len=8, pred_len=12), n_channels=3, target_index=1)
 TINY = dict(d_model=16, n_heads=2, d_ff=32)
 VARIANTS = {"focalgatednet-anchored": "constant-velocity", "focalgatednet-anchored-persistence": "persistence"}
+EXACT = {"focalgatednet-anchored": 1e-6, "focalgatednet-anchored-persistence": 0.0}  # the blend: p + 1 * (cv - p)
 
 
 def window(batch: int, seed: int = 1) -> torch.Tensor:
@@ -29,7 +30,7 @@ def test_untrained_model_is_its_floor(name, floor):
     with torch.no_grad():
         anchored, expected = tiny(name).eval()(x), build(floor, SHAPE).eval()(x)
     assert anchored.shape == (5, SHAPE.spec.pred_len)
-    torch.testing.assert_close(anchored, expected, atol=0, rtol=0)
+    torch.testing.assert_close(anchored, expected, atol=EXACT[name], rtol=0)
 
 
 @pytest.mark.parametrize("name", VARIANTS)
@@ -46,6 +47,16 @@ def test_batch_independence_and_knee_level_invariance(name):
     torch.testing.assert_close(together, alone, atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(moved, together + 3.0, atol=1e-4, rtol=1e-5)
     assert not torch.allclose(together, build(VARIANTS[name], SHAPE)(x))  # the correction acts
+
+
+def test_blend_moves_between_the_floors():
+    """The blend weights span persistence (w = 0) to constant velocity (w = 1) per step."""
+    model = tiny("focalgatednet-anchored").eval()
+    x = window(3)
+    with torch.no_grad():
+        model.blend.fill_(-1.0 / 20.0)  # w = 0 at every step
+        torch.testing.assert_close(model(x), build("persistence", SHAPE)(x), atol=0, rtol=0)
+    assert model.blend.requires_grad and not tiny("focalgatednet-anchored-persistence").blend.requires_grad
 
 
 def test_correction_learns_from_the_floor():
@@ -76,7 +87,7 @@ def test_correction_ramps_from_zero_at_the_present():
     torch.nn.init.normal_(ramped.core.head.weight, std=0.5)
     flat.load_state_dict(ramped.state_dict())
     x = window(4)
-    floor = build("constant-velocity", SHAPE)(x)
+    floor = build("constant-velocity", SHAPE)(x)  # the blend starts at constant velocity
     with torch.no_grad():
         steps = torch.arange(1, SHAPE.spec.pred_len + 1) / SHAPE.spec.pred_len
         torch.testing.assert_close(ramped(x) - floor, (flat(x) - floor) * steps, atol=1e-5, rtol=1e-4)

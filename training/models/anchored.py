@@ -8,18 +8,19 @@ NLinear avoids that by subtracting the last value; this variant does the same fo
     knee_rel = knee - knee[-1]                 (the window's knee seen relative to its last sample)
     forecast = floor(window) + ramp * FocalGatedNet(window with knee_rel),   ramp[h] = h / pred_len
 
-`floor` is persistence or constant velocity (training/models/floors.py), and the output head of the
+`floor` is persistence, constant velocity (training/models/floors.py) or a learned per-step blend of
+the two that starts as constant velocity (the served variant), and the output head of the
 FocalGatedNet core is initialised to zero, so an untrained model IS the floor and training can only
 learn corrections that lower the loss. The ramp says that the future starts at the present: the
 correction must vanish as the horizon does. Without it (measured, docs/report/accuracy.md) the shared
-output head adds ~0.2 deg of noise at 1 ms, where the floors are nearly exact. Subtracting the last value also fixes the decoder input: its
-pred_len zero placeholders now mean "hold the last angle" instead of "the training mean".
+output head adds ~0.2 deg of noise at 1 ms, where the floors are nearly exact. Subtracting the last
+value also fixes the decoder input: its pred_len zero placeholders now mean "hold the last angle" instead of "the training mean".
 The core is the paper's model, unchanged (docs/FIDELITY.md), with the same DCF/GLU switches.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import torch
 from torch import nn
@@ -28,12 +29,15 @@ from kneecast.training.models.floors import ConstantVelocity, FloorConfig, Persi
 from kneecast.training.models.focalgatednet import PRESETS, FocalGatedNet, FocalGatedNetConfig
 from kneecast.training.zoo import ModelShape, make_config
 
-ANCHORS = ("persistence", "constant-velocity")
+ANCHORS = ("blend", "persistence", "constant-velocity")
+# Adam moves a parameter by ~lr per step whatever its gradient's scale; with this gain the per-step
+# blend weights can cross their [0, 1] range within the few hundred steps of a CPU budget.
+BLEND_GAIN = 20.0
 
 
 @dataclass(frozen=True)
 class AnchoredConfig(FocalGatedNetConfig):
-    anchor: str = "constant-velocity"  # the floor the correction is added to: see ANCHORS
+    anchor: str = "blend"  # the floor the correction is added to: see ANCHORS and AnchoredFocalGatedNet
     fit_len: int = 10  # constant velocity: samples its slope is fitted on
     ramp: bool = True  # scale the correction at step h by h / pred_len (zero at the present)
 
@@ -46,11 +50,18 @@ class AnchoredConfig(FocalGatedNetConfig):
 
 
 class AnchoredFocalGatedNet(nn.Module):
+    """anchor "persistence" or "constant-velocity": that floor. "blend": persistence + w_h (constant
+    velocity - persistence) with one learned weight per step, initialised to 1 (constant velocity):
+    extrapolating the slope wins at 1-20 ms and loses at 100 ms, so each horizon learns how much of it
+    to keep, and the untrained model is still exactly constant velocity."""
+
     def __init__(self, config: AnchoredConfig):
         super().__init__()
         self.config = c = config
-        floor = FloorConfig(kind=c.anchor, pred_len=c.pred_len, target_index=c.target_index, fit_len=c.fit_len)
-        self.floor = Persistence(floor) if c.anchor == "persistence" else ConstantVelocity(floor)
+        floor = dict(pred_len=c.pred_len, target_index=c.target_index, fit_len=c.fit_len)
+        self.persistence = Persistence(FloorConfig(kind="persistence", **floor))
+        self.velocity = ConstantVelocity(FloorConfig(kind="constant-velocity", **floor))
+        self.blend = nn.Parameter(torch.zeros(c.pred_len), requires_grad=c.anchor == "blend")  # w_h = 1 + gain * blend
         core_fields = {k: getattr(c, k) for k in FocalGatedNetConfig.__dataclass_fields__}
         self.core = FocalGatedNet(FocalGatedNetConfig(**core_fields))
         nn.init.zeros_(self.core.head.weight)  # untrained model == the floor
@@ -64,7 +75,15 @@ class AnchoredFocalGatedNet(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # [B, seq_len, C] -> [B, pred_len]
         last = x[:, -1:, self.config.target_index : self.config.target_index + 1]  # [B, 1, 1]
         relative = x - last * self.target_mask  # knee relative to its last sample, other channels as is
-        return self.floor(x) + self.ramp * self.core(relative)  # [B, pred_len]
+        return self.anchor(x) + self.ramp * self.core(relative)  # [B, pred_len]
+
+    def anchor(self, x: torch.Tensor) -> torch.Tensor:  # [B, seq_len, C] -> [B, pred_len]
+        if self.config.anchor == "persistence":
+            return self.persistence(x)
+        if self.config.anchor == "constant-velocity":
+            return self.velocity(x)
+        held = self.persistence(x)
+        return held + (1.0 + BLEND_GAIN * self.blend) * (self.velocity(x) - held)
 
 
 def _build(shape: ModelShape, preset: str, overrides: dict, **switches) -> AnchoredFocalGatedNet:
@@ -72,8 +91,8 @@ def _build(shape: ModelShape, preset: str, overrides: dict, **switches) -> Ancho
 
 
 def build_anchored(shape: ModelShape, preset: str = "compact", **overrides) -> AnchoredFocalGatedNet:
-    """FocalGatedNet (DCF + GLU) as a correction over constant velocity."""
-    return _build(shape, preset, overrides, dcf=True, glu=True, anchor="constant-velocity")
+    """FocalGatedNet (DCF + GLU) as a correction over a learned per-step blend of the two floors."""
+    return _build(shape, preset, overrides, dcf=True, glu=True, anchor="blend")
 
 
 def build_anchored_persistence(shape: ModelShape, preset: str = "compact", **overrides) -> AnchoredFocalGatedNet:

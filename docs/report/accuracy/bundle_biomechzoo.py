@@ -1,0 +1,77 @@
+"""Train the winning variant on the biomechZoo EMG + knee recordings and export it into the model
+repository (issue 10, section 5): `models/focalgatednet-biomechzoo/1/`.
+
+The EMG is preprocessed offline by the same streaming transform the service must apply per session
+(gait/transforms.py `emg_envelope`); the specs are recorded in the checkpoint's data summary, so the
+manifest's `training_data.preprocessing` states them until the manifest has its own `preprocessing`
+field. The test split is one held-out subject (leave-one-subject-out), so the manifest's accuracy
+is what a new person gets.
+
+    python docs/report/accuracy/bundle_biomechzoo.py --held-out HC038 --out models/focalgatednet-biomechzoo/1
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import warnings
+from pathlib import Path
+
+import torch
+
+from kneecast.export.artifact import export_checkpoint, windows_from_dataset
+from kneecast.gait.c3d import load_c3d
+from kneecast.gait.transforms import emg_envelope, transform_trial
+from kneecast.gait.windows import WindowSpec
+from kneecast.training.data import DataConfig, build_dataset
+from kneecast.training.evaluate import evaluate
+from kneecast.training.train import TrainConfig, train_model
+
+DATA = Path(__file__).parents[3] / ".." / "shared" / "data" / "real" / "biomechzoo"
+HORIZONS = (1, 10, 20, 40, 60, 80, 100)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--data", default=str(DATA))
+    p.add_argument("--arch", default="focalgatednet-anchored")
+    p.add_argument("--name", default="focalgatednet-biomechzoo")
+    p.add_argument("--held-out", default="HC038")
+    p.add_argument("--epochs", type=int, default=4)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--max-train-windows", type=int, default=3200)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--out", default="models/focalgatednet-biomechzoo/1")
+    args = p.parse_args()
+    torch.set_num_threads(args.threads)
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the skipped legs are listed in the data summary instead
+        trials = load_c3d(sorted(Path(args.data).glob("*.c3d")))
+    schema = trials[0].schema
+    specs = emg_envelope([c.name for c in schema.by_group("emg")], schema.sample_rate_hz)
+    trials = [transform_trial(t, specs) for t in trials]
+    spec = WindowSpec(128, 64, 100)
+    data = DataConfig(protocol="loso", subject=args.held_out, train_stride=10, eval_stride=5)
+    config = TrainConfig(epochs=args.epochs, lr=args.lr, seed=args.seed, max_train_windows=args.max_train_windows,
+                         max_val_windows=512, progress=False)
+    checkpoint = train_model(args.arch, trials, spec, "compact", config, data, source="biomechzoo sample study (C3D)")
+    dataset = build_dataset(trials, spec, data, source="biomechzoo")
+    model = checkpoint.build_model().eval()
+    metrics, _, _ = evaluate(model, dataset, "test", horizons_ms=HORIZONS)
+    checkpoint.metrics = {"test": metrics}
+    checkpoint.data_summary = checkpoint.data_summary | {
+        "preprocessing": specs,
+        "trials_used": sorted(t.name for t in trials),
+        "legs": "one trial per leg whose four EMG channels are connected (gait/c3d.py)",
+    }
+    manifest = export_checkpoint(checkpoint, args.out, windows_from_dataset(dataset), name=args.name,
+                                 recipe={"command": "python " + " ".join(sys.argv), "preprocessing": specs})
+    at = manifest["metrics"]["test"]["at"]
+    print(json.dumps({h: round(v["mae"], 3) for h, v in at.items()}))
+
+
+if __name__ == "__main__":
+    main()
