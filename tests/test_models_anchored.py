@@ -82,12 +82,13 @@ def test_unknown_anchor_is_named():
 
 
 def test_correction_ramps_from_zero_at_the_present():
-    """With the ramp the correction at step h is h/pred_len of the unramped one (same weights)."""
-    ramped, flat = tiny("focalgatednet-anchored").eval(), tiny("focalgatednet-anchored", ramp=False).eval()
+    """With the ramp the correction at step h is min(1, h/ramp_steps) of the unramped one (same weights)."""
+    ramped = tiny("focalgatednet-anchored", ramp_steps=4).eval()
+    flat = tiny("focalgatednet-anchored", ramp_steps=0).eval()
     torch.nn.init.normal_(ramped.core.head.weight, std=0.5)
     flat.load_state_dict(ramped.state_dict())
     x = window(4)
     floor = build("constant-velocity", SHAPE)(x)  # the blend starts at constant velocity
     with torch.no_grad():
-        steps = torch.arange(1, SHAPE.spec.pred_len + 1) / SHAPE.spec.pred_len
+        steps = (torch.arange(1, SHAPE.spec.pred_len + 1) / 4).clamp(max=1)
         torch.testing.assert_close(ramped(x) - floor, (flat(x) - floor) * steps, atol=1e-5, rtol=1e-4)

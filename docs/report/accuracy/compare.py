@@ -109,6 +109,7 @@ def main() -> None:
     p.add_argument("--held-out", default="", help="loso: comma-separated subjects held out, one fold each")
     p.add_argument("--archs", required=True)
     p.add_argument("--seeds", default="0,1,2")
+    p.add_argument("--paired-seeds", action="store_true", help="loso: fold i trains with seed i only (one run per fold)")
     p.add_argument("--epochs", type=int, default=4)
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--max-train-windows", type=int, default=3200)
@@ -128,13 +129,14 @@ def main() -> None:
     archs, seeds = args.archs.split(","), [int(s) for s in args.seeds.split(",")]
     folds = args.held_out.split(",") if args.protocol == "loso" else [None]
     runs, summaries = [], []
-    for fold in folds:
+    for i, fold in enumerate(folds):
         data = DataConfig(protocol=args.protocol, subject=fold, train_stride=args.train_stride, eval_stride=args.eval_stride)
         dataset = build_dataset(trials, WindowSpec(128, 64, 100), data, source=args.data)
         summaries.append(dataset.summary)
         print(f"fold {fold}: {dataset.summary['windows']}", flush=True)
         for arch in archs:
-            for seed in ([0] if arch in FLOORS else seeds):
+            fold_seeds = [seeds[i % len(seeds)]] if args.paired_seeds else seeds
+            for seed in ([0] if arch in FLOORS else fold_seeds):
                 result = run_one(arch, dataset, args, seed, out / "runs" / f"{fold or 'paper'}-{arch}-{seed}.json")
                 runs.append(result | {"fold": fold or "paper"})
     summary = summarise(runs, archs)

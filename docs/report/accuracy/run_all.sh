@@ -1,0 +1,21 @@
+#!/bin/sh
+# Issue 10's comparison on the three sets, as run for docs/report/accuracy.md (1 torch thread each;
+# the three lines are independent and were run side by side on the shared 2 cores).
+set -e
+PY=${PY:-.venv/bin/python}
+C=docs/report/accuracy/compare.py
+ZOO=../shared/data/real/biomechzoo
+case "$1" in
+synthetic)  # paper protocol, the recipe of round one's lr-1e-3 run (4 epochs x 3200 windows, lr 1e-3)
+  $PY $C --data synthetic --archs persistence,constant-velocity,focalgatednet-anchored,focalgatednet,nlinear \
+    --seeds 0,1,2 --out docs/report/accuracy/synthetic ;;
+uci)  # the one-subject UCI recording, paper protocol, every window; 800 windows per epoch (a quarter of round one)
+  $PY $C --data ../shared/data/real/uci_lowerlimb_1Nmar.txt \
+    --archs persistence,constant-velocity,focalgatednet-anchored,focalgatednet,nlinear,lstm \
+    --seeds 0,1,2 --max-train-windows 800 --train-stride 1 --eval-stride 1 --out docs/report/accuracy/uci ;;
+biomechzoo)  # leave-one-subject-out, 3 held-out subjects (fold i: seed i), EMG envelope; 800 windows per epoch
+  $PY $C --data $ZOO --protocol loso --held-out HC030,HC038,HC044 --envelope \
+    --archs persistence,constant-velocity,focalgatednet-anchored,focalgatednet,nlinear,lstm \
+    --seeds 0,1,2 --paired-seeds --max-train-windows 800 --eval-stride 5 --out docs/report/accuracy/biomechzoo ;;
+*) echo "usage: $0 synthetic|uci|biomechzoo" >&2; exit 2 ;;
+esac
