@@ -6,15 +6,15 @@ from attention over 128 frames makes a level error (degrees at 1 ms, where persi
 NLinear avoids that by subtracting the last value; this variant does the same for FocalGatedNet:
 
     knee_rel = knee - knee[-1]                 (the window's knee seen relative to its last sample)
-    forecast = floor(window) + ramp * FocalGatedNet(window with knee_rel),   ramp[h] = min(1, h / ramp_steps)
+    forecast = floor(window) + ramp * FocalGatedNet(window with knee_rel),   ramp[h] = h / pred_len
 
 `floor` is persistence, constant velocity (training/models/floors.py) or a learned per-step blend of
 the two that starts as constant velocity (the served variant), and the output head of the
 FocalGatedNet core is initialised to zero, so an untrained model IS the floor and training can only
 learn corrections that lower the loss. The ramp says that the future starts at the present: the
 correction must vanish as the horizon does. Without it (measured, docs/report/accuracy.md) the shared
-output head adds ~0.2 deg of noise at 1 ms, where the floors are nearly exact; ramping over the whole
-forecast (ramp_steps = pred_len) cost 20-35% at 40-100 ms, so it ramps over the first 10 steps. Subtracting the last
+output head adds ~0.2 deg of noise at 1 ms, where the floors are nearly exact; a ramp over the first
+10 steps only let that noise back in on the small real recordings (UCI 1 ms: 0.099 vs 0.047 deg). Subtracting the last
 value also fixes the decoder input: its pred_len zero placeholders now mean "hold the last angle" instead of "the training mean".
 The core is the paper's model, unchanged (docs/FIDELITY.md), with the same DCF/GLU switches.
 """
@@ -40,13 +40,13 @@ BLEND_GAIN = 20.0
 class AnchoredConfig(FocalGatedNetConfig):
     anchor: str = "blend"  # the floor the correction is added to: see ANCHORS and AnchoredFocalGatedNet
     fit_len: int = 10  # constant velocity: samples its slope is fitted on
-    ramp_steps: int = 10  # scale the correction at step h by min(1, h / ramp_steps); 0: no ramp
+    ramp_steps: int | None = None  # scale the correction at step h by min(1, h / ramp_steps); None: pred_len; 0: none
 
     def __post_init__(self):
         super().__post_init__()
         if self.anchor not in ANCHORS:
             raise ValueError(f"anchor must be one of {', '.join(ANCHORS)}, got {self.anchor!r}")
-        if self.ramp_steps < 0:
+        if self.ramp_steps is not None and self.ramp_steps < 0:
             raise ValueError(f"ramp_steps must be >= 0, got {self.ramp_steps}")
         if not 2 <= self.fit_len <= self.seq_len:
             raise ValueError(f"fit_len must be in 2..seq_len ({self.seq_len}), got {self.fit_len}")
@@ -73,7 +73,8 @@ class AnchoredFocalGatedNet(nn.Module):
         target[c.target_index] = 1.0
         self.register_buffer("target_mask", target, persistent=False)  # [C] one-hot of the knee
         steps = torch.arange(1, c.pred_len + 1, dtype=torch.float32)
-        ramp = (steps / c.ramp_steps).clamp(max=1.0) if c.ramp_steps else torch.ones(c.pred_len)
+        ramp_steps = c.pred_len if c.ramp_steps is None else c.ramp_steps
+        ramp = (steps / ramp_steps).clamp(max=1.0) if ramp_steps else torch.ones(c.pred_len)
         self.register_buffer("ramp", ramp, persistent=False)  # [pred_len]
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # [B, seq_len, C] -> [B, pred_len]

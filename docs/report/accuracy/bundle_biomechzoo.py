@@ -8,6 +8,9 @@ field. The test split is one held-out subject (leave-one-subject-out), so the ma
 is what a new person gets.
 
     python docs/report/accuracy/bundle_biomechzoo.py --held-out HC038 --out models/focalgatednet-biomechzoo/1
+
+The defaults repeat the HC038 fold of docs/report/accuracy/biomechzoo/ (seed 1, 4 epochs x 800 windows),
+so the manifest's figures are that fold's.
 """
 
 from __future__ import annotations
@@ -40,8 +43,8 @@ def main() -> None:
     p.add_argument("--held-out", default="HC038")
     p.add_argument("--epochs", type=int, default=4)
     p.add_argument("--lr", type=float, default=1e-3)
-    p.add_argument("--max-train-windows", type=int, default=3200)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--max-train-windows", type=int, default=800)
+    p.add_argument("--seed", type=int, default=1)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", default="models/focalgatednet-biomechzoo/1")
     args = p.parse_args()
