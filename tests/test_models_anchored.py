@@ -54,8 +54,8 @@ def test_blend_moves_between_the_floors():
     model = tiny("focalgatednet-anchored").eval()
     x = window(3)
     with torch.no_grad():
-        model.blend.fill_(-1.0 / 20.0)  # w = 0 at every step
-        torch.testing.assert_close(model(x), build("persistence", SHAPE)(x), atol=0, rtol=0)
+        model.blend.copy_(-1.0 / (20.0 * model.ramp))  # w = 0 at every step
+        torch.testing.assert_close(model(x), build("persistence", SHAPE)(x), atol=1e-6, rtol=0)
     assert model.blend.requires_grad and not tiny("focalgatednet-anchored-persistence").blend.requires_grad
 
 

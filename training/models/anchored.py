@@ -56,7 +56,8 @@ class AnchoredFocalGatedNet(nn.Module):
     """anchor "persistence" or "constant-velocity": that floor. "blend": persistence + w_h (constant
     velocity - persistence) with one learned weight per step, initialised to 1 (constant velocity):
     extrapolating the slope wins at 1-20 ms and loses at 100 ms, so each horizon learns how much of it
-    to keep, and the untrained model is still exactly constant velocity."""
+    to keep, and the untrained model is still exactly constant velocity. The weights' departure from 1
+    is ramped like the correction: unramped, their noise cost 25% at 1 ms on biomechZoo (0.024 vs 0.019)."""
 
     def __init__(self, config: AnchoredConfig):
         super().__init__()
@@ -88,7 +89,8 @@ class AnchoredFocalGatedNet(nn.Module):
         if self.config.anchor == "constant-velocity":
             return self.velocity(x)
         held = self.persistence(x)
-        return held + (1.0 + BLEND_GAIN * self.blend) * (self.velocity(x) - held)
+        weight = 1.0 + BLEND_GAIN * self.ramp * self.blend  # [pred_len]: near the present, constant velocity
+        return held + weight * (self.velocity(x) - held)
 
 
 def _build(shape: ModelShape, preset: str, overrides: dict, **switches) -> AnchoredFocalGatedNet:
