@@ -57,7 +57,8 @@ class AnchoredFocalGatedNet(nn.Module):
     velocity - persistence) with one learned weight per step, initialised to 1 (constant velocity):
     extrapolating the slope wins at 1-20 ms and loses at 100 ms, so each horizon learns how much of it
     to keep, and the untrained model is still exactly constant velocity. The weights' departure from 1
-    is ramped like the correction: unramped, their noise cost 25% at 1 ms on biomechZoo (0.024 vs 0.019)."""
+    is ramped like the correction, so near the present the anchor stays constant velocity, the better
+    floor there (measured: no worse than unramped weights, docs/report/accuracy.md)."""
 
     def __init__(self, config: AnchoredConfig):
         super().__init__()

@@ -1,0 +1,46 @@
+"""Check issue 10's two goals on a compare.py summary: the served variant is never worse than a floor,
+and it is the best zoo model or within 5% of the best beyond the seed spread. Prints a Markdown table.
+
+    python docs/report/accuracy/goals.py docs/report/accuracy/biomechzoo/summary.json [--extra other.json]
+
+`--extra` adds single-seed rows from a `kneecast experiment` results.json (round one's other zoo models).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+VARIANT, FLOORS = "focalgatednet-anchored", ("persistence", "constant-velocity")
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("summary")
+    p.add_argument("--extra", help="a kneecast experiment results.json whose other models join the comparison")
+    args = p.parse_args()
+    summary = json.load(open(args.summary))["summary"]
+    rows = {a: {h: (v["mae"], max(v["mae_seed_std"], v["mae_fold_std"])) for h, v in s.items()} for a, s in summary.items()}
+    if args.extra:
+        for arch, result in json.load(open(args.extra))["models"].items():
+            if arch not in rows:
+                rows[arch] = {h: (m["mae"], 0.0) for h, m in result["metrics"]["at"].items()}
+    horizons = list(rows[VARIANT])
+    print("| | " + " | ".join(f"{h} ms" for h in horizons) + " |")
+    print("|---|" + "---:|" * len(horizons))
+    floor_line, best_line, verdict = [], [], []
+    for h in horizons:
+        mine, spread = rows[VARIANT][h]
+        floor = min(rows[f][h][0] for f in FLOORS)
+        others = {a: r[h] for a, r in rows.items() if a != VARIANT and a not in FLOORS and h in r}
+        best_arch = min(others, key=lambda a: others[a][0])
+        best, best_spread = others[best_arch]
+        floor_line.append(f"{mine:.3f} vs {floor:.3f} {'ok' if mine <= floor else 'WORSE'}")
+        ok = mine <= best or mine <= 1.05 * best + spread + best_spread
+        best_line.append(f"{best_arch} {best:.3f} {'ok' if ok else 'NOT MET'}")
+    print("| never worse than a floor | " + " | ".join(floor_line) + " |")
+    print("| best of the zoo (5% + spread) | " + " | ".join(best_line) + " |")
+
+
+if __name__ == "__main__":
+    main()
