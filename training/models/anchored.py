@@ -58,7 +58,7 @@ class AnchoredFocalGatedNet(nn.Module):
     extrapolating the slope wins at 1-20 ms and loses at 100 ms, so each horizon learns how much of it
     to keep, and the untrained model is still exactly constant velocity. The weights' departure from 1
     is ramped like the correction, so near the present the anchor stays constant velocity, the better
-    floor there (measured: no worse than unramped weights, docs/report/accuracy.md)."""
+    floor there (both versions are measured in docs/report/accuracy.md)."""
 
     def __init__(self, config: AnchoredConfig):
         super().__init__()
