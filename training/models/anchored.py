@@ -28,7 +28,7 @@ from torch import nn
 
 from kneecast.training.models.floors import ConstantVelocity, FloorConfig, Persistence
 from kneecast.training.models.focalgatednet import PRESETS, FocalGatedNet, FocalGatedNetConfig
-from kneecast.training.zoo import ModelShape, make_config
+from kneecast.training.models.config import ModelShape, make_config
 
 ANCHORS = ("blend", "persistence", "constant-velocity")
 # Adam moves a parameter by ~lr per step whatever its gradient's scale; with this gain the per-step

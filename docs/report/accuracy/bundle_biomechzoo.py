@@ -2,9 +2,8 @@
 repository (issue 10, section 5): `models/focalgatednet-biomechzoo/1/`.
 
 The EMG is preprocessed offline by the same streaming transform the service must apply per session
-(gait/transforms.py `emg_envelope`); the specs are recorded in the checkpoint's data summary, so the
-manifest's `training_data.preprocessing` states them until the manifest has its own `preprocessing`
-field. The test split is one held-out subject (leave-one-subject-out), so the manifest's accuracy
+(gait/transforms.py `emg_envelope`); the specs go into the manifest's `preprocessing` field (added
+after the export, which does not write it yet) and into `training_data.preprocessing`. The test split is one held-out subject (leave-one-subject-out), so the manifest's accuracy
 is what a new person gets.
 
     python docs/report/accuracy/bundle_biomechzoo.py --held-out HC038 --out models/focalgatednet-biomechzoo/1
@@ -24,15 +23,23 @@ from pathlib import Path
 import torch
 
 from kneecast.export.artifact import export_checkpoint, windows_from_dataset
-from kneecast.gait.c3d import load_c3d
+from kneecast.export.manifest import write_manifest
+from kneecast.manifest import load_manifest, parse_manifest
 from kneecast.gait.transforms import emg_envelope, transform_trial
 from kneecast.gait.windows import WindowSpec
-from kneecast.training.data import DataConfig, build_dataset
+from kneecast.training.config import DataConfig
+from kneecast.training.data import build_dataset, load_trials
 from kneecast.training.evaluate import evaluate
 from kneecast.training.train import TrainConfig, train_model
 
 DATA = Path(__file__).parents[3] / ".." / "shared" / "data" / "real" / "biomechzoo"
 HORIZONS = (1, 10, 20, 40, 60, 80, 100)
+
+
+def add_preprocessing(folder: str | Path, specs: list[dict]) -> None:
+    """Record the transform specs in the manifest's `preprocessing` field, validated like any manifest."""
+    document = load_manifest(Path(folder) / "manifest.json").document() | {"preprocessing": specs}
+    write_manifest(parse_manifest(document), Path(folder))
 
 
 def main() -> None:
@@ -50,14 +57,14 @@ def main() -> None:
     args = p.parse_args()
     torch.set_num_threads(args.threads)
 
+    data = DataConfig(data=(args.data,), protocol="loso", subject=args.held_out, train_stride=10, eval_stride=5)
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # the skipped legs are listed in the data summary instead
-        trials = load_c3d(sorted(Path(args.data).glob("*.c3d")))
+        warnings.simplefilter("ignore")  # the legs used are listed in the data summary instead
+        trials = load_trials(data)
     schema = trials[0].schema
     specs = emg_envelope([c.name for c in schema.by_group("emg")], schema.sample_rate_hz)
     trials = [transform_trial(t, specs) for t in trials]
     spec = WindowSpec(128, 64, 100)
-    data = DataConfig(protocol="loso", subject=args.held_out, train_stride=10, eval_stride=5)
     config = TrainConfig(epochs=args.epochs, lr=args.lr, seed=args.seed, max_train_windows=args.max_train_windows,
                          max_val_windows=512, progress=False)
     checkpoint = train_model(args.arch, trials, spec, "compact", config, data, source="biomechzoo sample study (C3D)")
@@ -72,6 +79,7 @@ def main() -> None:
     }
     manifest = export_checkpoint(checkpoint, args.out, windows_from_dataset(dataset), name=args.name,
                                  recipe={"command": "python " + " ".join(sys.argv), "preprocessing": specs})
+    add_preprocessing(args.out, specs)
     at = manifest["metrics"]["test"]["at"]
     print(json.dumps({h: round(v["mae"], 3) for h, v in at.items()}))
 

@@ -15,13 +15,15 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from kneecast.gait.windows import WindowSpec
-from kneecast.training.data import DataConfig, build_dataset, load_trials
+from kneecast.training.config import DataConfig
+from kneecast.training.data import build_dataset, load_trials
 from kneecast.training.evaluate import evaluate
 from kneecast.training.train import TrainConfig, fit
 from kneecast.training.zoo import FLOORS
@@ -30,14 +32,10 @@ HORIZONS = (1, 10, 20, 40, 60, 80, 100)
 TABLE_HORIZONS = (1, 10, 20, 40, 60, 80, 100)
 
 
-def load(source: str, envelope: bool) -> list:
-    path = Path(source)
-    if path.is_dir() and any(path.glob("*.c3d")):
-        from kneecast.gait.c3d import load_c3d
-
-        trials = load_c3d(sorted(path.glob("*.c3d")))
-    else:
-        trials = load_trials(source)
+def load(data: DataConfig, envelope: bool) -> list:
+    """The trials `data` names (training.data.load_trials: C3D folders go to gait/c3d.py), with the EMG
+    envelope applied offline when asked."""
+    trials = load_trials(data)
     if envelope:
         from kneecast.gait.transforms import emg_envelope, transform_trial
 
@@ -105,6 +103,7 @@ def table(summary: dict, metric: str = "mae") -> str:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--data", default="synthetic")
+    p.add_argument("--format", help="delimited-text recordings: a FORMAT.json or a bundled name (uci_lowerlimb)")
     p.add_argument("--protocol", default="paper", choices=("paper", "loso"))
     p.add_argument("--held-out", default="", help="loso: comma-separated subjects held out, one fold each")
     p.add_argument("--archs", required=True)
@@ -125,12 +124,13 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     out = Path(args.out)
     started = time.perf_counter()
-    trials = load(args.data, args.envelope)
+    base = DataConfig(data=(args.data,), format=args.format, train_stride=args.train_stride, eval_stride=args.eval_stride)
+    trials = load(base, args.envelope)
     archs, seeds = args.archs.split(","), [int(s) for s in args.seeds.split(",")]
     folds = args.held_out.split(",") if args.protocol == "loso" else [None]
     runs, summaries = [], []
     for i, fold in enumerate(folds):
-        data = DataConfig(protocol=args.protocol, subject=fold, train_stride=args.train_stride, eval_stride=args.eval_stride)
+        data = replace(base, protocol=args.protocol, subject=fold)
         dataset = build_dataset(trials, WindowSpec(128, 64, 100), data, source=args.data)
         summaries.append(dataset.summary)
         print(f"fold {fold}: {dataset.summary['windows']}", flush=True)

@@ -10,7 +10,7 @@ synthetic)  # paper protocol, the recipe of round one's lr-1e-3 run (4 epochs x 
   $PY $C --data synthetic --archs persistence,constant-velocity,focalgatednet-anchored,focalgatednet,nlinear \
     --seeds 0,1,2 --out docs/report/accuracy/synthetic ;;
 uci)  # the one-subject UCI recording, paper protocol, every window; 800 windows per epoch (a quarter of round one)
-  $PY $C --data ../shared/data/real/uci_lowerlimb_1Nmar.txt \
+  $PY $C --data ../shared/data/real/uci_lowerlimb_1Nmar.txt --format uci_lowerlimb \
     --archs persistence,constant-velocity,focalgatednet-anchored,focalgatednet,nlinear,lstm \
     --seeds 0,1,2 --max-train-windows 800 --train-stride 1 --eval-stride 1 --out docs/report/accuracy/uci ;;
 biomechzoo)  # leave-one-subject-out, 3 held-out subjects (fold i: seed i), EMG envelope; 800 windows per epoch
