@@ -8,7 +8,10 @@ is what a new person gets.
 
     python docs/report/accuracy/bundle_biomechzoo.py --held-out HC038 --out models/focalgatednet-biomechzoo/1
 
-The defaults repeat the HC038 fold of docs/report/accuracy/biomechzoo/ (seed 1, 4 epochs x 800 windows),
+(default --out: docs/report/accuracy/bundle/..., outside models/: the tests start servers on models/
+without --default-model, which a second bundled model breaks; see docs/report/accuracy.md.)
+
+The defaults repeat the HC038 fold of docs/report/accuracy/biomechzoo-3200/ (seed 1, 4 epochs x 3200 windows),
 so the manifest's figures are that fold's.
 """
 
@@ -50,10 +53,10 @@ def main() -> None:
     p.add_argument("--held-out", default="HC038")
     p.add_argument("--epochs", type=int, default=4)
     p.add_argument("--lr", type=float, default=1e-3)
-    p.add_argument("--max-train-windows", type=int, default=800)
+    p.add_argument("--max-train-windows", type=int, default=3200)
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--out", default="models/focalgatednet-biomechzoo/1")
+    p.add_argument("--out", default="docs/report/accuracy/bundle/focalgatednet-biomechzoo/1")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
 
