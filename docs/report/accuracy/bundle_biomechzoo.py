@@ -1,0 +1,91 @@
+"""Train the winning variant on the biomechZoo EMG + knee recordings and export it into the model
+repository (issue 10, section 5): `models/focalgatednet-biomechzoo/1/`.
+
+The EMG is preprocessed offline by the same streaming transform the service must apply per session
+(gait/transforms.py `emg_envelope`); the specs go into the manifest's `preprocessing` field (added
+after the export, which does not write it yet) and into `training_data.preprocessing`. The test split is one held-out subject (leave-one-subject-out), so the manifest's accuracy
+is what a new person gets.
+
+    python docs/report/accuracy/bundle_biomechzoo.py --held-out HC038 --out models/focalgatednet-biomechzoo/1
+
+(default --out: docs/report/accuracy/bundle/..., outside models/: the tests start servers on models/
+without --default-model, which a second bundled model breaks; see docs/report/accuracy.md.)
+
+The defaults repeat the HC038 fold of docs/report/accuracy/biomechzoo-3200/ (seed 1, 4 epochs x 3200 windows),
+so the manifest's figures are that fold's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import warnings
+from pathlib import Path
+
+import torch
+
+from kneecast.export.artifact import export_checkpoint, windows_from_dataset
+from kneecast.export.manifest import write_manifest
+from kneecast.manifest import load_manifest, parse_manifest
+from kneecast.gait.transforms import emg_envelope, transform_trial
+from kneecast.gait.windows import WindowSpec
+from kneecast.training.config import DataConfig
+from kneecast.training.data import build_dataset, load_trials
+from kneecast.training.evaluate import evaluate
+from kneecast.training.train import TrainConfig, train_model
+
+DATA = Path(__file__).parents[3] / ".." / "shared" / "data" / "real" / "biomechzoo"
+HORIZONS = (1, 10, 20, 40, 60, 80, 100)
+
+
+def add_preprocessing(folder: str | Path, specs: list[dict]) -> None:
+    """Record the transform specs in the manifest's `preprocessing` field, validated like any manifest."""
+    document = load_manifest(Path(folder) / "manifest.json").document() | {"preprocessing": specs}
+    write_manifest(parse_manifest(document), Path(folder))
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--data", default=str(DATA))
+    p.add_argument("--arch", default="focalgatednet-anchored")
+    p.add_argument("--name", default="focalgatednet-biomechzoo")
+    p.add_argument("--held-out", default="HC038")
+    p.add_argument("--epochs", type=int, default=4)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--max-train-windows", type=int, default=3200)
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--out", default="docs/report/accuracy/bundle/focalgatednet-biomechzoo/1")
+    args = p.parse_args()
+    torch.set_num_threads(args.threads)
+
+    data = DataConfig(data=(args.data,), protocol="loso", subject=args.held_out, train_stride=10, eval_stride=5)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the legs used are listed in the data summary instead
+        trials = load_trials(data)
+    schema = trials[0].schema
+    specs = emg_envelope([c.name for c in schema.by_group("emg")], schema.sample_rate_hz)
+    trials = [transform_trial(t, specs) for t in trials]
+    spec = WindowSpec(128, 64, 100)
+    config = TrainConfig(epochs=args.epochs, lr=args.lr, seed=args.seed, max_train_windows=args.max_train_windows,
+                         max_val_windows=512, progress=False)
+    checkpoint = train_model(args.arch, trials, spec, "compact", config, data, source="biomechzoo sample study (C3D)")
+    dataset = build_dataset(trials, spec, data, source="biomechzoo")
+    model = checkpoint.build_model().eval()
+    metrics, _, _ = evaluate(model, dataset, "test", horizons_ms=HORIZONS)
+    checkpoint.metrics = {"test": metrics}
+    checkpoint.data_summary = checkpoint.data_summary | {
+        "preprocessing": specs,
+        "trials_used": sorted(t.name for t in trials),
+        "legs": "one trial per leg whose four EMG channels are connected (gait/c3d.py)",
+    }
+    manifest = export_checkpoint(checkpoint, args.out, windows_from_dataset(dataset), name=args.name,
+                                 recipe={"command": "python " + " ".join(sys.argv), "preprocessing": specs})
+    add_preprocessing(args.out, specs)
+    at = manifest["metrics"]["test"]["at"]
+    print(json.dumps({h: round(v["mae"], 3) for h, v in at.items()}))
+
+
+if __name__ == "__main__":
+    main()

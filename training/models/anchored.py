@@ -1,0 +1,108 @@
+"""FocalGatedNet anchored to the last observation: a learned correction on top of a floor.
+
+Why: the paper-faithful model predicts the knee angle itself, in normalised units around the training
+mean. At 1-20 ms the future is almost the present, and a model that must rebuild the present level
+from attention over 128 frames makes a level error (degrees at 1 ms, where persistence makes tenths).
+NLinear avoids that by subtracting the last value; this variant does the same for FocalGatedNet:
+
+    knee_rel = knee - knee[-1]                 (the window's knee seen relative to its last sample)
+    forecast = floor(window) + ramp * FocalGatedNet(window with knee_rel),   ramp[h] = h / pred_len
+
+`floor` is persistence, constant velocity (training/models/floors.py) or a learned per-step blend of
+the two that starts as constant velocity (the served variant), and the output head of the
+FocalGatedNet core is initialised to zero, so an untrained model IS the floor and training can only
+learn corrections that lower the loss. The ramp says that the future starts at the present: the
+correction must vanish as the horizon does. Without it (measured, docs/report/accuracy.md) the shared
+output head adds ~0.2 deg of noise at 1 ms, where the floors are nearly exact; a ramp over the first
+10 steps only let that noise back in on the small real recordings (UCI 1 ms: 0.099 vs 0.047 deg). Subtracting the last
+value also fixes the decoder input: its pred_len zero placeholders now mean "hold the last angle" instead of "the training mean".
+The core is the paper's model, unchanged (docs/FIDELITY.md), with the same DCF/GLU switches.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from kneecast.training.models.floors import ConstantVelocity, FloorConfig, Persistence
+from kneecast.training.models.focalgatednet import PRESETS, FocalGatedNet, FocalGatedNetConfig
+from kneecast.training.models.config import ModelShape, make_config
+
+ANCHORS = ("blend", "persistence", "constant-velocity")
+# Adam moves a parameter by ~lr per step whatever its gradient's scale; with this gain the per-step
+# blend weights can cross their [0, 1] range within the few hundred steps of a CPU budget.
+BLEND_GAIN = 20.0
+
+
+@dataclass(frozen=True)
+class AnchoredConfig(FocalGatedNetConfig):
+    anchor: str = "blend"  # the floor the correction is added to: see ANCHORS and AnchoredFocalGatedNet
+    fit_len: int = 10  # constant velocity: samples its slope is fitted on
+    ramp_steps: int | None = None  # scale the correction at step h by min(1, h / ramp_steps); None: pred_len; 0: none
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.anchor not in ANCHORS:
+            raise ValueError(f"anchor must be one of {', '.join(ANCHORS)}, got {self.anchor!r}")
+        if self.ramp_steps is not None and self.ramp_steps < 0:
+            raise ValueError(f"ramp_steps must be >= 0, got {self.ramp_steps}")
+        if not 2 <= self.fit_len <= self.seq_len:
+            raise ValueError(f"fit_len must be in 2..seq_len ({self.seq_len}), got {self.fit_len}")
+
+
+class AnchoredFocalGatedNet(nn.Module):
+    """anchor "persistence" or "constant-velocity": that floor. "blend": persistence + w_h (constant
+    velocity - persistence) with one learned weight per step, initialised to 1 (constant velocity):
+    extrapolating the slope wins at 1-20 ms and loses at 100 ms, so each horizon learns how much of it
+    to keep, and the untrained model is still exactly constant velocity. The weights' departure from 1
+    is ramped like the correction, so near the present the anchor stays constant velocity, the better
+    floor there (both versions are measured in docs/report/accuracy.md)."""
+
+    def __init__(self, config: AnchoredConfig):
+        super().__init__()
+        self.config = c = config
+        floor = dict(pred_len=c.pred_len, target_index=c.target_index, fit_len=c.fit_len)
+        self.persistence = Persistence(FloorConfig(kind="persistence", **floor))
+        self.velocity = ConstantVelocity(FloorConfig(kind="constant-velocity", **floor))
+        self.blend = nn.Parameter(torch.zeros(c.pred_len), requires_grad=c.anchor == "blend")  # w_h = 1 + gain * blend
+        core_fields = {k: getattr(c, k) for k in FocalGatedNetConfig.__dataclass_fields__}
+        self.core = FocalGatedNet(FocalGatedNetConfig(**core_fields))
+        nn.init.zeros_(self.core.head.weight)  # untrained model == the floor
+        nn.init.zeros_(self.core.head.bias)
+        target = torch.zeros(c.n_channels)
+        target[c.target_index] = 1.0
+        self.register_buffer("target_mask", target, persistent=False)  # [C] one-hot of the knee
+        steps = torch.arange(1, c.pred_len + 1, dtype=torch.float32)
+        ramp_steps = c.pred_len if c.ramp_steps is None else c.ramp_steps
+        ramp = (steps / ramp_steps).clamp(max=1.0) if ramp_steps else torch.ones(c.pred_len)
+        self.register_buffer("ramp", ramp, persistent=False)  # [pred_len]
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # [B, seq_len, C] -> [B, pred_len]
+        last = x[:, -1:, self.config.target_index : self.config.target_index + 1]  # [B, 1, 1]
+        relative = x - last * self.target_mask  # knee relative to its last sample, other channels as is
+        return self.anchor(x) + self.ramp * self.core(relative)  # [B, pred_len]
+
+    def anchor(self, x: torch.Tensor) -> torch.Tensor:  # [B, seq_len, C] -> [B, pred_len]
+        if self.config.anchor == "persistence":
+            return self.persistence(x)
+        if self.config.anchor == "constant-velocity":
+            return self.velocity(x)
+        held = self.persistence(x)
+        weight = 1.0 + BLEND_GAIN * self.ramp * self.blend  # [pred_len]: near the present, constant velocity
+        return held + weight * (self.velocity(x) - held)
+
+
+def _build(shape: ModelShape, preset: str, overrides: dict, **switches) -> AnchoredFocalGatedNet:
+    return AnchoredFocalGatedNet(make_config(AnchoredConfig, shape, PRESETS, preset, {**switches, **overrides}))
+
+
+def build_anchored(shape: ModelShape, preset: str = "compact", **overrides) -> AnchoredFocalGatedNet:
+    """FocalGatedNet (DCF + GLU) as a correction over a learned per-step blend of the two floors."""
+    return _build(shape, preset, overrides, dcf=True, glu=True, anchor="blend")
+
+
+def build_anchored_persistence(shape: ModelShape, preset: str = "compact", **overrides) -> AnchoredFocalGatedNet:
+    """FocalGatedNet (DCF + GLU) as a correction over persistence (NLinear's subtract-last, add-back)."""
+    return _build(shape, preset, overrides, dcf=True, glu=True, anchor="persistence")
