@@ -33,9 +33,11 @@ class FrameBuffer:
     is a contiguous slice.
     """
 
-    def __init__(self, seq_len: int, n_channels: int, stride: int, max_frames: int, max_gap: int, order: np.ndarray | None = None):
+    def __init__(self, seq_len: int, n_channels: int, stride: int, max_frames: int, max_gap: int,
+                 order: np.ndarray | None = None, transform=None):
         self.seq_len, self.stride, self.max_gap = seq_len, stride, max_gap
         self.order = order  # model column j <- client column order[j]; None when the client uses model order
+        self.transform = transform  # the model's preprocessing (gait.transforms.StreamTransform), stateful, or None
         self.data = np.zeros((2 * (seq_len + max_frames + max_gap), n_channels), dtype=np.float32)
         self.reset()
 
@@ -43,6 +45,8 @@ class FrameBuffer:
         self.end = 0  # write position in `data`
         self.count = 0  # frames since the start or the last reset
         self.expected: int | None = None  # seq of the next frame
+        if self.transform is not None:  # a reset starts a new stream: the filters forget the old one
+            self.transform.reset()
 
     def _room(self, n: int) -> None:
         if self.end + n > len(self.data):
@@ -54,7 +58,9 @@ class FrameBuffer:
         n = len(frames)
         self._room(n)
         out = self.data[self.end : self.end + n]
-        if self.order is None:
+        if self.transform is not None:  # exactly the frames the buffer keeps, in model order, pass the filters
+            out[...] = self.transform.apply(frames if self.order is None else frames[:, self.order])
+        elif self.order is None:
             out[...] = frames
         else:
             np.take(frames, self.order, axis=1, out=out)

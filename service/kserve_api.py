@@ -87,7 +87,7 @@ async def infer(request: Request, name: str, model_version: str | None = None):
         windows = windows_from_v2(req.inputs[0], served.model, rt.settings.predict_max_batch)
     except ProtocolError as error:
         return render(rt, served, error)
-    item = await served.engine.infer(windows)
+    item = await served.infer(windows)
     m = served.model
     return V2InferResponse(
         model_name=m.name, model_version=str(m.version), id=req.id,

@@ -80,7 +80,7 @@ async def predict(request: Request, model: str | None = None, version: int | Non
     except ValidationError as error:
         served.metrics.error("invalid_message")
         return detail_response(422, [{"loc": ["body", *e["loc"]], "msg": e["msg"], "type": e["type"]} for e in error.errors()[:20]])
-    item = await served.engine.infer(windows)
+    item = await served.infer(windows)
     m = served.model
     return PredictResponse(
         model=m.name, version=m.version, variant=m.variant, horizons_ms=horizons_ms,

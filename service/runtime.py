@@ -11,9 +11,10 @@ import math
 
 import numpy as np
 
+from kneecast.gait.transforms import StreamTransform, build_stream_transform
 from kneecast.protocol import DEFAULT_HORIZONS_MS, Limits, ProtocolError
 
-from .engine import InferenceEngine, load_model
+from .engine import InferenceEngine, Inferred, load_model
 from .metrics import Metrics
 from .repository import LoadedModel, ModelArtifactError, ModelRepository
 from .settings import BUNDLED_DEFAULT_MODEL, Settings, parse_model_ref, resolve_serving
@@ -41,10 +42,29 @@ class ModelRuntime:
         self.serving = resolve_serving(settings, model.serving)
         self.metrics = metrics.for_model(model.name, model.version, model.variant)
         serving = self.serving
+        self.preprocessing = model.manifest.preprocessing
+        self.new_transform()  # a bad preprocessing spec refuses the start, like any bad artifact
         self.engine = InferenceEngine(model, self.metrics, serving.max_batch, serving.max_queue_delay_ms / 1000, serving.inference_workers)
 
     def __str__(self) -> str:
         return f"{self.model.name!r} version {self.model.version}"
+
+    def new_transform(self) -> StreamTransform | None:
+        """A fresh instance of the manifest's `preprocessing` (the transform training applied to the
+        recordings), for one stream; None when the model takes raw frames."""
+        if not self.preprocessing:
+            return None
+        try:
+            return build_stream_transform(self.preprocessing, self.model.channel_names)
+        except (ValueError, KeyError, TypeError) as error:
+            raise ModelArtifactError(f"{self.model.path.parent / 'manifest.json'}: invalid preprocessing: {error}") from None
+
+    async def infer(self, windows: np.ndarray) -> Inferred:
+        """Whole windows from /predict or KServe: each passes the preprocessing on its own (filters
+        started at its first frame, as after a stream's reset), then the engine."""
+        if self.preprocessing:
+            windows = np.stack([self.new_transform().apply(window) for window in windows])
+        return await self.engine.infer(windows)
 
     def horizon_indices(self, horizons_ms: list[float] | None) -> tuple[list[float], np.ndarray]:
         """Requested horizons (or the default) -> (their ms values, output column indices)."""

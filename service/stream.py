@@ -160,7 +160,8 @@ class Session:
         self.horizons_ms, self.horizon_index = served.horizon_indices(start.horizons_ms)
         self.channels = start.channels or model.channel_names
         self.buffer = FrameBuffer(
-            model.seq_len, model.n_channels, start.stride, settings.max_frames_per_message, settings.max_gap_frames, order
+            model.seq_len, model.n_channels, start.stride, settings.max_frames_per_message, settings.max_gap_frames, order,
+            served.new_transform(),
         )
         self.served, self.slot, self.start = served, StreamSlot(served.engine), start
         served.metrics.sessions.inc()
