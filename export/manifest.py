@@ -10,6 +10,7 @@ from pathlib import Path
 
 from kneecast.export.onnx_export import BATCH_DIM, INPUT_NAME, OUTPUT_NAME
 from kneecast.manifest import MANIFEST_FILE, FileEntry, Manifest, Target, Tensor, TensorIO, parse_manifest
+from kneecast.training.data import preprocessing
 
 def build_manifest(
     *,
@@ -53,6 +54,7 @@ def build_manifest(
         ),
         files={variant: FileEntry.of(path, folder) for variant, path in files.items()},
         training_data=without_timings(checkpoint.data_summary),
+        preprocessing=preprocessing(checkpoint.data, schema) if checkpoint.data is not None else None,
         metrics=checkpoint.metrics,
         parity=parity,
         opset=exporter["opset"],

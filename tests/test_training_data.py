@@ -3,7 +3,6 @@ configuration travelling in the checkpoint to export, the generated flags, and t
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import subprocess
 import sys
@@ -122,10 +121,34 @@ def test_wrong_or_missing_format_is_a_clear_error_naming_file_and_column(tmp_pat
         load_trials(DataConfig(data=("synthetic", str(recording))))
 
 
-@pytest.mark.skipif(importlib.util.find_spec("kneecast.gait.c3d") is not None, reason="this tree has a C3D loader")
-def test_c3d_input_without_a_loader_is_a_clear_error(tmp_path):
+C3D = ROOT.parent / "shared" / "data" / "real" / "biomechzoo"
+
+
+def test_c3d_recordings_train_with_emg_envelopes_and_the_manifest_carries_them(tmp_path):
+    if not C3D.is_dir():
+        pytest.skip(f"{C3D} is absent (the real recordings live in ../shared/data/real/)")
+    files = [str(p) for p in sorted(C3D.glob("Straight_HC03[08]*.c3d"))]
+    checkpoint = tmp_path / "zoo.pt"
+    kneecast("train", "nlinear", "--data", *files, "--emg-envelope", "--protocol", "loso", "--seq-len", "64",
+             "--label-len", "32", "--pred-len", "20", "--epochs", "1", "--max-train-windows", "256", "--lr", "1e-3",
+             "--no-progress", "--out", str(checkpoint))
+    model_dir = tmp_path / "models" / "zoo" / "1"
+    kneecast("export", str(checkpoint), "--out", str(model_dir), "--name", "zoo", "--no-int8", cwd=tmp_path)
+    from kneecast.gait.transforms import emg_envelope
+    from kneecast.service.repository import ModelRepository
+
+    model = ModelRepository(tmp_path / "models").load("zoo")
+    emg = [c["name"] for c in model.channels if c["group"] == "emg"]
+    assert emg and model.manifest.preprocessing == emg_envelope(emg, model.sample_rate_hz)
+    without = load_trials(DataConfig(data=tuple(files[:1])))[0].data
+    filtered = load_trials(DataConfig(data=tuple(files[:1]), emg_envelope=True))[0].data
+    emg_columns = [model.channel_names.index(name) for name in emg]
+    assert (filtered[:, emg_columns] >= -1e-6).all() and not np.allclose(filtered[:, emg_columns], without[:, emg_columns])
+
+
+def test_a_broken_c3d_file_is_a_clear_error_naming_it(tmp_path):
     (tmp_path / "walk.c3d").write_bytes(b"\x02P")
-    with pytest.raises(ValueError, match=r"walk\.c3d: this kneecast has no C3D loader"):
+    with pytest.raises(ValueError, match=r"walk\.c3d"):
         load_trials(DataConfig(data=(str(tmp_path),)))
 
 

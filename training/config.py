@@ -46,6 +46,9 @@ class DataConfig:
                                  "(default: the last)")
     train_frac: float = option(0.8, "paper protocol: the first fraction of each trial trains, the rest tests")
     val_frac: float = option(0.1, "validation: this fraction of each trial, taken from the end of train")
+    emg_envelope: bool = option(False, "turn the schema's EMG channels into envelopes (band-pass, rectify, low-pass: "
+                                "kneecast.gait.transforms); the manifest records it and the service applies it to "
+                                "streamed raw EMG")
     train_stride: int = option(1, "frames between training windows (1: every window)")
     eval_stride: int = option(1, "frames between validation/test windows")
 

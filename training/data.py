@@ -135,7 +135,24 @@ def load_trials(config: DataConfig = DataConfig()) -> list:
         trials += _load_c3d(c3d, schema, config)
     if text:
         trials += _load_text_files(text, config)
+    specs = preprocessing(config, trials[0].schema) if trials else None
+    if specs:
+        from kneecast.gait.transforms import transform_trial
+
+        trials = [transform_trial(trial, specs) for trial in trials]
     return trials
+
+
+def preprocessing(config: DataConfig, schema: ChannelSchema) -> list[dict] | None:
+    """The transform specs `config` asks for on recordings of `schema` (a manifest's `preprocessing`)."""
+    if not config.emg_envelope:
+        return None
+    emg = [c.name for c in schema.by_group("emg")]
+    if not emg:
+        raise ValueError(f"--emg-envelope: schema {schema.name!r} has no channel of group 'emg'")
+    from kneecast.gait.transforms import emg_envelope
+
+    return emg_envelope(emg, schema.sample_rate_hz)
 
 
 def _load_text_files(paths: list[Path], config: DataConfig) -> list:
