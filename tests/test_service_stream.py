@@ -382,7 +382,7 @@ def test_several_inference_workers_forecast_what_onnxruntime_does(reference, tri
     """Two workers sharing the queue and the session: 8 concurrent sessions still get exact forecasts."""
     engine_threads = lambda: {t for t in threading.enumerate() if t.name.startswith("kneecast-engine-")}  # noqa: E731
     before = engine_threads()  # other module servers' workers
-    settings = Settings(model_repository=MODELS, inference_workers=2, intra_op_threads=1, max_batch=2, warmup_runs=1)
+    settings = Settings(model_repository=MODELS, model=["focalgatednet"], inference_workers=2, intra_op_threads=1, max_batch=2, warmup_runs=1)
     with BackgroundServer(settings) as running:
         assert sorted(t.name for t in engine_threads() - before) == ["kneecast-engine-focalgatednet-0", "kneecast-engine-focalgatednet-1"]
 

@@ -2,14 +2,11 @@
 repository (issue 10, section 5): `models/focalgatednet-biomechzoo/1/`.
 
 The EMG is preprocessed offline by the same streaming transform the service must apply per session
-(gait/transforms.py `emg_envelope`); the specs go into the manifest's `preprocessing` field (added
-after the export, which does not write it yet) and into `training_data.preprocessing`. The test split is one held-out subject (leave-one-subject-out), so the manifest's accuracy
-is what a new person gets.
+(gait/transforms.py `emg_envelope`); the specs go into the manifest's `preprocessing` field, which
+the service applies to streamed raw EMG, and into `training_data.preprocessing`. The test split is
+one held-out subject (leave-one-subject-out), so the manifest's accuracy is what a new person gets.
 
     python docs/report/accuracy/bundle_biomechzoo.py --held-out HC038 --out models/focalgatednet-biomechzoo/1
-
-(default --out: docs/report/accuracy/bundle/..., outside models/: the tests start servers on models/
-without --default-model, which a second bundled model breaks; see docs/report/accuracy.md.)
 
 The defaults repeat the HC038 fold of docs/report/accuracy/biomechzoo-3200/ (seed 1, 4 epochs x 3200 windows),
 so the manifest's figures are that fold's.
@@ -56,7 +53,7 @@ def main() -> None:
     p.add_argument("--max-train-windows", type=int, default=3200)
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--out", default="docs/report/accuracy/bundle/focalgatednet-biomechzoo/1")
+    p.add_argument("--out", default="models/focalgatednet-biomechzoo/1")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
 
