@@ -6,8 +6,6 @@ and gait.windows.WindowSpec), so a default is stated once, in the dataclass.
 
 from __future__ import annotations
 
-import argparse
-
 # The pyproject extra each subcommand needs (kneecast/cli.py hides a command whose extra is missing).
 EXTRAS = {"train": "train", "experiment": "train"}
 

@@ -28,7 +28,7 @@ def main() -> None:
     horizons = list(rows[VARIANT])
     print("| | " + " | ".join(f"{h} ms" for h in horizons) + " |")
     print("|---|" + "---:|" * len(horizons))
-    floor_line, best_line, verdict = [], [], []
+    floor_line, best_line = [], []
     for h in horizons:
         mine, spread = rows[VARIANT][h]
         floor = min(rows[f][h][0] for f in FLOORS)
