@@ -99,17 +99,17 @@ def test_config_rejects_nonsense():
 
 
 def test_frames_cost_reports_server_cpu_per_encoding_and_stride(server_args, tmp_path):
-    assert kneecast(["loadtest", "--frames-cost", "--frames", "3000", "--out", str(tmp_path),
+    assert kneecast(["loadtest", "--frames-cost", "--frames", "9000", "--out", str(tmp_path),
                      "--server-args", server_args]) == 0
     report = json.loads((tmp_path / "frame_cost.json").read_text())
     rows = {(r["encoding"], r["stride"]): r for r in report["results"]}
     assert set(rows) == {(e, s) for e in ("json", "binary") for s in (10_000, 10)}
     for r in rows.values():
-        assert r["frames"] == 3000 and r["server_cpu_ms_per_1000_frames"] > 0 and r["frames_per_s"] > 0
+        assert r["frames"] == 9000 and r["server_cpu_ms_per_1000_frames"] > 0 and r["frames_per_s"] > 0
         assert r["server_cpu"]["pid"] == report["results"][0]["server_cpu"]["pid"]  # one server for every row
     for encoding in ("json", "binary"):  # stride 10 forecasts (most windows replaced as stale); 10000 at most once
         assert rows[(encoding, 10)]["predictions"] >= 1 and rows[(encoding, 10_000)]["predictions"] <= 1
-    assert "| binary | 10 | 3000 |" in (tmp_path / "frame_cost.md").read_text()
+    assert "| binary | 10 | 9000 |" in (tmp_path / "frame_cost.md").read_text()
 
 
 def test_frames_cost_refuses_a_url(tmp_path):
