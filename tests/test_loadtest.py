@@ -49,7 +49,7 @@ def test_short_loadtest_reports(server_args, tmp_path, capsys):
 
 
 def test_tiny_sweep_reports(server_args, tmp_path):
-    assert kneecast(["loadtest", "--sweep", "--max-sessions", "2", "--duration", "1", "--budget-ms", "1000",
+    assert kneecast(["loadtest", "--sweep", "--max-sessions", "2", "--duration", "3", "--budget-ms", "1000",
                      "--out", str(tmp_path), "--server-args", server_args]) == 0
     sweep = json.loads((tmp_path / "sweep.json").read_text())
     assert [level["config"]["sessions"] for level in sweep["levels"]] == [1, 2]
