@@ -12,6 +12,7 @@ import math
 import numpy as np
 
 from kneecast.gait.transforms import StreamTransform, build_stream_transform
+from kneecast.manifest import MANIFEST_FILE
 from kneecast.protocol import DEFAULT_HORIZONS_MS, Limits, ProtocolError
 
 from .engine import InferenceEngine, Inferred, load_model
@@ -57,14 +58,22 @@ class ModelRuntime:
         try:
             return build_stream_transform(self.preprocessing, self.model.channel_names)
         except (ValueError, KeyError, TypeError) as error:
-            raise ModelArtifactError(f"{self.model.path.parent / 'manifest.json'}: invalid preprocessing: {error}") from None
+            raise ModelArtifactError(f"{self.model.path.parent / MANIFEST_FILE}: invalid preprocessing: {error}") from None
 
     async def infer(self, windows: np.ndarray) -> Inferred:
         """Whole windows from /predict or KServe: each passes the preprocessing on its own (filters
-        started at its first frame, as after a stream's reset), then the engine."""
+        started at its first frame, as after a stream's reset), off the event loop, then the engine."""
         if self.preprocessing:
-            windows = np.stack([self.new_transform().apply(window) for window in windows])
+            windows = await asyncio.to_thread(self.preprocess_windows, windows)
         return await self.engine.infer(windows)
+
+    def preprocess_windows(self, windows: np.ndarray) -> np.ndarray:
+        transform = self.new_transform()
+        filtered = []
+        for window in windows:
+            transform.reset()
+            filtered.append(transform.apply(window))
+        return np.stack(filtered)
 
     def horizon_indices(self, horizons_ms: list[float] | None) -> tuple[list[float], np.ndarray]:
         """Requested horizons (or the default) -> (their ms values, output column indices)."""
