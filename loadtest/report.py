@@ -33,8 +33,8 @@ def run_markdown(report: dict) -> str:
         f"stride {c['stride']}, {c['encoding']}, {c['duration_s']:g} s, on {report['machine']['cpu_model']} "
         f"({report['machine']['cores']} cores)",
         "",
-        "| sessions | p50 ms | p90 ms | p99 ms | p99.9 ms | max ms | forecasts/s | stale replaced | missing | errors | server CPU (cores) |",
-        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| sessions | p50 ms | p90 ms | p99 ms | p99.9 ms | max ms | forecasts/s | stale replaced | missing | errors | server CPU (cores) | server CPU ms / forecast (loop + other) |",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
         row_markdown(report),
         "",
         "Server's own histograms over the run (from /metrics, histogram_quantile-style):",
@@ -62,7 +62,15 @@ def row_markdown(report: dict) -> str:
     errors = sum(report["errors"].values())
     return (f"| {report['config']['sessions']} | " + " | ".join(fmt(lat[k]) for k in PERCENTILE_KEYS) +
             f" | {report['forecasts_per_s']:.0f} | {report['stale_replaced']} | {report['missing_forecasts']} "
-            f"({report['missing_forecasts'] / max(1, report['expected_forecasts']):.1%}) | {errors} | {fmt(cpu)} |")
+            f"({report['missing_forecasts'] / max(1, report['expected_forecasts']):.1%}) | {errors} | {fmt(cpu)} | "
+            f"{per_forecast_markdown(report.get('server_cpu_ms_per_forecast'))} |")
+
+
+def per_forecast_markdown(per: dict | None) -> str:
+    """"total (event loop + other threads)" in ms, or n/a for a server that is not ours to measure."""
+    if per is None:
+        return "n/a"
+    return f"{per['total']:.3f} ({per['event_loop']:.3f} + {per['other_threads']:.3f})"
 
 
 def sweep_markdown(sweep: dict) -> str:
@@ -72,8 +80,8 @@ def sweep_markdown(sweep: dict) -> str:
         f"{sweep['retries']} time(s), its best run shown); on "
         f"{sweep['machine']['cpu_model']} ({sweep['machine']['cores']} cores)",
         "",
-        "| sessions | p50 ms | p90 ms | p99 ms | p99.9 ms | max ms | forecasts/s | stale replaced | missing | errors | server CPU (cores) | holds |",
-        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|:---:|",
+        "| sessions | p50 ms | p90 ms | p99 ms | p99.9 ms | max ms | forecasts/s | stale replaced | missing | errors | server CPU (cores) | server CPU ms / forecast (loop + other) | holds |",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|:---:|",
     ]
     for level in sweep["levels"]:
         lines.append(row_markdown(level) + (" yes |" if level["holds"] else " no |"))

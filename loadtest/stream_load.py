@@ -16,7 +16,7 @@ from pathlib import Path
 from kneecast.clients.http import http_base, models
 from kneecast.loadtest import report, server_metrics
 from kneecast.loadtest.load_generator import LoadConfig, frame_data, run_load
-from kneecast.loadtest.server_process import CpuMeter, ServerProcess
+from kneecast.loadtest.server_process import CLOCK_TICKS, CpuMeter, ServerProcess
 
 # A sweep level "holds" only if it also delivers nearly every forecast: a server that drops most
 # windows as stale would otherwise look fast.
@@ -33,14 +33,32 @@ def event_loop_runner():
     return uvloop.run
 
 
+def main_thread_cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a process's main thread alone: the server's event loop (uvicorn runs
+    it there), apart from the engine's worker threads and onnxruntime's."""
+    with open(f"/proc/{pid}/task/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / CLOCK_TICKS
+
+
+def cpu_per_forecast(cpu: dict, event_loop_s: float, forecasts: int) -> dict:
+    """Server CPU ms per forecast delivered, split event loop / other threads: a ratio that holds up
+    on busy cores, where latency does not (each forecast's share of the frames it needed included)."""
+    per = 1e3 / max(1, forecasts)
+    return {"total": cpu["cpu_seconds"] * per, "event_loop": event_loop_s * per,
+            "other_threads": (cpu["cpu_seconds"] - event_loop_s) * per}
+
+
 def measure(config: LoadConfig, frames, server_pid: int | None) -> dict:
-    """One run against `config.url`; `server_pid` (when local) adds its CPU use. The load
-    generator's own CPU use is reported too, since on one machine it competes with the server."""
+    """One run against `config.url`; `server_pid` (when local) adds its CPU use, in cores and per
+    forecast. The load generator's own CPU use is reported too, since on one machine it competes
+    with the server."""
     base = http_base(config.url)
     before = server_metrics.scrape(base, config.token)
     meter = CpuMeter(server_pid) if server_pid else None
     own = CpuMeter(os.getpid())
     if meter:
+        loop0 = main_thread_cpu_seconds(server_pid)
         meter.start()
     own.start()
     result = event_loop_runner()(run_load(config, frames))
@@ -49,6 +67,9 @@ def measure(config: LoadConfig, frames, server_pid: int | None) -> dict:
     after = server_metrics.scrape(base, config.token)
     result["server_metrics"] = server_metrics.difference(before, after)
     result["server_cpu"] = cpu
+    if meter:
+        loop_s = main_thread_cpu_seconds(server_pid) - loop0
+        result["server_cpu_ms_per_forecast"] = cpu_per_forecast(cpu, loop_s, result["forecasts"])
     result["client_cpu"] = client_cpu
     result["machine"] = report.machine()
     return result

@@ -98,13 +98,15 @@ class Inferred:
     inference_s: float
 
 
-def _resolve(future: asyncio.Future, item: WorkItem, error: BaseException | None) -> None:
-    if future.done():  # the caller went away (disconnect, cancelled request)
-        return
-    if error is None:
-        future.set_result(item)
-    else:
-        future.set_exception(error)
+def _resolve(items: list[WorkItem], error: BaseException | None) -> None:
+    """On the items' event loop: hand each waiting caller its item (or the batch's error)."""
+    for item in items:
+        if item.future.done():  # the caller went away (disconnect, cancelled request)
+            continue
+        if error is None:
+            item.future.set_result(item)
+        else:
+            item.future.set_exception(error)
 
 
 class InferenceEngine:
@@ -218,7 +220,8 @@ class InferenceEngine:
             if outputs is not None:
                 item.outputs = outputs[offset : offset + item.n]
             offset += item.n
-            item.loop.call_soon_threadsafe(_resolve, item.future, item, error)
+        for loop in {item.loop for item in batch}:  # one wake-up of each event loop per batch, not one per item
+            loop.call_soon_threadsafe(_resolve, [item for item in batch if item.loop is loop], error)
 
     def _work(self) -> None:
         while (batch := self.take_batch()) is not None:

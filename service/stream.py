@@ -30,6 +30,8 @@ from .tensors import check_finite, decode_json_frames
 
 log = logging.getLogger("kneecast.stream")
 
+IDLE_SLACK_S = 1.0  # how late an idle timeout may fire, at most (a tenth of the timeout when that is shorter)
+
 
 def client_message_error(error: ValidationError) -> ProtocolError:
     """The protocol's code for a text message pydantic refused (bad JSON, unknown type, bad field)."""
@@ -99,24 +101,30 @@ class Session:
     # --- the receive loop ------------------------------------------------------------------------
 
     async def run(self) -> None:
+        """Receive until the client leaves, or sends nothing for idle_timeout_s. The idle deadline moves
+        at most once per `slack` of traffic, not once per message (a timer per message cost more than
+        decoding the message), so it fires between idle_timeout_s and idle_timeout_s + slack of silence."""
         idle = self.rt.settings.idle_timeout_s
-        while not self.closed:
-            try:
-                async with asyncio.timeout(idle):
+        slack = min(IDLE_SLACK_S, idle / 10)
+        loop = asyncio.get_running_loop()
+        try:
+            async with asyncio.timeout(idle + slack) as idle_deadline:
+                while not self.closed:
                     message = await self.ws.receive()
-            except TimeoutError:
-                await self.report(ProtocolError("idle_timeout", f"no message for {idle:g} s"))
-                return
-            received = time.perf_counter()
-            if message["type"] == "websocket.disconnect":
-                return
-            try:
-                if message.get("text") is not None:
-                    await self.on_text(message["text"], received)
-                else:
-                    await self.on_binary(message["bytes"], received)
-            except ProtocolError as error:
-                await self.report(error)
+                    received = time.perf_counter()
+                    if idle_deadline.when() < loop.time() + idle:
+                        idle_deadline.reschedule(loop.time() + idle + slack)
+                    if message["type"] == "websocket.disconnect":
+                        return
+                    try:
+                        if message.get("text") is not None:
+                            await self.on_text(message["text"], received)
+                        else:
+                            await self.on_binary(message["bytes"], received)
+                    except ProtocolError as error:
+                        await self.report(error)
+        except TimeoutError:
+            await self.report(ProtocolError("idle_timeout", f"no message for {idle:g} s"))
 
     def check_size(self, size: int) -> None:
         limit = self.rt.settings.max_message_bytes

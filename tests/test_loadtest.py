@@ -43,8 +43,13 @@ def test_short_loadtest_reports(server_args, tmp_path, capsys):
     assert server["counters"]["kneecast_frames_received_total"] == 6000
     assert server["histograms"]["kneecast_end_to_end_seconds"]["count"] == report["forecasts"]
     assert report["server_cpu"]["cores_used"] > 0 and report["machine"]["cores"] >= 1
+    per = report["server_cpu_ms_per_forecast"]  # the event loop's share is measured apart from the engine's threads
+    assert per["event_loop"] > 0 and per["other_threads"] > 0
+    assert per["total"] == pytest.approx(per["event_loop"] + per["other_threads"])
+    assert per["total"] == pytest.approx(1e3 * report["server_cpu"]["cpu_seconds"] / report["forecasts"])
     markdown = (tmp_path / "loadtest.md").read_text()
     assert "| sessions | p50 ms |" in markdown and "kneecast_inference_seconds" in markdown
+    assert "server CPU ms / forecast (loop + other)" in markdown
     assert (tmp_path / "loadtest.png").stat().st_size > 10_000
 
 
