@@ -34,6 +34,8 @@ def register(subparsers) -> None:
     load.add_argument("--sweep", action="store_true", help="sessions 1, 2, 4, ... until p99 exceeds --budget-ms")
     load.add_argument("--budget-ms", type=float, default=10.0, help="sweep p99 budget in ms (default 10)")
     load.add_argument("--max-sessions", type=int, default=64, help="sweep upper bound (default 64)")
+    load.add_argument("--levels", help="sweep: comma-separated session counts to try in order, e.g. 16,24,32,40,48 "
+                                       "(default 1, 2, 4, ... up to --max-sessions)")
     load.add_argument("--retries", type=int, default=1, help="sweep: reruns of a failing level before it counts (default 1)")
     load.add_argument("--aligned", action="store_true",
                       help="all sessions send in the same instant (worst case; default: staggered over a message period)")
@@ -101,8 +103,16 @@ def run_loadtest(args: argparse.Namespace) -> int:
                         drain_s=args.drain, token=args.token, aligned=args.aligned)
     if args.url and not args.url.startswith(("ws://", "wss://")):
         raise SystemExit(f"--url must be a ws:// or wss:// URL of /v1/stream, got {args.url!r}")
+    if args.levels and not args.sweep:
+        raise SystemExit("kneecast loadtest: --levels is for --sweep")
     if args.sweep:
-        print(sweep_markdown(sweep(config, args.out, args.url, server_args, args.budget_ms, args.max_sessions, args.retries)))
+        try:
+            levels = [int(n) for n in args.levels.split(",")] if args.levels else None
+        except ValueError:
+            raise SystemExit(f"kneecast loadtest: --levels must be comma-separated integers, got {args.levels!r}") from None
+        if levels is not None and min(levels) < 1:
+            raise SystemExit(f"kneecast loadtest: --levels must be session counts >= 1, got {args.levels!r}")
+        print(sweep_markdown(sweep(config, args.out, args.url, server_args, args.budget_ms, args.max_sessions, args.retries, levels)))
     else:
         print(run_markdown(loadtest(config, args.out, args.url, server_args)))
     print(f"reports in {args.out}/")

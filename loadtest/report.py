@@ -75,7 +75,7 @@ def per_forecast_markdown(per: dict | None) -> str:
 
 def sweep_markdown(sweep: dict) -> str:
     lines = [
-        f"Sweep: sessions doubling until p99 > {sweep['budget_ms']:g} ms (a level holds when p99 <= budget, "
+        f"Sweep: sessions increasing until p99 > {sweep['budget_ms']:g} ms (a level holds when p99 <= budget, "
         f">= {sweep['min_delivered']:.0%} of forecasts delivered and no errors; a failing level is rerun "
         f"{sweep['retries']} time(s), its best run shown); on "
         f"{sweep['machine']['cpu_model']} ({sweep['machine']['cores']} cores)",

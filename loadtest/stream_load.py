@@ -110,17 +110,22 @@ def loadtest(config: LoadConfig, out_dir: Path, url: str | None, server_args: li
     return write_run(result, out_dir)
 
 
+def doubling(max_sessions: int) -> list[int]:
+    """The default sweep levels: 1, 2, 4, ... up to max_sessions."""
+    return [1 << i for i in range(max_sessions.bit_length()) if 1 << i <= max_sessions]
+
+
 def sweep(config: LoadConfig, out_dir: Path, url: str | None, server_args: list[str], budget_ms: float,
-          max_sessions: int, retries: int = 1) -> dict:
-    """Sessions 1, 2, 4, ... (at most `max_sessions`) on one server until a level fails the budget.
-    A failing level is run again up to `retries` times (the best run counts), so that one burst of
-    background load on a shared machine is not mistaken for saturation; every run is reported."""
+          max_sessions: int, retries: int = 1, levels_to_try: list[int] | None = None) -> dict:
+    """Session counts `levels_to_try` in increasing order (default 1, 2, 4, ... up to `max_sessions`)
+    on one server until a level fails the budget. A failing level is run again up to `retries` times
+    (the best run counts), so that one burst of background load on a shared machine is not mistaken
+    for saturation; every run is reported."""
     out_dir.mkdir(parents=True, exist_ok=True)
     levels, histograms = [], []
     with target(url, out_dir, server_args) as (ws_url, pid):
         frames = stream_frames(ws_url, config.token)
-        sessions = 1
-        while sessions <= max_sessions:
+        for sessions in sorted(levels_to_try or doubling(max_sessions)):
             level_config = dataclasses.replace(config, url=ws_url, sessions=sessions)
             runs = []
             for attempt in range(1 + retries):
@@ -142,9 +147,9 @@ def sweep(config: LoadConfig, out_dir: Path, url: str | None, server_args: list[
             levels.append(best)
             if not best["holds"]:
                 break
-            sessions *= 2
     held = [level["config"]["sessions"] for level in levels if level["holds"]]
-    result = {"budget_ms": budget_ms, "min_delivered": MIN_DELIVERED, "max_sessions_tried": max_sessions,
+    result = {"budget_ms": budget_ms, "min_delivered": MIN_DELIVERED,
+              "max_sessions_tried": max(levels_to_try) if levels_to_try else max_sessions,
               "retries": retries, "max_sessions_within_budget": max(held) if held else 0,
               "machine": report.machine(), "levels": levels}
     report.write_json(result, out_dir / "sweep.json")

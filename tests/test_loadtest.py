@@ -63,6 +63,21 @@ def test_tiny_sweep_reports(server_args, tmp_path):
     assert (tmp_path / "sweep.png").exists()
 
 
+def test_sweep_runs_the_levels_asked_for_in_order(server_args, tmp_path):
+    assert kneecast(["loadtest", "--sweep", "--levels", "3,1", "--duration", "1", "--budget-ms", "60000",
+                     "--out", str(tmp_path), "--server-args", server_args]) == 0
+    sweep = json.loads((tmp_path / "sweep.json").read_text())
+    assert [level["config"]["sessions"] for level in sweep["levels"]][:1] == [1]  # sorted: 1 before 3
+    assert sweep["max_sessions_tried"] == 3
+    assert all(level["server_cpu_ms_per_forecast"]["total"] > 0 for level in sweep["levels"])
+
+
+@pytest.mark.parametrize("levels", ["0,2", "two"])
+def test_sweep_refuses_bad_levels(levels, tmp_path):
+    with pytest.raises(SystemExit, match="--levels must be"):
+        kneecast(["loadtest", "--sweep", "--levels", levels, "--out", str(tmp_path)])
+
+
 def test_sweep_stops_at_the_first_level_over_budget_after_its_retry(server_args, tmp_path):
     assert kneecast(["loadtest", "--sweep", "--max-sessions", "4", "--duration", "1", "--budget-ms", "0.001",
                      "--out", str(tmp_path), "--server-args", server_args]) == 0
