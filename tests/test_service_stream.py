@@ -353,6 +353,28 @@ def test_limits_close_with_their_codes(strict_server):
     asyncio.run(main())
 
 
+def test_a_session_that_keeps_sending_outlives_its_idle_timeout(strict_server, trial):
+    """The idle deadline moves with the traffic (at most once per slack, not per message): 1.5 s of
+    messages every 50 ms stays open past three idle timeouts of 0.5 s; silence then closes it, between
+    0.5 s and 0.5 s + slack (0.05 s) plus delivery."""
+
+    async def main():
+        async with websockets.connect(strict_server.ws_url, additional_headers={"Authorization": "Bearer s3cret"}) as ws:
+            await start(ws, encoding="binary", stride=10000)
+            for k in range(30):
+                await ws.send(frames_message(10 * k, trial[10 * k : 10 * k + 10], "binary"))
+                await asyncio.sleep(0.05)
+            replies = []
+            quiet_from = time.monotonic()
+            while (reply := await recv(ws))["type"] != "error":
+                replies.append(reply["type"])  # warming, then the first window's forecast
+            assert reply["code"] == "idle_timeout", reply
+            assert set(replies) <= {"warming", "prediction"}  # no error while it sent
+            assert 0.45 <= time.monotonic() - quiet_from <= 2.0
+
+    asyncio.run(main())
+
+
 def test_graceful_shutdown_sends_in_flight_then_closes_1001(reference, trial):
     settings = Settings(model_repository=MODELS, warmup_runs=1)
     server = BackgroundServer(settings).start()
