@@ -126,3 +126,29 @@ def test_a_closed_slots_windows_are_never_computed(model):
 
     asyncio.run(main())
     assert metrics.registry.get_sample_value("kneecast_batch_size_count", {"model": "focalgatednet", "version": "1"}) == 0
+
+
+def test_one_batch_resolves_every_item_with_its_own_rows_or_the_batchs_error(model):
+    """A worker resolves a whole batch in one event-loop wake-up: each caller gets its own rows of the
+    batch's outputs, and a batch that fails fails every one of its callers."""
+    metrics = Metrics()
+    engine = InferenceEngine(model, metrics.for_model(model.name, model.version, model.variant), max_batch=8, max_queue_delay_s=0)
+    rng = np.random.default_rng(1)
+    windows = [rng.standard_normal((n, model.seq_len, model.n_channels)).astype(np.float32) for n in (1, 2, 1)]
+
+    async def main():
+        items = [engine.submit(w) for w in windows]
+        assert engine.take_batch() == items
+        engine.run_batch(items)
+        for item, w in zip(items, windows):
+            await item.future
+            assert item.batch_size == 4
+            np.testing.assert_allclose(item.outputs, model.run(w), atol=1e-4)
+        wrong = [engine.submit(np.zeros((1, model.seq_len, model.n_channels + 1), np.float32)) for _ in range(2)]
+        assert engine.take_batch() == wrong
+        engine.run_batch(wrong)
+        for item in wrong:
+            with pytest.raises(Exception, match="invalid dimensions for input: window"):  # onnxruntime's own type
+                await item.future
+
+    asyncio.run(main())
