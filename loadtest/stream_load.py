@@ -16,7 +16,7 @@ from pathlib import Path
 from kneecast.clients.http import http_base, models
 from kneecast.loadtest import report, server_metrics
 from kneecast.loadtest.load_generator import LoadConfig, frame_data, run_load
-from kneecast.loadtest.server_process import CpuMeter, ServerProcess
+from kneecast.loadtest.server_process import CLOCK_TICKS, CpuMeter, ServerProcess
 
 # A sweep level "holds" only if it also delivers nearly every forecast: a server that drops most
 # windows as stale would otherwise look fast.
@@ -33,14 +33,32 @@ def event_loop_runner():
     return uvloop.run
 
 
+def main_thread_cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a process's main thread alone: the server's event loop (uvicorn runs
+    it there), apart from the engine's worker threads and onnxruntime's."""
+    with open(f"/proc/{pid}/task/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / CLOCK_TICKS
+
+
+def cpu_per_forecast(cpu: dict, event_loop_s: float, forecasts: int) -> dict:
+    """Server CPU ms per forecast delivered, split event loop / other threads: a ratio that holds up
+    on busy cores, where latency does not (each forecast's share of the frames it needed included)."""
+    per = 1e3 / max(1, forecasts)
+    return {"total": cpu["cpu_seconds"] * per, "event_loop": event_loop_s * per,
+            "other_threads": (cpu["cpu_seconds"] - event_loop_s) * per}
+
+
 def measure(config: LoadConfig, frames, server_pid: int | None) -> dict:
-    """One run against `config.url`; `server_pid` (when local) adds its CPU use. The load
-    generator's own CPU use is reported too, since on one machine it competes with the server."""
+    """One run against `config.url`; `server_pid` (when local) adds its CPU use, in cores and per
+    forecast. The load generator's own CPU use is reported too, since on one machine it competes
+    with the server."""
     base = http_base(config.url)
     before = server_metrics.scrape(base, config.token)
     meter = CpuMeter(server_pid) if server_pid else None
     own = CpuMeter(os.getpid())
     if meter:
+        loop0 = main_thread_cpu_seconds(server_pid)
         meter.start()
     own.start()
     result = event_loop_runner()(run_load(config, frames))
@@ -49,6 +67,9 @@ def measure(config: LoadConfig, frames, server_pid: int | None) -> dict:
     after = server_metrics.scrape(base, config.token)
     result["server_metrics"] = server_metrics.difference(before, after)
     result["server_cpu"] = cpu
+    if meter:
+        loop_s = main_thread_cpu_seconds(server_pid) - loop0
+        result["server_cpu_ms_per_forecast"] = cpu_per_forecast(cpu, loop_s, result["forecasts"])
     result["client_cpu"] = client_cpu
     result["machine"] = report.machine()
     return result
@@ -89,17 +110,22 @@ def loadtest(config: LoadConfig, out_dir: Path, url: str | None, server_args: li
     return write_run(result, out_dir)
 
 
+def doubling(max_sessions: int) -> list[int]:
+    """The default sweep levels: 1, 2, 4, ... up to max_sessions."""
+    return [1 << i for i in range(max_sessions.bit_length()) if 1 << i <= max_sessions]
+
+
 def sweep(config: LoadConfig, out_dir: Path, url: str | None, server_args: list[str], budget_ms: float,
-          max_sessions: int, retries: int = 1) -> dict:
-    """Sessions 1, 2, 4, ... (at most `max_sessions`) on one server until a level fails the budget.
-    A failing level is run again up to `retries` times (the best run counts), so that one burst of
-    background load on a shared machine is not mistaken for saturation; every run is reported."""
+          max_sessions: int, retries: int = 1, levels_to_try: list[int] | None = None) -> dict:
+    """Session counts `levels_to_try` in increasing order (default 1, 2, 4, ... up to `max_sessions`)
+    on one server until a level fails the budget. A failing level is run again up to `retries` times
+    (the best run counts), so that one burst of background load on a shared machine is not mistaken
+    for saturation; every run is reported."""
     out_dir.mkdir(parents=True, exist_ok=True)
     levels, histograms = [], []
     with target(url, out_dir, server_args) as (ws_url, pid):
         frames = stream_frames(ws_url, config.token)
-        sessions = 1
-        while sessions <= max_sessions:
+        for sessions in sorted(levels_to_try or doubling(max_sessions)):
             level_config = dataclasses.replace(config, url=ws_url, sessions=sessions)
             runs = []
             for attempt in range(1 + retries):
@@ -121,9 +147,9 @@ def sweep(config: LoadConfig, out_dir: Path, url: str | None, server_args: list[
             levels.append(best)
             if not best["holds"]:
                 break
-            sessions *= 2
     held = [level["config"]["sessions"] for level in levels if level["holds"]]
-    result = {"budget_ms": budget_ms, "min_delivered": MIN_DELIVERED, "max_sessions_tried": max_sessions,
+    result = {"budget_ms": budget_ms, "min_delivered": MIN_DELIVERED,
+              "max_sessions_tried": max(levels_to_try) if levels_to_try else max_sessions,
               "retries": retries, "max_sessions_within_budget": max(held) if held else 0,
               "machine": report.machine(), "levels": levels}
     report.write_json(result, out_dir / "sweep.json")

@@ -43,8 +43,13 @@ def test_short_loadtest_reports(server_args, tmp_path, capsys):
     assert server["counters"]["kneecast_frames_received_total"] == 6000
     assert server["histograms"]["kneecast_end_to_end_seconds"]["count"] == report["forecasts"]
     assert report["server_cpu"]["cores_used"] > 0 and report["machine"]["cores"] >= 1
+    per = report["server_cpu_ms_per_forecast"]  # the event loop's share is measured apart from the engine's threads
+    assert per["event_loop"] > 0 and per["other_threads"] > 0
+    assert per["total"] == pytest.approx(per["event_loop"] + per["other_threads"])
+    assert per["total"] == pytest.approx(1e3 * report["server_cpu"]["cpu_seconds"] / report["forecasts"])
     markdown = (tmp_path / "loadtest.md").read_text()
     assert "| sessions | p50 ms |" in markdown and "kneecast_inference_seconds" in markdown
+    assert "server CPU ms / forecast (loop + other)" in markdown
     assert (tmp_path / "loadtest.png").stat().st_size > 10_000
 
 
@@ -56,6 +61,21 @@ def test_tiny_sweep_reports(server_args, tmp_path):
     assert sweep["max_sessions_within_budget"] == max(l["config"]["sessions"] for l in sweep["levels"] if l["holds"])
     assert "Maximum sessions holding the budget" in (tmp_path / "sweep.md").read_text()
     assert (tmp_path / "sweep.png").exists()
+
+
+def test_sweep_runs_the_levels_asked_for_in_order(server_args, tmp_path):
+    assert kneecast(["loadtest", "--sweep", "--levels", "3,1", "--duration", "1", "--budget-ms", "60000",
+                     "--out", str(tmp_path), "--server-args", server_args]) == 0
+    sweep = json.loads((tmp_path / "sweep.json").read_text())
+    assert [level["config"]["sessions"] for level in sweep["levels"]][:1] == [1]  # sorted: 1 before 3
+    assert sweep["max_sessions_tried"] == 3
+    assert all(level["server_cpu_ms_per_forecast"]["total"] > 0 for level in sweep["levels"])
+
+
+@pytest.mark.parametrize("levels", ["0,2", "two"])
+def test_sweep_refuses_bad_levels(levels, tmp_path):
+    with pytest.raises(SystemExit, match="--levels must be"):
+        kneecast(["loadtest", "--sweep", "--levels", levels, "--out", str(tmp_path)])
 
 
 def test_sweep_stops_at_the_first_level_over_budget_after_its_retry(server_args, tmp_path):
