@@ -246,7 +246,13 @@ class Observing(BaseModel):
 
 
 class PredictRequest(Message):
-    windows: list[list[list[float]]] = Field(description="[B, seq_len, channels] raw sensor values in model channel order")
+    # minItems documents what service.tensors.check_batch refuses (as wrong_window_count, the code
+    # clients test for); seq_len and channels depend on the model a request picks, so they are prose.
+    windows: list[list[list[float]]] = Field(
+        description="[B, seq_len, channels] raw sensor values in model channel order; B >= 1, seq_len and channels "
+        "those of the chosen model (GET /v1/models), else 422 wrong_frame_count / wrong_channel_count",
+        json_schema_extra={"minItems": 1},
+    )
     horizons_ms: list[float] | None = Field(None, min_length=1)
     trajectory: bool = False
 
@@ -259,6 +265,24 @@ class PredictResponse(BaseModel):
     predictions: list[list[float]]
     trajectory: list[list[float]] | None = None
     latency_ms: Latency
+
+
+class ErrorItem(BaseModel):
+    loc: list[str | int] = Field(description='where the refused value is, e.g. ["body", "windows", 2, 17]')
+    msg: str
+    type: str = Field(description="the error code (ERROR_CODES), or pydantic's for a malformed body")
+
+
+class ErrorDetails(BaseModel):
+    """How /predict refuses a request: FastAPI's validation-error shape, for every status."""
+
+    detail: list[ErrorItem]
+
+
+class DetailMessage(BaseModel):
+    """A refusal outside a route's own rules (bearer token, a plain GET on the WebSocket route)."""
+
+    detail: str
 
 
 class ServedModel(BaseModel):
@@ -301,6 +325,31 @@ class V2TensorMeta(BaseModel):
     name: str
     datatype: str
     shape: list[int]
+
+
+class V2Error(BaseModel):
+    """How every KServe v2 route refuses a request (400, 404)."""
+
+    error: str
+
+
+class V2ServerMetadata(BaseModel):
+    name: str
+    version: str
+    extensions: list[str]
+
+
+class V2Live(BaseModel):
+    live: bool
+
+
+class V2Ready(BaseModel):
+    ready: bool
+
+
+class V2ModelReady(BaseModel):
+    name: str
+    ready: bool
 
 
 class V2ModelMetadata(BaseModel):

@@ -8,7 +8,7 @@ from contextlib import asynccontextmanager
 from fastapi import FastAPI
 
 from . import info_api, kserve_api, predict_api, sessions_api, ui_api
-from .auth import HttpMiddleware
+from .auth import HttpMiddleware, documented_guard
 from .repository import LoadedModel
 from .runtime import Runtime, load_models
 from .settings import Settings
@@ -38,7 +38,9 @@ def create_app(settings: Settings | None = None, models: list[LoadedModel] | Non
     app.state.runtime = runtime
     routers = [api.router for api in (predict_api, info_api, kserve_api, sessions_api, ui_api)]
     for router in routers:
-        app.include_router(router)
+        app.include_router(router, **documented_guard(settings.auth_token))
+    app.include_router(info_api.health_router)  # public: probes carry no token
+    routers.append(info_api.health_router)
     app.add_api_websocket_route("/v1/stream", stream_endpoint)
     ui_api.mount(app)
     # this FastAPI wraps included routers, so the middleware matches against their own routes

@@ -6,9 +6,13 @@ import base64
 import binascii
 import secrets
 
+from fastapi import Security
 from fastapi.responses import JSONResponse
+from fastapi.security import HTTPBearer
 from starlette.datastructures import Headers
 from starlette.routing import Match
+
+from kneecast.protocol import DetailMessage
 
 from .runtime import Runtime
 
@@ -16,6 +20,15 @@ HEALTH_PATHS = frozenset({"/v2/health/live", "/v2/health/ready"})
 UNAUTHORIZED = "missing or wrong bearer token (Authorization: Bearer <token>, or the subprotocol kneecast.bearer.<base64url token>)"
 SUBPROTOCOL = "kneecast.v1"  # what the server answers to a browser that offers subprotocols (never the token one)
 TOKEN_SUBPROTOCOL = "kneecast.bearer."  # + base64url(token), unpadded: how a browser, which cannot set headers, sends it
+
+
+def documented_guard(token: str | None) -> dict:
+    """`include_router` arguments that put the token in the OpenAPI document (a security scheme and
+    the 401) when one is set; HttpMiddleware does the checking, before any route runs."""
+    if not token:
+        return {}
+    scheme = HTTPBearer(auto_error=False, description="the server's --auth-token")
+    return {"dependencies": [Security(scheme)], "responses": {401: {"model": DetailMessage, "description": "missing or wrong bearer token"}}}
 
 
 def is_public(path: str) -> bool:

@@ -11,13 +11,19 @@ from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse
 from pydantic import ValidationError
 
-from kneecast.protocol import ProtocolError, V2InferRequest, V2InferResponse, V2ModelMetadata, V2Tensor, V2TensorMeta
+from kneecast.protocol import (
+    ProtocolError, V2Error, V2InferRequest, V2InferResponse, V2ModelMetadata, V2ModelReady, V2ServerMetadata, V2Tensor, V2TensorMeta,
+)  # fmt: skip
 
+from .openapi import refusals, request_body
 from .runtime import ModelRuntime, Runtime
 from .tensors import windows_from_v2
 
 router = APIRouter(tags=["kserve-v2"])
-V2_BODY = {"requestBody": {"required": True, "content": {"application/json": {"schema": V2InferRequest.model_json_schema()}}}}
+V2_BODY = request_body(V2InferRequest)
+NOT_SERVED = refusals(V2Error, {404: "unknown_model: the model, or that version of it, is not served"})
+INFER_REFUSALS = NOT_SERVED | refusals(V2Error, {400: "a malformed body, or an input that does not fit the model"})
+NOT_READY = {503: {"model": V2ModelReady, "description": "the model is warming up, or the server is draining"}}
 
 
 def package_version() -> str:
@@ -34,20 +40,21 @@ def render(rt: Runtime, served: ModelRuntime | None, error: ProtocolError) -> JS
 
 def pick(rt: Runtime, name: str, model_version: str | None) -> ModelRuntime:
     """The served model at a path's name and version text; unknown_model when it is not served."""
-    if model_version is not None and not model_version.isdigit():
+    if model_version is not None and not (model_version.isascii() and model_version.isdigit()):
         raise ProtocolError("unknown_model", f"model {name!r} version {model_version!r} is not served; this server serves {rt.served()}")
     return rt.pick(name, None if model_version is None else int(model_version))
 
 
-@router.get("/v2")
+@router.get("/v2", response_model=V2ServerMetadata)
 async def server_metadata():
-    return {"name": "kneecast", "version": package_version(), "extensions": []}
+    return V2ServerMetadata(name="kneecast", version=package_version(), extensions=[])
 
 
-@router.get("/v2/models/{name}", response_model=V2ModelMetadata)
-@router.get("/v2/models/{name}/versions/{model_version}", response_model=V2ModelMetadata)
-async def model_metadata(request: Request, name: str, model_version: str | None = None):
-    rt: Runtime = request.app.state.runtime
+# Each route comes twice, with and without /versions/{model_version}: one function per path, so the
+# unversioned path's document has no `model_version` query parameter it would ignore.
+
+
+def metadata(rt: Runtime, name: str, model_version: str | None) -> V2ModelMetadata | JSONResponse:
     try:
         m = pick(rt, name, model_version).model
     except ProtocolError as error:
@@ -59,10 +66,17 @@ async def model_metadata(request: Request, name: str, model_version: str | None 
     )  # fmt: skip
 
 
-@router.get("/v2/models/{name}/ready")
-@router.get("/v2/models/{name}/versions/{model_version}/ready")
-async def model_ready(request: Request, name: str, model_version: str | None = None):
-    rt: Runtime = request.app.state.runtime
+@router.get("/v2/models/{name}", response_model=V2ModelMetadata, responses=NOT_SERVED)
+async def model_metadata(request: Request, name: str):
+    return metadata(request.app.state.runtime, name, None)
+
+
+@router.get("/v2/models/{name}/versions/{model_version}", response_model=V2ModelMetadata, responses=NOT_SERVED)
+async def model_version_metadata(request: Request, name: str, model_version: str):
+    return metadata(request.app.state.runtime, name, model_version)
+
+
+def readiness(rt: Runtime, name: str, model_version: str | None) -> JSONResponse:
     try:
         served = pick(rt, name, model_version)
     except ProtocolError as error:
@@ -71,10 +85,18 @@ async def model_ready(request: Request, name: str, model_version: str | None = N
     return JSONResponse({"name": name, "ready": ready}, 200 if ready else 503)
 
 
-@router.post("/v2/models/{name}/infer", response_model=V2InferResponse, openapi_extra=V2_BODY)
-@router.post("/v2/models/{name}/versions/{model_version}/infer", response_model=V2InferResponse, openapi_extra=V2_BODY)
-async def infer(request: Request, name: str, model_version: str | None = None):
-    """KServe v2 inference: one FP32 input [B, seq_len, channels] -> all pred_len steps [B, pred_len]."""
+@router.get("/v2/models/{name}/ready", response_model=V2ModelReady, responses=NOT_SERVED | NOT_READY)
+async def model_ready(request: Request, name: str):
+    return readiness(request.app.state.runtime, name, None)
+
+
+@router.get("/v2/models/{name}/versions/{model_version}/ready", response_model=V2ModelReady, responses=NOT_SERVED | NOT_READY)
+async def model_version_ready(request: Request, name: str, model_version: str):
+    return readiness(request.app.state.runtime, name, model_version)
+
+
+async def inference(request: Request, name: str, model_version: str | None):
+    """The one infer path behind both routes; the body is read here so refusals are KServe's 400s."""
     rt: Runtime = request.app.state.runtime
     served = None
     try:
@@ -93,3 +115,15 @@ async def infer(request: Request, name: str, model_version: str | None = None):
         model_name=m.name, model_version=str(m.version), id=req.id,
         outputs=[V2Tensor(name=m.output_name, shape=[len(item.outputs), m.pred_len], datatype="FP32", data=item.outputs.reshape(-1).tolist())],
     ).model_dump(exclude_none=True)  # fmt: skip
+
+
+@router.post("/v2/models/{name}/infer", response_model=V2InferResponse, openapi_extra=V2_BODY, responses=INFER_REFUSALS)
+async def infer(request: Request, name: str):
+    """KServe v2 inference: one FP32 input [B, seq_len, channels] -> all pred_len steps [B, pred_len]."""
+    return await inference(request, name, None)
+
+
+@router.post("/v2/models/{name}/versions/{model_version}/infer", response_model=V2InferResponse, openapi_extra=V2_BODY, responses=INFER_REFUSALS)
+async def infer_version(request: Request, name: str, model_version: str):
+    """KServe v2 inference on one version of the model."""
+    return await inference(request, name, model_version)

@@ -8,19 +8,21 @@ from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse
 from pydantic import ValidationError
 
-from kneecast.protocol import Latency, PredictRequest, PredictResponse, ProtocolError
+from kneecast.protocol import ErrorDetails, Latency, PredictRequest, PredictResponse, ProtocolError
 
+from .openapi import refusals, request_body
 from .runtime import ModelRuntime, Runtime
 from .tensors import windows_from_bytes, windows_from_json
 
 router = APIRouter(tags=["batch"])
 OCTET = "application/octet-stream"
-PREDICT_BODY = {
-    "requestBody": {
-        "required": True,
-        "content": {"application/json": {"schema": PredictRequest.model_json_schema()}, OCTET: {"schema": {"type": "string", "format": "binary"}}},
-    }
-}
+PREDICT_BODY = request_body(PredictRequest, **{OCTET: {"type": "string", "format": "binary"}})
+PREDICT_REFUSALS = refusals(ErrorDetails, {
+    404: "unknown_model: the model (or version) named is not served, or none is named and the server has no default",
+    413: "batch_too_large: more windows than the server's predict_max_batch, or a body over what that many need",
+    415: "unsupported_media_type: a body neither application/json nor application/octet-stream",
+    422: "a malformed body, or windows that do not fit the model (detail[].type is the error code)",
+})  # fmt: skip
 
 
 def detail_response(status: int, details: list[dict]) -> JSONResponse:
@@ -64,7 +66,7 @@ def query_horizons(request: Request) -> list[float] | None:
         raise ProtocolError("invalid_message", f"horizons_ms={text!r} is not a comma-separated list of numbers", loc=["horizons_ms"]) from None
 
 
-@router.post("/predict", response_model=PredictResponse, openapi_extra=PREDICT_BODY)
+@router.post("/predict", response_model=PredictResponse, openapi_extra=PREDICT_BODY, responses=PREDICT_REFUSALS)
 async def predict(request: Request, model: str | None = None, version: int | None = None):
     """Forecast B raw windows [B, seq_len, channels]: JSON, or float32 octet-stream with ?shape=B,T,C.
     `?model=NAME[&version=V]` picks a served model (default: the server's default model)."""

@@ -114,6 +114,6 @@ def resolve_serving(settings: Settings, policy: ServingPolicy | None = None) -> 
 def parse_model_ref(ref: str) -> tuple[str, int | None]:
     """"NAME[:VERSION]" -> (name, version or None); ValueError names the bad reference."""
     name, _, version = ref.partition(":")
-    if not name or (version and not version.isdigit()) or version == "0":
+    if not name or (version and not (version.isascii() and version.isdigit())) or version == "0":
         raise ValueError(f"model reference {ref!r} is not NAME or NAME:VERSION (VERSION a positive integer)")
     return name, int(version) if version else None

@@ -12,6 +12,7 @@ import json
 import struct
 from functools import lru_cache
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 from fastapi import APIRouter, Query
@@ -51,14 +52,18 @@ def synthetic_recording(mode: str, seconds: float, seed: int) -> bytes:
     return struct.pack("<I", len(header)) + header + data.tobytes()
 
 
-@router.get("/v1/recordings/synthetic", tags=["ui"], response_class=Response)
+SynthMode = Literal[MODES]  # an enum in the document; FastAPI refuses another value with its 422
+
+
+@router.get(
+    "/v1/recordings/synthetic", tags=["ui"], response_class=Response,
+    responses={200: {"content": {RECORDING_MEDIA_TYPE: {"schema": {"type": "string", "format": "binary"}}}}},
+)  # fmt: skip
 async def synthetic(
-    mode: str = Query("levelground", description=f"one of {', '.join(MODES)}"),
+    mode: SynthMode = Query("levelground"),
     seconds: float = Query(30.0, gt=0, le=120),
     seed: int = Query(0, ge=0),
 ):
     """A synthetic recording (kneecast.gait.synth) for the page to play: docs/ui.md "Recording format"."""
-    if mode not in MODES:
-        return Response(json.dumps({"detail": f"mode {mode!r} is not one of {list(MODES)}"}), 422, media_type="application/json")
     body = await asyncio.to_thread(synthetic_recording, mode, seconds, seed)
     return Response(body, media_type=RECORDING_MEDIA_TYPE)
