@@ -39,12 +39,16 @@ def check_finite(values: np.ndarray, channel_names: list[str], seq: int | None =
     raise ProtocolError("non_finite", message, seq, None if loc is None else [*loc, *index])
 
 
+FLOAT32_MAX = float(np.finfo(np.float32).max)
+
+
 def as_float32(data: object) -> np.ndarray | None:
-    """Nested lists -> float32 array, or None when numpy refuses them; overflow becomes Inf (refused as non_finite)."""
+    """Nested lists -> float32 array, or None when numpy refuses them; overflow becomes Inf (refused as
+    non_finite), but an integer too large for a float (JSON allows 400 digits) is refused here."""
     try:
         with np.errstate(over="ignore"):
             return np.asarray(data, dtype=np.float32)
-    except (ValueError, TypeError):
+    except (ValueError, TypeError, OverflowError):
         return None
 
 
@@ -73,6 +77,8 @@ def diagnose_rows(data: list, seq: int, n_channels: int) -> ProtocolError:
         for j, value in enumerate(row):
             if isinstance(value, bool) or not isinstance(value, (int, float)):
                 return ProtocolError("invalid_message", f"frame {i}, channel {j}: {json.dumps(value)[:40]} is not a number", seq)
+            if isinstance(value, int) and abs(value) > FLOAT32_MAX:  # a float this large is already Inf
+                return ProtocolError("non_finite", f"frame {i}, channel {j}: an integer of {value.bit_length()} bits overflows float32", seq)
     return ProtocolError("invalid_message", "data must be a list of frames, each a list of numbers", seq)
 
 
