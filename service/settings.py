@@ -69,6 +69,14 @@ class Settings(BaseSettings):
     max_observers: int = Field(4, ge=0, description="read-only observer sockets per streaming session")
     auth_token: str | None = Field(None, description="when set, `Authorization: Bearer <token>` on every route but health")
 
+    # Transport limits, applied by uvicorn (service.uvicorn_server; docs/serving.md "Transport limits").
+    ws_ping_interval_s: float = Field(5.0, gt=0, description="the server pings every WebSocket this often")
+    ws_ping_timeout_s: float = Field(5.0, gt=0, description="a WebSocket peer that leaves a ping unanswered this long is dropped")
+    keep_alive_timeout_s: float = Field(5.0, gt=0, description="an idle kept-alive HTTP connection is closed after this")
+    header_timeout_s: float = Field(10.0, gt=0, description="a request line and headers not complete this long after they began are dropped (slow loris)")
+    max_header_bytes: int = Field(16384, ge=1024, description="a request line and headers larger than this get 431")
+    max_connections: int = Field(512, ge=1, description="open connections (HTTP and WebSocket) beyond which a new request gets 503")
+
     # How long shutdown waits for in-flight predictions before closing sessions.
     shutdown_grace_s: float = Field(5.0, ge=0)
 

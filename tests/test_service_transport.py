@@ -1,0 +1,166 @@
+"""Transport limits on a real server (service.uvicorn_server, docs/serving.md "Transport limits"):
+slow-loris and half-open HTTP connections, idle keep-alive, oversize headers, the connection cap,
+and WebSocket peers that stop answering pings. Each is dropped within the stated time while a healthy
+streaming session, running throughout, loses nothing."""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+from websockets.client import ClientProtocol
+from websockets.sync.client import connect
+from websockets.uri import parse_uri
+
+from kneecast.protocol import ServerMessage, encode_binary_frames
+from kneecast.service.background import BackgroundServer
+from kneecast.service.settings import Settings
+
+MODELS = Path(__file__).resolve().parent.parent / "models"
+HEADER_TIMEOUT_S, KEEP_ALIVE_S, PING_INTERVAL_S, PING_TIMEOUT_S = 1.0, 1.0, 0.5, 0.5
+MAX_CONNECTIONS = 24
+SLACK_S = 2.0  # busy shared cores: a timer may fire late, never early
+
+
+class HealthySession(threading.Thread):
+    """A real client streaming 10-frame binary messages every 10 ms (one forecast each, stride 10)."""
+
+    def __init__(self, ws_url: str):
+        super().__init__(daemon=True)
+        self.ws_url, self.sent, self.forecasts, self.superseded, self.errors = ws_url, 0, [], 0, []
+        self.started, self.stop = threading.Event(), threading.Event()
+
+    def run(self) -> None:
+        with connect(self.ws_url) as ws:
+            ws.send('{"type": "start", "encoding": "binary", "stride": 10}')
+            ready = ServerMessage.validate_json(ws.recv(timeout=10))
+            self.session = ready.session
+            self.started.set()
+            reader = threading.Thread(target=self.read, args=(ws,), daemon=True)
+            reader.start()
+            frames = np.zeros((10, len(ready.channels)), np.float32)
+            while not self.stop.is_set():
+                ws.send(encode_binary_frames(self.sent * 10, frames))
+                self.sent += 1
+                time.sleep(0.01)
+            time.sleep(0.5)  # the last forecasts arrive
+        reader.join(timeout=5)
+
+    def read(self, ws) -> None:
+        for text in ws:
+            message = ServerMessage.validate_json(text)
+            if message.type == "prediction":
+                self.forecasts.append(time.monotonic())
+                self.superseded += message.stale_replaced  # the real-time policy's drops when inference lags
+            elif message.type == "error":
+                self.errors.append(message)
+
+
+@pytest.fixture(scope="module")
+def server():
+    settings = Settings(
+        model_repository=MODELS, model=["focalgatednet-biomechzoo"], warmup_runs=1, idle_timeout_s=600,
+        header_timeout_s=HEADER_TIMEOUT_S, keep_alive_timeout_s=KEEP_ALIVE_S, max_header_bytes=4096,
+        ws_ping_interval_s=PING_INTERVAL_S, ws_ping_timeout_s=PING_TIMEOUT_S, max_connections=MAX_CONNECTIONS,
+    )  # fmt: skip
+    with BackgroundServer(settings) as running:
+        yield running
+
+
+@pytest.fixture(scope="module")
+def healthy(server):
+    session = HealthySession(server.ws_url)
+    session.start()
+    assert session.started.wait(20)
+    yield session
+    session.stop.set()
+    session.join(timeout=10)
+    assert not session.errors, session.errors
+    # from the 13th message on (128 frames) every message completes a window: each is forecast or, on a
+    # lagging core, superseded by a fresher one (service.slots); none lost, none stalled
+    windows = session.sent - 12
+    assert windows - 2 <= len(session.forecasts) + session.superseded <= windows, (len(session.forecasts), session.superseded, windows)
+    assert max(np.diff(session.forecasts)) < 1.0
+
+
+def raw_socket(server) -> socket.socket:
+    sock = socket.create_connection((server.settings.host, server.settings.port), timeout=30)
+    sock.settimeout(30)
+    return sock
+
+
+def seconds_until_dropped(sock: socket.socket) -> tuple[float, bytes]:
+    """Read until the server closes the connection: (seconds it took, what it sent)."""
+    began, received = time.monotonic(), b""
+    while chunk := sock.recv(65536):
+        received += chunk
+    return time.monotonic() - began, received
+
+
+@pytest.mark.parametrize("peer", ["silent", "half-request", "trickle"])
+def test_slow_loris_dropped_within_header_timeout(server, healthy, peer):
+    sock = raw_socket(server)
+    if peer == "half-request":
+        sock.sendall(b"GET /v1/models HTTP/1.1\r\nHost: kneecast\r\n")
+    if peer == "trickle":  # a byte every 0.3 s: no pace resets the clock, which runs from the first byte
+        trickle = threading.Thread(target=lambda: [sock.send(bytes([b])) or time.sleep(0.3) for b in b"GET / HTTP/1.1\r\nX: y"])
+        trickle.start()
+    took, received = seconds_until_dropped(sock)
+    assert received == b"" and HEADER_TIMEOUT_S * 0.9 <= took <= HEADER_TIMEOUT_S + SLACK_S, took
+    assert healthy.is_alive() and httpx.get(f"{server.url}/v2/health/ready", timeout=10).status_code == 200
+
+
+def test_idle_keep_alive_connection_closed(server, healthy):
+    sock = raw_socket(server)
+    sock.sendall(b"GET /v2/health/live HTTP/1.1\r\nHost: kneecast\r\n\r\n")
+    took, received = seconds_until_dropped(sock)
+    assert received.startswith(b"HTTP/1.1 200") and b'{"live":true}' in received
+    assert KEEP_ALIVE_S * 0.9 <= took <= KEEP_ALIVE_S + SLACK_S, took
+
+
+def test_oversize_headers_get_431(server, healthy):
+    with httpx.Client(base_url=server.url, timeout=10) as http:
+        assert http.get("/v2/health/live", headers={"X-Pad": "a" * 3000}).status_code == 200
+        r = http.get("/v2/health/live", headers={"X-Pad": "a" * 5000})
+        assert r.status_code == 431 and "4096 bytes" in r.text
+        assert http.get("/v2/health/live", params={"q": "a" * 5000}).status_code == 431  # the request line counts too
+
+
+def test_connection_cap_answers_503_and_frees_when_loris_dropped(server, healthy):
+    idle = [raw_socket(server) for _ in range(MAX_CONNECTIONS)]
+    time.sleep(0.2)
+    assert httpx.get(f"{server.url}/v2/health/live", timeout=10).status_code == 503
+    for sock in idle:
+        seconds_until_dropped(sock)  # the header timeout drops them
+        sock.close()
+    assert httpx.get(f"{server.url}/v2/health/live", timeout=10).status_code == 200
+
+
+def test_websocket_peer_that_stops_answering_pings_is_dropped(server, healthy):
+    """A peer that completes the handshake, starts a session, then never reads again (a dead or
+    half-open client): the server's ping goes unanswered and the session ends within interval + timeout."""
+    client = ClientProtocol(parse_uri(server.ws_url))
+    sock = raw_socket(server)
+    client.send_request(client.connect())
+    sock.sendall(b"".join(client.data_to_send()))
+    while client.handshake_exc is None and not client.events_received() and client.state.name == "CONNECTING":
+        client.receive_data(sock.recv(65536))
+    client.send_text(b'{"type": "start"}')
+    sock.sendall(b"".join(client.data_to_send()))
+    with httpx.Client(base_url=server.url, timeout=10) as http:
+        deadline = time.monotonic() + 5
+        while len(ids := [s["id"] for s in http.get("/v1/sessions").json()["sessions"]]) < 2 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert len(ids) == 2 and healthy.session in ids
+        began = time.monotonic()  # from here on nothing is read: no pong goes back
+        while len(http.get("/v1/sessions").json()["sessions"]) > 1 and time.monotonic() - began < 10:
+            time.sleep(0.05)
+        took = time.monotonic() - began
+        assert [s["id"] for s in http.get("/v1/sessions").json()["sessions"]] == [healthy.session]
+    assert took <= PING_INTERVAL_S + PING_TIMEOUT_S + SLACK_S, took
+    sock.close()
