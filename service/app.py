@@ -36,13 +36,13 @@ def create_app(settings: Settings | None = None, models: list[LoadedModel] | Non
         lifespan=lifespan,
     )
     app.state.runtime = runtime
-    routers = [api.router for api in (predict_api, info_api, kserve_api, sessions_api, ui_api)]
-    for router in routers:
+    guarded = [api.router for api in (predict_api, info_api, kserve_api, sessions_api, ui_api)]
+    for router in guarded:
         app.include_router(router, **documented_guard(settings.auth_token))
     app.include_router(info_api.health_router)  # public: probes carry no token
-    routers.append(info_api.health_router)
     app.add_api_websocket_route("/v1/stream", stream_endpoint)
     ui_api.mount(app)
     # this FastAPI wraps included routers, so the middleware matches against their own routes
-    app.add_middleware(HttpMiddleware, runtime=runtime, routes=[*(r for router in routers for r in router.routes), *app.routes])
+    routes = [route for router in (*guarded, info_api.health_router) for route in router.routes]
+    app.add_middleware(HttpMiddleware, runtime=runtime, routes=[*routes, *app.routes])
     return app

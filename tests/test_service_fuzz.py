@@ -74,7 +74,7 @@ def test_openapi_document_resolves_and_declares_every_status(token):
 
 @pytest.mark.timeout(300)
 @pytest.mark.parametrize("token", [None, TOKEN], ids=["open", "bearer"])
-def test_schemathesis_every_route_all_checks(token):
+def test_schemathesis_every_route_all_checks(token, tmp_path):
     """No 5xx, no hang, no undocumented status or body, no schema-valid request refused (but where
     tests/schemathesis.toml says why), no unresolvable reference; bounded so it takes well under 2 min."""
     settings = Settings(model_repository=MODELS, warmup_runs=1, auth_token=token, predict_max_batch=4)
@@ -84,7 +84,7 @@ def test_schemathesis_every_route_all_checks(token):
                    "--request-timeout", "10", "--seed", "12"]  # fmt: skip
         if token:
             command += ["--header", f"Authorization: Bearer {token}"]
-        run = subprocess.run(command, capture_output=True, text=True, timeout=240)
+        run = subprocess.run(command, capture_output=True, text=True, timeout=240, cwd=tmp_path)  # its cache goes there
         log = run.stdout + run.stderr
         assert run.returncode == 0, log[-6000:]
         assert "Selected: 15/15" in log and "Tested: 15" in log, log[-3000:]
@@ -94,7 +94,7 @@ def test_schemathesis_every_route_all_checks(token):
 
 JSON_SCALARS = st.none() | st.booleans() | st.integers() | st.integers(min_value=-(10**400), max_value=10**400) | st.floats() | st.text(max_size=8)
 JSON_VALUES = st.recursive(JSON_SCALARS, lambda inner: st.lists(inner, max_size=6) | st.dictionaries(st.text(max_size=4), inner, max_size=3), max_leaves=40)
-FUZZ = settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+FUZZ = settings(max_examples=400, deadline=None, database=None, suppress_health_check=[HealthCheck.too_slow])  # no .hypothesis/ left behind
 
 
 @pytest.fixture(scope="module")
@@ -182,7 +182,7 @@ def test_kserve_tensor_decoder_never_raises_another_exception(model, shape, data
 
 # --- fuzzed messages against a real server: no session dies, nor the server ----------------------
 
-WS_FUZZ = settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+WS_FUZZ = settings(max_examples=120, deadline=None, database=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
 TEXT_MESSAGES = st.text(max_size=60) | JSON_VALUES.map(json.dumps) | st.fixed_dictionaries(
     {"type": st.sampled_from(["start", "frames", "other"])},
     optional={"seq": st.integers(0, 300) | JSON_VALUES, "data": frames_like(5), "stride": JSON_VALUES, "encoding": JSON_VALUES},
