@@ -15,6 +15,7 @@ from kneecast.protocol import (
     ProtocolError, V2Error, V2InferRequest, V2InferResponse, V2ModelMetadata, V2ModelReady, V2ServerMetadata, V2Tensor, V2TensorMeta,
 )  # fmt: skip
 
+from .bodies import body_limit, read_body
 from .openapi import refusals, request_body
 from .runtime import ModelRuntime, Runtime
 from .tensors import windows_from_v2
@@ -102,7 +103,8 @@ async def inference(request: Request, name: str, model_version: str | None):
     try:
         served = pick(rt, name, model_version)
         try:
-            req = V2InferRequest.model_validate_json(await request.body())
+            body = await read_body(request, body_limit(served, rt.settings.predict_max_batch, "application/json"))
+            req = V2InferRequest.model_validate_json(body)
         except ValidationError as error:
             first = error.errors()[0]
             raise ProtocolError("invalid_message", f"{'.'.join(map(str, first['loc']))}: {first['msg']}") from None

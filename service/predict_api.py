@@ -10,12 +10,12 @@ from pydantic import ValidationError
 
 from kneecast.protocol import ErrorDetails, Latency, PredictRequest, PredictResponse, ProtocolError
 
+from .bodies import OCTET, body_limit, read_body
 from .openapi import refusals, request_body
 from .runtime import ModelRuntime, Runtime
 from .tensors import windows_from_bytes, windows_from_json
 
 router = APIRouter(tags=["batch"])
-OCTET = "application/octet-stream"
 PREDICT_BODY = request_body(PredictRequest, **{OCTET: {"type": "string", "format": "binary"}})
 PREDICT_REFUSALS = refusals(ErrorDetails, {
     404: "unknown_model: the model (or version) named is not served, or none is named and the server has no default",
@@ -34,26 +34,18 @@ def render(error: ProtocolError) -> JSONResponse:
     return detail_response(error.http_status, [{"loc": ["body", *(error.loc or [])], "msg": error.message, "type": error.code}])
 
 
-def body_limit(served: ModelRuntime, max_batch: int, content_type: str) -> int:
-    """The largest body a batch of max_batch windows can need: 4 bytes a value binary, 16x that as JSON."""
-    model = served.model
-    return max_batch * model.seq_len * model.n_channels * 4 * (1 if content_type == OCTET else 16)
-
-
 async def read_windows(request: Request, served: ModelRuntime, max_batch: int):
     """The request's (windows [B, seq_len, N], horizons_ms, trajectory); ProtocolError or pydantic's ValidationError."""
     content_type = request.headers.get("content-type", "application/json").split(";")[0].strip().lower()
-    limit = body_limit(served, max_batch, content_type)
-    if int(request.headers.get("content-length") or 0) > limit:
-        raise ProtocolError("batch_too_large", f"body over {limit} bytes (the /predict batch limit)")
+    if content_type not in (OCTET, "application/json"):
+        raise ProtocolError("unsupported_media_type", f"content type {content_type!r}: use application/json or {OCTET}")
+    body = await read_body(request, body_limit(served, max_batch, content_type))
     if content_type == OCTET:
         shape = request.query_params.get("shape") or request.headers.get("x-shape")
-        windows = windows_from_bytes(await request.body(), shape, served.model, max_batch)
+        windows = windows_from_bytes(body, shape, served.model, max_batch)
         return windows, query_horizons(request), request.query_params.get("trajectory") == "true"
-    if content_type == "application/json":
-        body = PredictRequest.model_validate_json(await request.body())
-        return windows_from_json(body.windows, served.model, max_batch), body.horizons_ms, body.trajectory
-    raise ProtocolError("unsupported_media_type", f"content type {content_type!r}: use application/json or {OCTET}")
+    parsed = PredictRequest.model_validate_json(body)
+    return windows_from_json(parsed.windows, served.model, max_batch), parsed.horizons_ms, parsed.trajectory
 
 
 def query_horizons(request: Request) -> list[float] | None:

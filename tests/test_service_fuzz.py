@@ -11,9 +11,9 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
-from prometheus_client.parser import text_string_to_metric_families
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
+from prometheus_client.parser import text_string_to_metric_families
 from pydantic import ValidationError
 from websockets.sync.client import connect
 
@@ -27,7 +27,6 @@ from kneecast.service.tensors import check_finite, decode_json_frames, windows_f
 REPO = Path(__file__).resolve().parent.parent
 MODELS = REPO / "models"
 TOKEN = "fuzz-token"
-SCHEMATHESIS = Path(sys.executable).parent / "schemathesis"
 
 
 def refs(node):
@@ -79,7 +78,7 @@ def test_schemathesis_every_route_all_checks(token, tmp_path):
     tests/schemathesis.toml says why), no unresolvable reference; bounded so it takes well under 2 min."""
     settings = Settings(model_repository=MODELS, warmup_runs=1, auth_token=token, predict_max_batch=4)
     with BackgroundServer(settings) as server:
-        command = [str(SCHEMATHESIS), "--config-file", str(REPO / "tests" / "schemathesis.toml"), "--no-color",
+        command = [sys.executable, "-m", "schemathesis.cli", "--config-file", str(REPO / "tests" / "schemathesis.toml"), "--no-color",
                    "run", f"{server.url}/openapi.json", "--checks", "all", "--max-examples", "15", "--workers", "1",
                    "--request-timeout", "10", "--seed", "12"]  # fmt: skip
         if token:

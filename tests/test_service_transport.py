@@ -5,6 +5,7 @@ streaming session, running throughout, loses nothing."""
 
 from __future__ import annotations
 
+import json
 import socket
 import threading
 import time
@@ -64,7 +65,7 @@ class HealthySession(threading.Thread):
 @pytest.fixture(scope="module")
 def server():
     settings = Settings(
-        model_repository=MODELS, model=["focalgatednet-biomechzoo"], warmup_runs=1, idle_timeout_s=600,
+        model_repository=MODELS, model=["focalgatednet-biomechzoo"], warmup_runs=1, idle_timeout_s=600, predict_max_batch=2,
         header_timeout_s=HEADER_TIMEOUT_S, keep_alive_timeout_s=KEEP_ALIVE_S, max_header_bytes=4096,
         ws_ping_interval_s=PING_INTERVAL_S, ws_ping_timeout_s=PING_TIMEOUT_S, max_connections=MAX_CONNECTIONS,
     )  # fmt: skip
@@ -129,6 +130,26 @@ def test_oversize_headers_get_431(server, healthy):
         r = http.get("/v2/health/live", headers={"X-Pad": "a" * 5000})
         assert r.status_code == 431 and "4096 bytes" in r.text
         assert http.get("/v2/health/live", params={"q": "a" * 5000}).status_code == 431  # the request line counts too
+
+
+def chunked(body: bytes, size: int = 4096):
+    """A body sent without Content-Length (Transfer-Encoding: chunked), so only its bytes tell its size."""
+    for start in range(0, len(body), size):
+        yield body[start : start + size]
+
+
+def test_chunked_bodies_capped_while_they_stream_in(server, healthy):
+    """The JSON cap for 2 windows of 128 x 5 values is 2 x 128 x 5 x 4 x 16 = 81920 bytes."""
+    window = np.zeros((1, 128, 5)).tolist()
+    fits = json.dumps({"windows": window}).encode()
+    over = json.dumps({"windows": window * 40}).encode()  # 40 windows: ~20x the cap
+    v2 = {"inputs": [{"name": "x", "shape": [40, 128, 5], "datatype": "FP32", "data": window * 40}]}
+    with httpx.Client(base_url=server.url, timeout=10, headers={"Content-Type": "application/json"}) as http:
+        assert http.post("/predict", content=chunked(fits)).status_code == 200
+        r = http.post("/predict", content=chunked(over))
+        assert r.status_code == 413 and r.json()["detail"][0]["type"] == "batch_too_large" and "81920 bytes" in r.text
+        r = http.post("/v2/models/focalgatednet-biomechzoo/infer", content=chunked(json.dumps(v2).encode()))
+        assert r.status_code == 400 and "body over 81920 bytes" in r.json()["error"]
 
 
 def test_connection_cap_answers_503_and_frees_when_loris_dropped(server, healthy):
