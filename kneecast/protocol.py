@@ -13,10 +13,12 @@ import struct
 from typing import Annotated, Literal, NamedTuple, Union
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, TypeAdapter
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, model_serializer
 
 PROTOCOL_VERSION = 1
+PROTOCOL_MINOR = 1  # v1.1: sub-streams (start.streams, frames.stream, the stream byte of the binary header)
 BINARY_HEADER = struct.Struct("<QI")  # uint64 first_seq, uint32 n_frames; float32 values follow
+STREAM_BYTE = 11  # v1.1: the top byte of n_frames is the sub-stream id (0 in every v1 message), n_frames its low 24 bits
 DEFAULT_HORIZONS_MS = (20.0, 60.0, 100.0)
 
 
@@ -42,6 +44,7 @@ ERROR_CODES: dict[str, ErrorCode] = {
     "non_finite": ErrorCode(None, 422),
     "too_many_frames": ErrorCode(None, 422),
     "bad_binary_header": ErrorCode(None, 422),
+    "unknown_stream": ErrorCode(None, 422),  # v1.1: frames naming a sub-stream the start did not declare
     "inference_failed": ErrorCode(None, 500),
     "message_too_large": ErrorCode(1009, 413),
     "unauthorized": ErrorCode(1008, 401),
@@ -86,10 +89,10 @@ class ProtocolError(Exception):
 # --- the binary frame codec (PROTOCOL §1.3) -----------------------------------------------------
 
 
-def encode_binary_frames(first_seq: int, frames: np.ndarray) -> bytes:
-    """Frames [n, N] as one binary frames message."""
+def encode_binary_frames(first_seq: int, frames: np.ndarray, stream: int = 0) -> bytes:
+    """Frames [n, N] as one binary frames message; `stream` is the v1.1 sub-stream id (0 = v1)."""
     frames = np.ascontiguousarray(frames, dtype="<f4")
-    return BINARY_HEADER.pack(first_seq, frames.shape[0]) + frames.tobytes()
+    return BINARY_HEADER.pack(first_seq, frames.shape[0] | stream << 24) + frames.tobytes()
 
 
 def decode_binary_frames(payload: bytes, n_channels: int, max_frames: int) -> tuple[int, np.ndarray]:
@@ -111,9 +114,23 @@ def decode_binary_frames(payload: bytes, n_channels: int, max_frames: int) -> tu
     return seq, np.frombuffer(payload, dtype="<f4", offset=BINARY_HEADER.size).reshape(n, n_channels)
 
 
-def encode_json_frames(first_seq: int, frames: np.ndarray) -> str:
-    """Frames [n, N] as one JSON frames message."""
-    return json.dumps({"type": "frames", "seq": first_seq, "data": np.asarray(frames, dtype=np.float32).tolist()})
+def decode_substream_frames(payload: bytes, channels_per_stream: list[int], max_frames: int) -> tuple[int, int, np.ndarray]:
+    """v1.1: a binary frames message of a session with sub-streams -> (stream id, first_seq, frames)."""
+    if len(payload) < BINARY_HEADER.size:
+        return (0, *decode_binary_frames(payload, channels_per_stream[0], max_frames))  # refused as bad_binary_header
+    stream = payload[STREAM_BYTE]
+    if stream >= len(channels_per_stream):
+        raise ProtocolError("unknown_stream", f"binary header names sub-stream {stream}; the start declared "
+                                              f"{len(channels_per_stream)} (ids 0..{len(channels_per_stream) - 1})",
+                            BINARY_HEADER.unpack_from(payload)[0])  # fmt: skip
+    v1_payload = payload[:STREAM_BYTE] + b"\x00" + payload[STREAM_BYTE + 1 :]
+    return (stream, *decode_binary_frames(v1_payload, channels_per_stream[stream], max_frames))
+
+
+def encode_json_frames(first_seq: int, frames: np.ndarray, stream: str | None = None) -> str:
+    """Frames [n, N] as one JSON frames message; `stream` names the v1.1 sub-stream."""
+    message = {"type": "frames", "seq": first_seq, "data": np.asarray(frames, dtype=np.float32).tolist()}
+    return json.dumps(message if stream is None else {**message, "stream": stream})
 
 
 class Message(BaseModel):
@@ -123,9 +140,19 @@ class Message(BaseModel):
 # --- client -> server --------------------------------------------------------------------------
 
 
+class SubStream(Message):
+    """v1.1: one sub-stream of a session; its sample seq is at time seq / rate_hz on the session's clock."""
+
+    name: str = Field(min_length=1)
+    rate_hz: float = Field(gt=0, le=100_000)
+    channels: list[str] = Field(min_length=1)
+
+
 class Start(Message):
     type: Literal["start"]
     channels: list[str] | None = None
+    streams: list[SubStream] | None = Field(None, min_length=1, max_length=255)  # v1.1; with it, no `channels`
+    max_wait_ms: float | None = Field(None, gt=0, le=1000)  # v1.1: the aligner's lookahead (default: slowest period)
     stride: int = Field(10, ge=1, le=10000)
     horizons_ms: list[float] | None = Field(None, min_length=1)
     trajectory: bool = False
@@ -140,6 +167,7 @@ class Frames(Message):
     type: Literal["frames"]
     seq: int = Field(ge=0, lt=1 << 64)
     data: list
+    stream: str | None = None  # v1.1: the sub-stream's name (default: the first declared)
 
 
 # One parse for every client text message: pydantic's Rust JSON parser is ~5x faster than json.loads
@@ -187,6 +215,14 @@ class Gap(BaseModel):
     expected_seq: int
     frames: int
     action: Literal["held", "reset", "dropped"]
+    stream: str | None = None  # v1.1: the sub-stream the event is about; absent from v1 gap messages
+
+    @model_serializer(mode="wrap")
+    def _v1_without_stream(self, handler):
+        data = handler(self)
+        if data.get("stream") is None:
+            data.pop("stream", None)
+        return data
 
 
 class Latency(BaseModel):

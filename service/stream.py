@@ -20,6 +20,7 @@ from kneecast.protocol import (
     decode_binary_frames,
 )  # fmt: skip
 
+from .alignment import SubStreams, require_v1
 from .auth import UNAUTHORIZED, websocket_subprotocol, websocket_token_ok
 from .engine import WindowContext, WorkItem
 from .frames import FrameBuffer
@@ -53,6 +54,7 @@ class Session:
         self.served: ModelRuntime | None = None  # the model chosen by `start`
         self.slot: StreamSlot | None = None  # the session's place in that model's engine
         self.buffer: FrameBuffer | None = None
+        self.substreams: SubStreams | None = None  # v1.1: the start's sub-streams and their aligner
         self.start: Start | None = None
         self.ready: Ready | None = None
         self.started_at = 0.0  # time.monotonic() of the successful start
@@ -132,6 +134,9 @@ class Session:
             raise client_message_error(error) from None
         if isinstance(message, Frames):
             self.require("json", message.seq)
+            if self.substreams is not None:
+                return await self.on_substream(*self.substreams.decode_json(message, self.rt.settings.max_frames_per_message), received)
+            require_v1(message)
             data = decode_json_frames(message.data, message.seq, self.served.model.n_channels, self.rt.settings.max_frames_per_message)
             await self.on_frames(message.seq, data, received)
         else:
@@ -140,6 +145,8 @@ class Session:
     async def on_binary(self, payload: bytes, received: float) -> None:
         self.check_size(len(payload))
         self.require("binary", None)
+        if self.substreams is not None:
+            return await self.on_substream(*self.substreams.decode_binary(payload, self.rt.settings.max_frames_per_message), received)
         seq, frames = decode_binary_frames(payload, self.served.model.n_channels, self.rt.settings.max_frames_per_message)
         await self.on_frames(seq, frames, received)
 
@@ -156,9 +163,11 @@ class Session:
             raise ProtocolError("already_started", f"session {self.id} is already started; the second start is ignored")
         served, settings = self.rt.pick(start.model, start.version), self.rt.settings
         model = served.model
-        order = served.channel_order(start.channels)
+        substreams = SubStreams.open(start, model.sample_rate_hz, settings.max_gap_frames)
+        channels = substreams.channels if substreams else start.channels
+        order = served.channel_order(channels)
         self.horizons_ms, self.horizon_index = served.horizon_indices(start.horizons_ms)
-        self.channels = start.channels or model.channel_names
+        self.channels, self.substreams = channels or model.channel_names, substreams
         self.buffer = FrameBuffer(
             model.seq_len, model.n_channels, start.stride, settings.max_frames_per_message, settings.max_gap_frames, order,
             served.new_transform(),
@@ -194,6 +203,15 @@ class Session:
             task = asyncio.create_task(self.deliver(item))
             self.deliveries.add(task)
             task.add_done_callback(self.deliveries.discard)
+
+    async def on_substream(self, index: int, seq: int, frames, received: float) -> None:
+        """v1.1: one sub-stream's frames -> the session's aligner -> the frames it releases on the model's clock."""
+        check_finite(frames, self.substreams.streams[index].channels, seq)
+        aligned, gaps = self.substreams.push(index, seq, frames)
+        for gap in gaps:
+            await self.send(gap.model_dump_json())
+        if aligned.first_seq is not None:
+            await self.on_frames(aligned.first_seq, aligned.frames, received)
 
     async def deliver(self, item: WorkItem) -> None:
         """Wait for the item's forecast and send it if the slot still wants it; the item leaves the slot either way."""
