@@ -18,7 +18,7 @@ import sys
 from importlib import metadata
 
 # Packages that contribute subcommands, in the order `--help` lists them.
-COMMAND_PACKAGES = ("gait", "training", "export", "service", "clients", "loadtest")
+COMMAND_PACKAGES = ("gait", "training", "export", "service", "clients", "loadtest", "lsl")
 REQUIREMENT_NAME = re.compile(r"\s*([A-Za-z0-9][A-Za-z0-9._-]*)\s*(?:\[([^\]]*)\])?")
 EXTRA_MARKER = re.compile(r"""extra\s*==\s*["']([^"']+)["']""")
 

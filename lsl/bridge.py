@@ -1,0 +1,247 @@
+"""`kneecast lsl`: LSL streams in, aligned onto the model's clock, streamed to /v1/stream, forecasts out
+as an LSL outlet of type `KneeForecast` (docs/lsl.md).
+
+One asyncio loop: every `poll_s` it pulls what each inlet has (non-blocking), maps each stream's
+timestamps onto this machine's LSL clock with the inlet's `time_correction` (re-measured every
+`TIME_CORRECTION_EVERY_S` in a worker thread), pushes the mapped channels into the aligner
+(kneecast.gait.alignment) and sends the frames it releases as one binary message. Frame seq k is LSL
+time k / sample_rate_hz; each forecast is pushed with the timestamp of the frame it was computed from.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import bisect
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from kneecast.clients.stream import KneecastError, Notice, Prediction, StreamClient
+from kneecast.gait.alignment import Aligner, AlignmentEvent, StreamSpec
+
+from .mapping import Mapping, MappingError
+
+log = logging.getLogger("kneecast.lsl")
+TIME_CORRECTION_EVERY_S = 2.0  # liblsl re-measures its offsets on this scale; 100 ppm x 2 s = 0.2 ms steps
+FORECAST_TYPE = "KneeForecast"
+
+
+@dataclass
+class BridgeStats:
+    """What one run did; `pulled`/`sent` are filled only with record=True (the bench's offline checks)."""
+
+    frames_sent: int = 0
+    forecasts: int = 0
+    events: list = field(default_factory=list)  # AlignmentEvents, and the server's gap messages (dicts)
+    errors: dict = field(default_factory=dict)
+    bridge_latency_ms: list[float] = field(default_factory=list)  # newest sample -> forecast pushed, less the service's total
+    service_total_ms: list[float] = field(default_factory=list)
+    forecasts_log: list[tuple[int, list[float]]] = field(default_factory=list)  # (seq, knee angles per horizon)
+    pulled: list[list[tuple[np.ndarray, np.ndarray]]] = field(default_factory=list)  # per stream: (LSL times, mapped values)
+    sent: list[tuple[int, np.ndarray]] = field(default_factory=list)  # (first seq, frames)
+    channels: list[str] = field(default_factory=list)  # the aligned frame's channel order
+    specs: list[StreamSpec] = field(default_factory=list)
+    sample_rate_hz: float = 0.0
+    seq_len: int = 0
+    horizons_ms: list[float] = field(default_factory=list)
+    model: str = ""
+
+
+@dataclass
+class Input:
+    """One resolved stream: its inlet, the columns it feeds and their gains."""
+
+    spec: StreamSpec
+    inlet: object
+    columns: np.ndarray
+    gains: np.ndarray
+    offset_s: float = 0.0  # time_correction: add to the stream's timestamps for this machine's LSL time
+
+
+def resolve(mapping: Mapping, where: str, timeout_s: float = 5.0) -> list[Input]:
+    """Find and open every mapped stream (blocking); errors name the mapping file and the stream's entry."""
+    import pylsl
+
+    inputs = []
+    for i, stream in enumerate(mapping.streams):
+        found = pylsl.resolve_bypred(stream.predicate(), 1, timeout_s)
+        if not found:
+            raise MappingError(f"{where}: streams[{i}] ({stream.describe()}): no LSL stream found within {timeout_s:g} s")
+        info = found[0]
+        for j, channel in enumerate(stream.channels):
+            if channel.index >= info.channel_count():
+                raise MappingError(f"{where}: streams[{i}].channels[{j}].index: {channel.index}, but the stream "
+                                   f"{info.name()!r} has {info.channel_count()} channels")  # fmt: skip
+        rate = stream.rate_hz or info.nominal_srate()
+        if rate <= 0:
+            raise MappingError(f"{where}: streams[{i}] ({info.name()!r}) has an irregular rate; give its rate_hz")
+        inlet = pylsl.StreamInlet(info, max_buflen=10, recover=True)
+        inlet.open_stream(timeout_s)
+        name = info.name() if info.name() not in [entry.spec.name for entry in inputs] else f"{info.name()}#{i}"
+        spec = StreamSpec(name, rate, len(stream.channels), stream.interpolation)
+        inputs.append(Input(spec, inlet, np.array([c.index for c in stream.channels]), np.array([c.gain for c in stream.channels])))
+    return inputs
+
+
+def forecast_outlet(name: str, model: str, version: int, horizons_ms: list[float], rate_hz: float):
+    """The `KneeForecast` outlet: one channel per horizon, the timing rule in its metadata."""
+    import pylsl
+
+    info = pylsl.StreamInfo(name, FORECAST_TYPE, len(horizons_ms), rate_hz, "float32", f"{name}-{model}-{version}")
+    desc = info.desc()
+    desc.append_child_value("model", model)
+    desc.append_child_value("model_version", str(version))
+    desc.append_child_value("timestamp", "LSL time t of the last input frame the forecast was computed from")
+    desc.append_child_value("predicted_time", "channel k forecasts the knee angle at t + horizon_ms(k) / 1000")
+    channels = desc.append_child("channels")
+    for h in horizons_ms:
+        channel = channels.append_child("channel")
+        channel.append_child_value("label", f"knee_angle_t+{h:g}ms")
+        channel.append_child_value("unit", "degrees")
+        channel.append_child_value("horizon_ms", f"{h:g}")
+        channel.append_child_value("description", "knee flexion, positive")
+    return pylsl.StreamOutlet(info)
+
+
+class Bridge:
+    def __init__(self, mapping: Mapping, url: str, *, where: str = "mapping", stride: int = 10,
+                 horizons_ms: list[float] | None = None, token: str | None = None, outlet_name: str = "kneecast-forecast",
+                 max_wait_ms: float | None = None, max_hold_ms: float = 1000.0, resolve_timeout_s: float = 5.0,
+                 poll_s: float = 0.001, record: bool = False):
+        self.mapping, self.url, self.where = mapping, url, where
+        self.stride, self.horizons_ms, self.token, self.outlet_name = stride, horizons_ms, token, outlet_name
+        self.max_wait_ms, self.max_hold_ms = max_wait_ms, max_hold_ms
+        self.resolve_timeout_s, self.poll_s, self.record = resolve_timeout_s, poll_s, record
+        self.stats = BridgeStats()
+        self.sent_index: list[tuple[int, float]] = []  # (last seq of a message, newest sample time when it was sent)
+
+    def check_model(self) -> None:
+        """The mapping against the served model's channels, before any stream is opened."""
+        from kneecast.clients.http import models
+
+        served = models(self.url, token=self.token)
+        chosen = [m for m in served if self.mapping.model in (None, m["name"]) and self.mapping.version in (None, m["version"])]
+        if not chosen:
+            raise MappingError(f"{self.where}: model: {self.mapping.model!r} is not served by {self.url} "
+                               f"(it serves {[m['name'] for m in served]})")  # fmt: skip
+        if self.mapping.model is not None or len(chosen) == 1:
+            self.mapping.check_model([c["name"] for c in chosen[0]["manifest"]["channels"]], self.where)
+
+    async def run(self, duration_s: float | None = None, idle_stop_s: float | None = None,
+                  started: asyncio.Event | None = None) -> BridgeStats:
+        """Bridge until duration_s after the start, or until no sample came for idle_stop_s (after the first)."""
+        loop = asyncio.get_running_loop()
+        self.check_model()
+        inputs = await loop.run_in_executor(None, resolve, self.mapping, self.where, self.resolve_timeout_s)
+        for entry in inputs:
+            entry.offset_s = await loop.run_in_executor(None, entry.inlet.time_correction, self.resolve_timeout_s)
+        specs = [entry.spec for entry in inputs]
+        async with StreamClient(self.url, token=self.token) as client:
+            ready = await client.start(self.mapping.channels, stride=self.stride, horizons_ms=self.horizons_ms,
+                                       encoding="binary", model=self.mapping.model, version=self.mapping.version)  # fmt: skip
+            rate = ready.sample_rate_hz
+            aligner = Aligner(specs, rate, None if self.max_wait_ms is None else self.max_wait_ms / 1000, self.max_hold_ms / 1000)
+            outlet = forecast_outlet(self.outlet_name, ready.model, ready.version, ready.horizons_ms, rate / ready.stride)
+            self.stats = BridgeStats(channels=list(ready.channels), specs=specs, sample_rate_hz=rate, seq_len=ready.seq_len,
+                                     horizons_ms=list(ready.horizons_ms), model=ready.model,
+                                     pulled=[[] for _ in inputs])  # fmt: skip
+            log.info("bridging %s -> %s (model %s v%s), forecasts on LSL outlet %r", [s.name for s in specs], self.url,
+                     ready.model, ready.version, self.outlet_name)  # fmt: skip
+            receiver = asyncio.create_task(self.receive(client, outlet, rate))
+            correction = asyncio.create_task(self.refresh_time_corrections(inputs))
+            if started is not None:
+                started.set()
+            try:
+                await self.pump(client, inputs, aligner, ready.limits["max_frames_per_message"], duration_s, idle_stop_s)
+                await asyncio.sleep(0.5)  # the last forecasts
+            finally:
+                correction.cancel()
+                receiver.cancel()
+        return self.stats
+
+    async def pump(self, client: StreamClient, inputs: list[Input], aligner: Aligner, max_frames: int,
+                   duration_s: float | None, idle_stop_s: float | None) -> None:
+        """Pull, align, send: the bridge's one loop."""
+        begin = last_data = time.monotonic()
+        newest, got_data = -np.inf, False
+        while True:
+            now = time.monotonic()
+            if duration_s is not None and now - begin >= duration_s:
+                return
+            if idle_stop_s is not None and got_data and now - last_data >= idle_stop_s:
+                return
+            for k, entry in enumerate(inputs):
+                samples, stamps = entry.inlet.pull_chunk(timeout=0.0)
+                if not stamps:
+                    continue
+                times = np.asarray(stamps) + entry.offset_s
+                values = np.asarray(samples, dtype=np.float64)[:, entry.columns] * entry.gains
+                self.note(aligner.push(k, times, values))
+                if self.record:
+                    self.stats.pulled[k].append((times, values))
+                newest, got_data, last_data = max(newest, float(times[-1])), True, now
+            out = aligner.advance()
+            self.note(out.events)
+            if out.first_seq is not None:
+                for start in range(0, len(out.frames), max_frames):
+                    frames = out.frames[start : start + max_frames]
+                    seq = out.first_seq + start
+                    self.sent_index.append((seq + len(frames) - 1, newest))
+                    await client.send_frames(frames, seq=seq)
+                    if self.record:
+                        self.stats.sent.append((seq, frames))
+                self.stats.frames_sent += len(out.frames)
+            await asyncio.sleep(self.poll_s)
+
+    def note(self, events: list[AlignmentEvent]) -> None:
+        for event in events:
+            log.warning("stream %r: %s, %d %s at frame %d", event.stream, event.action, event.frames,
+                        "samples" if event.action == "dropped" else "frames", event.seq)  # fmt: skip
+        self.stats.events += events
+
+    async def receive(self, client: StreamClient, outlet, rate: float) -> None:
+        """Forecasts -> the outlet, timestamped with their frame's LSL time; the bridge's own latency per forecast."""
+        import pylsl
+
+        while True:
+            try:
+                message = await client.recv()
+            except StopAsyncIteration:
+                return
+            except KneecastError as error:
+                self.stats.errors[error.code] = self.stats.errors.get(error.code, 0) + 1
+                log.error("server: %s", error)
+                if error.code == "connection_closed":
+                    return
+                continue
+            if isinstance(message, Prediction):
+                outlet.push_sample(message.knee_angle_deg, message.seq / rate)
+                pushed = pylsl.local_clock()
+                total = message.latency_ms["total"]
+                newest = self.newest_before(message.seq)
+                if newest is not None:
+                    self.stats.bridge_latency_ms.append((pushed - newest) * 1e3 - total)
+                self.stats.service_total_ms.append(total)
+                self.stats.forecasts += 1
+                self.stats.forecasts_log.append((message.seq, message.knee_angle_deg))
+            elif isinstance(message, Notice) and message.type == "gap":
+                self.stats.events.append(message.raw)
+                log.warning("server: %s", message.raw)
+
+    def newest_before(self, seq: int) -> float | None:
+        """The newest sample time when the message holding frame `seq` was sent."""
+        i = bisect.bisect_left(self.sent_index, (seq, -np.inf))
+        del self.sent_index[:i]  # forecasts come in increasing seq: older messages are done with
+        return self.sent_index[0][1] if self.sent_index else None
+
+    async def refresh_time_corrections(self, inputs: list[Input]) -> None:
+        loop = asyncio.get_running_loop()
+        while True:
+            await asyncio.sleep(TIME_CORRECTION_EVERY_S)
+            for entry in inputs:
+                try:
+                    entry.offset_s = await loop.run_in_executor(None, entry.inlet.time_correction, 1.0)
+                except Exception as error:  # a lost stream: keep the last offset, liblsl recovers the inlet
+                    log.warning("time_correction of %r: %s", entry.spec.name, error)
