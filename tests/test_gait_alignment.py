@@ -179,37 +179,11 @@ def test_hold_streams_never_delay_a_frame_and_hold_their_newest_sample():
 def test_100_ppm_of_drift_over_10_minutes_causes_no_gap_and_no_reset():
     """A device clock 100 ppm fast, mapped onto the local clock by an LSL-style time_correction that
     is re-measured every 2 s (so the corrected timestamps step back by 0.2 ms at each update)."""
-    minutes, drift, update_s = 10.0, 100e-6, 2.0
-    signal = lambda t: np.stack([np.sin(2 * np.pi * 1.1 * t), np.cos(2 * np.pi * 0.7 * t)], axis=1)  # noqa: E731
-    emg_true = np.arange(0.0, minutes * 60, 1 / RATE) + 0.5
-    imu_true = np.arange(0.0, minutes * 60, 1 / IMU_FS) + 0.502
-    imu_device = imu_true * (1 + drift)  # what the drifting device stamps
-    correction = -drift * np.floor(imu_true / update_s) * update_s  # offset measured at the last update
-    imu_corrected = imu_device + correction
-    assert 0.05 < imu_device[-1] - imu_true[-1] < 0.07  # ~60 ms apart after 10 minutes
-    specs = [StreamSpec("emg", RATE, 2), StreamSpec("imu", IMU_FS, 2)]
-    aligner = Aligner(specs, RATE)
-    chunk = 0.02
-    events, n, worst = [], 0, 0.0
-    emg_v, imu_v = signal(emg_true), signal(imu_true)
-    bounds_emg = np.searchsorted(emg_true, np.arange(0.0, minutes * 60 + 1, chunk))
-    bounds_imu = np.searchsorted(imu_true, np.arange(0.0, minutes * 60 + 1, chunk))
-    expected = None
-    for k in range(len(bounds_emg) - 1):
-        a, b = bounds_emg[k], bounds_emg[k + 1]
-        c, d = bounds_imu[k], bounds_imu[k + 1]
-        events += aligner.push(0, emg_true[a:b], emg_v[a:b])
-        events += aligner.push(1, imu_corrected[c:d], imu_v[c:d])
-        out = aligner.advance()
-        events += out.events
-        if out.first_seq is None:
-            continue
-        assert expected is None or out.first_seq == expected
-        expected = out.first_seq + len(out.frames)
-        truth = signal((out.first_seq + np.arange(len(out.frames))) / RATE)
-        worst = max(worst, float(np.abs(out.frames[:, 2:] - truth).max()))
-        n += len(out.frames)
-    assert events == []
-    assert n >= minutes * 60 * RATE - 10
-    # error = slope x (correction error <= 0.2 ms) + linear-interpolation error of a 1.1 Hz sine at 200 Hz
-    assert worst < 2e-3
+    from kneecast.lsl.bench import simulate_drift
+
+    run = simulate_drift(minutes=10.0, drift=100e-6, update_s=2.0)
+    assert 55 < run["apart_ms"] < 65  # the two clocks are ~60 ms apart after 10 minutes
+    assert run["events"] == []  # no hold, no reset, no dropped sample
+    assert run["contiguous"] and run["frames"] >= run["expected_frames"] - 10
+    # error = slope x (correction error <= 0.2 ms) + linear interpolation of a 1.1 Hz sine sampled at 200 Hz
+    assert run["worst_error"] < 2e-3
