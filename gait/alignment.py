@@ -34,6 +34,7 @@ from typing import Literal
 import numpy as np
 
 TICK_EPS = 1e-9  # ticks within this many ticks of a sample time count as at it (float rounding of k / rate)
+SAME_INSTANT_S = 1e-12  # a sample this close to a tick is at it (k / rate and a sample's time round differently)
 
 
 @dataclass(frozen=True)
@@ -64,11 +65,16 @@ class Aligned:
 
 
 def interpolate(ticks_s: np.ndarray, times: np.ndarray, values: np.ndarray, method: str) -> np.ndarray:
-    """Values [n, c] of one stream at `ticks_s`: linear interpolation, or the newest sample at or before."""
+    """Values [n, c] of one stream at `ticks_s`: linear interpolation (np.interp's, all channels at once),
+    or the newest sample at or before."""
+    after = np.searchsorted(times, ticks_s + SAME_INSTANT_S, side="right")  # the first sample later than each tick
+    before = np.clip(after - 1, 0, len(times) - 1)
     if method == "hold":
-        index = np.searchsorted(times, ticks_s + TICK_EPS / 1e3, side="right") - 1
-        return values[np.clip(index, 0, len(times) - 1)]
-    return np.stack([np.interp(ticks_s, times, values[:, c]) for c in range(values.shape[1])], axis=1)
+        return values[before]
+    after = np.minimum(after, len(times) - 1)
+    span = times[after] - times[before]  # 0 before the first and after the last sample: hold those ends, as np.interp
+    weight = np.divide(ticks_s - times[before], span, out=np.zeros_like(ticks_s), where=span > 0)
+    return values[before] + weight[:, None] * (values[after] - values[before])
 
 
 def align_offline(streams: list[tuple[np.ndarray, np.ndarray]], specs: list[StreamSpec], rate_hz: float,

@@ -149,6 +149,8 @@ class Bridge:
                                      pulled=[[] for _ in inputs])  # fmt: skip
             log.info("bridging %s -> %s (model %s v%s), forecasts on LSL outlet %r", [s.name for s in specs], self.url,
                      ready.model, ready.version, self.outlet_name)  # fmt: skip
+            for entry in inputs:  # start from now: the backlog an outlet sends a new inlet is history, not a stream
+                entry.inlet.flush()
             receiver = asyncio.create_task(self.receive(client, outlet, rate))
             correction = asyncio.create_task(self.refresh_time_corrections(inputs))
             if started is not None:

@@ -67,6 +67,7 @@ def _bridge(args: argparse.Namespace) -> int:
     from .mapping import MappingError, load_mapping
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
+    logging.getLogger("httpx").setLevel(logging.WARNING)
     horizons = [float(h) for h in args.horizons.split(",")] if args.horizons else None
     try:
         mapping = load_mapping(args.mapping)

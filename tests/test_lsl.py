@@ -57,6 +57,25 @@ def test_mapping_against_the_model_and_unreadable_files(tmp_path):
         load_mapping(tmp_path / "absent.json")
 
 
+def test_streams_are_resolved_by_the_mapping_and_checked_against_what_they_carry(tmp_path):
+    from kneecast.lsl.bridge import resolve
+    from kneecast.lsl.mapping import Mapping
+
+    name = f"kneecast-test-{secrets.token_hex(3)}"
+    outlet = pylsl.StreamOutlet(pylsl.StreamInfo(name, "EMG", 2, 1000, "float32", name))  # noqa: F841 (kept open)
+    entry = lambda index, **selector: {**selector, "channels": [{"index": index, "channel": "gastrocmed"}]}  # noqa: E731
+    with pytest.raises(MappingError, match=rf"m.json: streams\[0\] \(name='{name}-absent'\): no LSL stream found within 0.5 s"):
+        resolve(Mapping(streams=[entry(0, name=f"{name}-absent")]), "m.json", timeout_s=0.5)
+    with pytest.raises(MappingError, match=r"m.json: streams\[0\].channels\[0\].index: 5, but the stream .* has 2 channels"):
+        resolve(Mapping(streams=[entry(5, name=name, type="EMG")]), "m.json", timeout_s=5.0)
+    (inlet,) = resolve(Mapping(streams=[entry(1, source_id=name)]), "m.json", timeout_s=5.0)
+    assert (inlet.spec.name, inlet.spec.rate_hz, list(inlet.columns)) == (name, 1000.0, [1])
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"streams": []}))
+    with pytest.raises(SystemExit, match=rf"kneecast lsl: {bad}: streams: List should have at least 1 item"):
+        main(["lsl", str(bad)])
+
+
 def test_lsl_replay_publishes_native_rates_with_their_own_timestamps_and_writes_the_mapping(tmp_path):
     prefix = f"kneecast-test-{secrets.token_hex(3)}"
     mapping_path = tmp_path / "replay.json"
