@@ -67,13 +67,14 @@ class Aligned:
 def interpolate(ticks_s: np.ndarray, times: np.ndarray, values: np.ndarray, method: str) -> np.ndarray:
     """Values [n, c] of one stream at `ticks_s`: linear interpolation (np.interp's, all channels at once),
     or the newest sample at or before."""
-    after = np.searchsorted(times, ticks_s + SAME_INSTANT_S, side="right")  # the first sample later than each tick
-    before = np.clip(after - 1, 0, len(times) - 1)
+    after = times.searchsorted(ticks_s + SAME_INSTANT_S, side="right")  # the first sample later than each tick
+    before = np.maximum(after - 1, 0)
     if method == "hold":
         return values[before]
     after = np.minimum(after, len(times) - 1)
-    span = times[after] - times[before]  # 0 before the first and after the last sample: hold those ends, as np.interp
-    weight = np.divide(ticks_s - times[before], span, out=np.zeros_like(ticks_s), where=span > 0)
+    start = times[before]
+    span = times[after] - start  # 0 before the first and after the last sample: those ends hold, as in np.interp
+    weight = (ticks_s - start) / np.where(span > 0, span, np.inf)
     return values[before] + weight[:, None] * (values[after] - values[before])
 
 
@@ -124,17 +125,20 @@ class Aligner:
         when some were older than the newest emitted tick."""
         spec, buffer = self.specs[stream], self.buffers[stream]
         times = np.asarray(times, dtype=np.float64).reshape(-1)
-        values = np.asarray(values, dtype=np.float64).reshape(len(times), spec.n_channels if not len(times) else -1)
+        values = np.asarray(values, dtype=np.float64).reshape(len(times), -1 if len(times) else spec.n_channels)
         if values.shape[1] != spec.n_channels:
             raise ValueError(f"stream {spec.name!r}: {values.shape[1]} channels per sample, expected {spec.n_channels}")
-        late = times < self.emitted_until
+        if not len(times):
+            return []
         events = []
-        if late.any():
+        if times.min() < self.emitted_until:
+            late = times < self.emitted_until
             events.append(AlignmentEvent(spec.name, "dropped", (self.next_tick or 0) - 1, int(late.sum())))
             times, values = times[~late], values[~late]
         if len(times):
+            in_order = (not len(buffer.times) or times[0] >= buffer.times[-1]) and not (times[1:] < times[:-1]).any()
             times, values = np.concatenate([buffer.times, times]), np.concatenate([buffer.values, values])
-            if np.any(np.diff(times) < 0):  # out of order: sort it in (stable, so equal times keep arrival order)
+            if not in_order:  # sort it in (stable, so equal times keep arrival order)
                 order = np.argsort(times, kind="stable")
                 times, values = times[order], values[order]
             buffer.times, buffer.values = times, values
@@ -154,6 +158,8 @@ class Aligner:
         gating = [b.newest for b, s in zip(self.buffers, self.specs) if s.method == "linear"]
         limit = min(max(newest, now - self.max_wait_s) for newest in gating) if gating else now
         last_tick = math.floor(limit * self.rate_hz + TICK_EPS)
+        if last_tick < self.next_tick:  # nothing new is ready (hold runs are updated when frames go out)
+            return empty
         events = self._update_holds(last_tick)
         reset = None
         for buffer, spec in zip(self.buffers, self.specs):

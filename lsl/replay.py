@@ -2,10 +2,11 @@
 
 One outlet per sensor group (EMG, goniometers, IMU). `synthetic` publishes the generator's raw
 streams as its sensors record them (EMG and goniometers at 1 kHz, the IMU at 200 Hz, 2 ms behind);
-a loaded recording (Camargo tree or file, UCI/generic text, C3D) publishes each group at its
-channels' native rate from the schema (the loaders interpolated slower sensors onto the EMG clock,
-so every n-th frame is the sensor's own sample: the biomechZoo knee at 100 Hz, Camargo's IMU at
-200 Hz). Each sample is pushed with its own LSL timestamp, the replay's start time plus its time
+a loaded recording (Camargo tree, UCI/generic text, C3D) publishes each group at its channels'
+native rate from the schema, as every n-th frame of the loaded trial. The loaders interpolated the
+slower sensors onto the EMG clock, so those frames are the sensor's own samples where its clock
+starts with the EMG's (the biomechZoo knee at 100 Hz) and its values re-sampled at its own rate
+otherwise (a Camargo IMU whose clock is offset). Each sample is pushed with its own LSL timestamp, the replay's start time plus its time
 in the recording.
 """
 

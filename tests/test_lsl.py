@@ -134,6 +134,18 @@ def test_a_c3d_recording_publishes_each_sensor_at_its_native_rate():
     np.testing.assert_allclose(np.diff(knee.times), 0.01, atol=1e-9)
 
 
+def test_a_camargo_tree_publishes_emg_goniometers_and_imu_at_their_rates(tmp_path):
+    from kneecast.gait.synth import write_camargo_tree
+
+    write_camargo_tree(tmp_path, subjects=1, minutes=0.1, seed=1)
+    published = load_published(str(tmp_path), prefix="kneecast-test", seconds=4.0)
+    assert {s.type: s.rate_hz for s in published.streams} == {"EMG": 1000.0, "Goniometer": 1000.0, "IMU": 200.0}
+    imu = next(s for s in published.streams if s.type == "IMU")
+    np.testing.assert_allclose(np.diff(imu.times), 0.005, atol=1e-9)
+    assert imu.values.shape == (len(imu.times), 24) and imu.times[-1] <= 4.0
+    assert published.mapping().channels == [c for s in published.streams for c in s.channels]
+
+
 def test_help_lists_the_lsl_commands_when_the_extra_is_installed():
     listed = build_parser().format_help()
     for command in ("lsl", "lsl-replay", "lsl-bench"):
