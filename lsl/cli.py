@@ -30,7 +30,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     r = subparsers.add_parser("lsl-replay", help="publish a recording as LSL outlets at its sensors' native rates, in real time",
                               description="One outlet per sensor group (EMG, goniometers, IMU), each at its native rate, each "
                                           "sample with its own timestamp. RECORDING: 'synthetic', a Camargo tree or file, a "
-                                          "UCI/generic text file, or a .c3d file.")
+                                          "UCI/generic text file, a .c3d file, or an .xdf file (each stream as recorded).")
     r.add_argument("recording")
     r.add_argument("--write-mapping", type=Path, metavar="FILE", help="write the mapping `kneecast lsl` needs for these outlets")
     r.add_argument("--model", help="the model the mapping names (default: the server's default)")

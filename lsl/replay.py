@@ -7,7 +7,7 @@ native rate from the schema, as every n-th frame of the loaded trial. The loader
 slower sensors onto the EMG clock, so those frames are the sensor's own samples where its clock
 starts with the EMG's (the biomechZoo knee at 100 Hz) and its values re-sampled at its own rate
 otherwise (a Camargo IMU whose clock is offset). Each sample is pushed with its own LSL timestamp, the replay's start time plus its time
-in the recording.
+in the recording. An XDF file (LabRecorder's) is published stream by stream, as recorded.
 """
 
 from __future__ import annotations
@@ -57,7 +57,7 @@ class Recording:
 
 def load_published(recording: str, *, prefix: str = "kneecast-replay", seconds: float | None = None, seed: int = 0,
                    trial: str | None = None, fmt: str | None = None) -> Recording:
-    """RECORDING (`synthetic`, a Camargo tree or file, a UCI/generic text file, a .c3d file) as published streams."""
+    """RECORDING (`synthetic`, a Camargo tree or file, a UCI/generic text file, a .c3d or .xdf file) as published streams."""
     if recording == "synthetic":
         from kneecast.gait.synth import COLUMNS, RATES, simulate
 
@@ -66,16 +66,49 @@ def load_published(recording: str, *, prefix: str = "kneecast-replay", seconds: 
         groups = [(group, RATES[group], list(COLUMNS[group]), raw.streams[group][0] - origin, raw.streams[group][1])
                   for group in ("emg", "gon", "imu")]  # fmt: skip
         name, target = raw.name, "knee_sagittal"
+    elif Path(recording).suffix.lower() == ".xdf":
+        return load_xdf(Path(recording), prefix, seconds)
     else:
         loaded = load_trial(recording, fmt=fmt, trial=trial)
         groups = trial_groups(loaded)
         name, target = loaded.name, loaded.schema.target
-    streams = []
-    for group, rate, channels, times, values in groups:
-        keep = times <= seconds if seconds is not None else slice(None)
-        streams.append(PublishedStream(f"{prefix}-{group}", LSL_TYPES[group], f"{prefix}-{group}-{name}", float(rate),
-                                       channels, np.asarray(times, float)[keep], np.asarray(values, np.float32)[keep]))  # fmt: skip
+    streams = [PublishedStream(f"{prefix}-{group}", LSL_TYPES[group], f"{prefix}-{group}-{name}", float(rate), channels,
+                               *cut(np.asarray(times, float), values, seconds))
+               for group, rate, channels, times, values in groups]  # fmt: skip
     return Recording(name, streams, target)
+
+
+def cut(times: np.ndarray, values, seconds: float | None) -> tuple[np.ndarray, np.ndarray]:
+    keep = times <= seconds if seconds is not None else slice(None)
+    return times[keep], np.asarray(values, np.float32)[keep]
+
+
+def load_xdf(path: Path, prefix: str, seconds: float | None) -> Recording:
+    """An XDF file (LabRecorder's) as published streams: every numeric stream with its own type, rate
+    and channel labels, timestamps after pyxdf's clock synchronisation, time 0 at the first sample.
+    The mapping written for it names the labels as channels: edit them into the model's."""
+    import pyxdf
+
+    loaded, _ = pyxdf.load_xdf(str(path))
+    numeric = [s for s in loaded if s["info"]["channel_format"][0] != "string" and len(s["time_stamps"])]
+    if not numeric:
+        raise ValueError(f"{path}: no numeric stream with samples in this XDF file")
+    origin = min(float(s["time_stamps"][0]) for s in numeric)
+    streams = []
+    for s in numeric:
+        info, stamps = s["info"], np.asarray(s["time_stamps"], float)
+        name = info["name"][0]
+        rate = float(info["nominal_srate"][0]) or (len(stamps) - 1) / max(stamps[-1] - stamps[0], 1e-9)
+        desc = (info.get("desc") or [None])[0] or {}
+        described = ((desc.get("channels") or [None])[0] or {}).get("channel") or []
+        labels = [c["label"][0] for c in described if c and c.get("label")]
+        if len(labels) != int(info["channel_count"][0]):
+            labels = [f"{name}:{i}" for i in range(int(info["channel_count"][0]))]
+        source = (info.get("source_id") or [""])[0] or name
+        streams.append(PublishedStream(f"{prefix}-{name}", info["type"][0], f"{prefix}-{source}", rate, labels,
+                                       *cut(stamps - origin, s["time_series"], seconds)))  # fmt: skip
+    target = "knee_sagittal" if any("knee_sagittal" in s.channels for s in streams) else ""
+    return Recording(path.stem, streams, target)
 
 
 def load_trial(recording: str, *, fmt: str | None, trial: str | None):

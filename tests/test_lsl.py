@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import secrets
+import struct
 import threading
 from pathlib import Path
 
@@ -144,6 +145,41 @@ def test_a_camargo_tree_publishes_emg_goniometers_and_imu_at_their_rates(tmp_pat
     np.testing.assert_allclose(np.diff(imu.times), 0.005, atol=1e-9)
     assert imu.values.shape == (len(imu.times), 24) and imu.times[-1] <= 4.0
     assert published.mapping().channels == [c for s in published.streams for c in s.channels]
+
+
+def write_xdf(path: Path, streams) -> None:
+    """A minimal XDF file as LabRecorder writes one (file header, stream headers, samples, footers)."""
+    chunk = lambda tag, body: b"\x04" + struct.pack("<IH", len(body) + 2, tag) + body  # noqa: E731
+    out = b"XDF:" + chunk(1, b'<?xml version="1.0"?><info><version>1.0</version></info>')
+    for sid, (name, kind, rate, labels, times, values) in enumerate(streams, 1):
+        channels = "".join(f"<channel><label>{label}</label><unit>mV</unit></channel>" for label in labels)
+        header = (f'<?xml version="1.0"?><info><name>{name}</name><type>{kind}</type><channel_count>{len(labels)}'
+                  f"</channel_count><nominal_srate>{rate}</nominal_srate><channel_format>float32</channel_format>"
+                  f"<source_id>{name}-1</source_id><desc><channels>{channels}</channels></desc></info>")  # fmt: skip
+        out += chunk(2, struct.pack("<I", sid) + header.encode())
+        samples = b"".join(b"\x08" + struct.pack("<d", t) + np.asarray(v, "<f4").tobytes() for t, v in zip(times, values))
+        out += chunk(3, struct.pack("<I", sid) + b"\x04" + struct.pack("<I", len(times)) + samples)
+        footer = (f'<?xml version="1.0"?><info><first_timestamp>{times[0]}</first_timestamp><last_timestamp>{times[-1]}'
+                  f"</last_timestamp><sample_count>{len(times)}</sample_count></info>")  # fmt: skip
+        out += chunk(6, struct.pack("<I", sid) + footer.encode())
+    path.write_bytes(out)
+
+
+def test_an_xdf_recording_is_published_stream_by_stream(tmp_path):
+    rng = np.random.default_rng(0)
+    emg_t, gon_t = 5000.0 + np.arange(2000) / 1000, 5000.01 + np.arange(200) / 100
+    emg, knee = rng.normal(size=(2000, 2)).astype(np.float32), rng.normal(size=(200, 1)).astype(np.float32)
+    path = tmp_path / "session.xdf"
+    write_xdf(path, [("Trigno", "EMG", 1000, ["gastrocmed", "soleus"], emg_t, emg),
+                     ("Gonio", "Goniometer", 100, ["knee_sagittal"], gon_t, knee)])  # fmt: skip
+    published = load_published(str(path), prefix="lab", seconds=1.2005)
+    assert [(s.name, s.type, s.rate_hz, s.channels) for s in published.streams] == [
+        ("lab-Trigno", "EMG", 1000.0, ["gastrocmed", "soleus"]), ("lab-Gonio", "Goniometer", 100.0, ["knee_sagittal"])]
+    emg_stream, gon_stream = published.streams
+    np.testing.assert_allclose(emg_stream.times, np.arange(1201) / 1000, atol=1e-9)  # time 0 at the first sample
+    np.testing.assert_allclose(gon_stream.times[0], 0.01, atol=1e-9)
+    np.testing.assert_array_equal(emg_stream.values, emg[:1201])
+    assert published.target == "knee_sagittal" and published.mapping().channels == ["gastrocmed", "soleus", "knee_sagittal"]
 
 
 def test_help_lists_the_lsl_commands_when_the_extra_is_installed():
