@@ -157,7 +157,8 @@ def offline_evaluation(streams: list[tuple[np.ndarray, np.ndarray]], target: str
 
 
 async def loop(recording: Recording, url: str, prefix: str, stride: int, model: str | None,
-               max_wait_ms: float | None) -> tuple[BridgeStats, list, float]:
+               max_wait_ms: float | None) -> tuple[BridgeStats, tuple[list, object], float]:
+    """Bridge, forecast reader, then the replay: (stats, (forecasts read, the outlet info), the replay t0)."""
     publisher = Publisher(recording)
     bridge = Bridge(recording.mapping(model), url, where="replay mapping", stride=stride, outlet_name=f"{prefix}-forecast",
                     max_wait_ms=max_wait_ms, record=True)  # fmt: skip
@@ -195,6 +196,8 @@ def bench(recording: str = "synthetic", seconds: float = 20.0, model: str | None
 
     prefix = f"kneecast-bench-{secrets.token_hex(3)}"
     published = load_published(recording, prefix=prefix, seconds=seconds, seed=seed)
+    if not any(published.target and published.target in s.channels for s in published.streams):
+        raise ValueError(f"{recording}: no stream carries the knee angle the forecasts are scored against")
     serve_args = ["--model-repository", str(model_repository), *(["--model", model] if model else [])]
     with ServerProcess(serve_args) as server:
         stats, (samples, reader_info), t0 = asyncio.run(loop(published, server.ws_url, prefix, stride, model, max_wait_ms))

@@ -210,8 +210,9 @@ class Session:
         aligned, gaps = self.substreams.push(index, seq, frames)
         for gap in gaps:
             await self.send(gap.model_dump_json())
-        if aligned.first_seq is not None:
-            await self.on_frames(aligned.first_seq, aligned.frames, received)
+        limit = self.rt.settings.max_frames_per_message  # what the buffer is sized for; a catch-up can release more
+        for start in range(0, len(aligned.frames), limit):
+            await self.on_frames(aligned.first_seq + start, aligned.frames[start : start + limit], received)
 
     async def deliver(self, item: WorkItem) -> None:
         """Wait for the item's forecast and send it if the slot still wants it; the item leaves the slot either way."""

@@ -144,6 +144,27 @@ def test_a_silent_sub_stream_is_held_then_reset_past_max_gap_frames(server, refe
     assert reset[1]["action"] == "reset" and "stream" not in reset[1]  # the aligned seq jumped: the buffer restarts
 
 
+def test_a_catch_up_releasing_more_frames_than_a_message_may_hold_is_forecast(server, reference, trial):
+    streams, fast, slow = split(reference, trial)
+
+    async def main():
+        async with websockets.connect(server.ws_url) as ws:
+            await start(ws, streams=streams, encoding="binary", max_wait_ms=1000)
+            for seq in range(0, 1000, 200):  # 1 s of the fast stream, waiting for the IMU
+                await ws.send(encode_binary_frames(seq, fast[seq : seq + 200], 0))
+            await ws.send(encode_binary_frames(0, slow[:180], 1))  # the IMU's 900 ms at once: 896 frames released
+            replies = []
+            try:
+                while True:
+                    replies.append(json.loads(await asyncio.wait_for(ws.recv(), 2.0)))
+            except asyncio.TimeoutError:
+                return replies
+
+    replies = asyncio.run(main())
+    assert replies and {r["type"] for r in replies} == {"prediction"}, replies  # fed to the buffer in slices it holds
+    assert all(b["seq"] > a["seq"] for a, b in zip(replies, replies[1:])) and replies[-1]["seq"] >= 397
+
+
 def test_bad_sub_stream_input_gets_its_code_and_the_session_keeps_working(server, reference, trial):
     streams, fast, slow = split(reference, trial)
 
