@@ -1,4 +1,4 @@
-"""The wire protocol v1 of docs/PROTOCOL.md, shared by the service and the clients.
+"""The wire protocol v1 (and its v1.1 sub-streams, §1.8) of docs/PROTOCOL.md, shared by the service and the clients.
 
 Every message as a pydantic model, the binary frame codec and the one table of error codes. Both
 sides import this module, so a field renamed here is renamed for both; it needs pydantic and numpy
@@ -16,7 +16,6 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, model_serializer
 
 PROTOCOL_VERSION = 1
-PROTOCOL_MINOR = 1  # v1.1: sub-streams (start.streams, frames.stream, the stream byte of the binary header)
 BINARY_HEADER = struct.Struct("<QI")  # uint64 first_seq, uint32 n_frames; float32 values follow
 STREAM_BYTE = 11  # v1.1: the top byte of n_frames is the sub-stream id (0 in every v1 message), n_frames its low 24 bits
 DEFAULT_HORIZONS_MS = (20.0, 60.0, 100.0)
