@@ -1,4 +1,4 @@
-"""The wire protocol v1 (and its v1.1 sub-streams, §1.8) of docs/PROTOCOL.md, shared by the service and the clients.
+"""The wire protocol v1 (and its v1.1 sub-streams, §7) of docs/PROTOCOL.md, shared by the service and the clients.
 
 Every message as a pydantic model, the binary frame codec and the one table of error codes. Both
 sides import this module, so a field renamed here is renamed for both; it needs pydantic and numpy

@@ -1,4 +1,4 @@
-"""Protocol v1.1 sub-streams (docs/PROTOCOL.md §1.8): a session's streams at their own rates, aligned
+"""Protocol v1.1 sub-streams (docs/PROTOCOL.md §7): a session's streams at their own rates, aligned
 onto the model's clock by the same aligner as the LSL bridge (kneecast.gait.alignment).
 
 Sub-stream sample `seq` is at time seq / rate_hz on the session's clock, and aligned frame k at
@@ -64,7 +64,7 @@ class SubStreams:
         return aligned, gaps
 
     def gap(self, event: AlignmentEvent, seq: int, index: int) -> Gap:
-        """An aligner event as a `gap` message, on the model's clock (PROTOCOL §1.8)."""
+        """An aligner event as a `gap` message, on the model's clock (PROTOCOL §7)."""
         if event.action == "dropped":  # seq: the late message's first sample; expected: the first open frame
             late = int(seq * self.model_rate_hz // self.streams[index].rate_hz)
             return Gap(seq=late, expected_seq=event.seq + 1, frames=event.frames, action="dropped", stream=event.stream)

@@ -1,4 +1,4 @@
-"""Protocol v1.1 sub-streams (docs/PROTOCOL.md §1.8) against a real uvicorn server and a real WebSocket client."""
+"""Protocol v1.1 sub-streams (docs/PROTOCOL.md §7) against a real uvicorn server and a real WebSocket client."""
 
 from __future__ import annotations
 
