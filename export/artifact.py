@@ -16,13 +16,17 @@ import onnxruntime as ort
 
 from kneecast.export.manifest import build_manifest, write_manifest
 from kneecast.export.onnx_export import DEFAULT_OPSET, RawUnitsModel, eager_forecast, export_onnx, onnx_forecast
-from kneecast.export.quantize import accuracy_delta, quantize_int8
+from kneecast.export.quantize import StaticOptions, accuracy_delta, quantize_int8
 from kneecast.training.evaluate import fitting_horizons
 
 FP32_FILE = "model.onnx"
 INT8_FILE = "model.int8.onnx"
 MIN_PARITY_WINDOWS = 256
 PARITY_TOLERANCE_DEG = 1e-3
+# The stated bound for the reduced precisions (bf16, int8) on an optional runtime: the worst MAE delta
+# per reported horizon against the fp32 graph's, the issue's accuracy goal. A variant past it is
+# recorded as failed and the service refuses to serve it on that runtime.
+MAE_DELTA_BOUND_DEG = 0.05
 
 
 class ExportError(RuntimeError):
@@ -68,6 +72,7 @@ def export_checkpoint(
     version: int | None = None,
     int8: bool = True,
     int8_method: str = "static",
+    int8_options: StaticOptions = StaticOptions(),
     exporter: str = "dynamo",
     opset: int = DEFAULT_OPSET,
     tolerance_deg: float = PARITY_TOLERANCE_DEG,
@@ -120,7 +125,7 @@ def export_checkpoint(
     quantization = None
     if int8:
         int8_path = out_dir / INT8_FILE
-        quantization = quantize_int8(fp32_path, int8_path, int8_method, windows.calibration)
+        quantization = quantize_int8(fp32_path, int8_path, int8_method, windows.calibration, int8_options)
         int8_session = ort.InferenceSession(str(int8_path), options, providers=["CPUExecutionProvider"])
         horizons = [(k + 1) * 1000.0 / schema.sample_rate_hz for k in range(spec.pred_len)]
         report = fitting_horizons(spec.pred_len, schema.sample_rate_hz)
@@ -129,6 +134,9 @@ def export_checkpoint(
         quantization["accuracy"]["split"] = windows.split
         files["int8"] = int8_path
 
+    runtimes = openvino_parity(files, windows, reference, fp32, schema, spec, tolerance_deg)
+    if runtimes:
+        parity["runtimes"] = runtimes
     manifest = build_manifest(
         name=name, version=version, checkpoint=checkpoint, parameters=count_parameters(model),
         config=jsonable(asdict(model.config)) if hasattr(model, "config") else {}, files=files, folder=out_dir,
@@ -136,6 +144,42 @@ def export_checkpoint(
     )
     write_manifest(manifest, out_dir)
     return manifest.document()
+
+
+def openvino_parity(files: dict, windows: ExportWindows, reference: np.ndarray, fp32: np.ndarray, schema, spec,
+                    tolerance_deg: float) -> list[dict]:
+    """When OpenVINO is installed: its fp32 is held to onnxruntime's tolerance against PyTorch eager, its
+    bf16 and int8 to MAE_DELTA_BOUND_DEG against the fp32 graph's MAE per horizon; each is recorded with
+    its bound and whether it passed (the service refuses one that failed; onnxruntime's fp32 gate still
+    fails the export). Nothing when OpenVINO is not installed (the service then serves it unchecked, and says so)."""
+    try:
+        import openvino
+    except ImportError:
+        return []
+    from kneecast.service.backends import OpenVINOBackend
+
+    horizons = [(k + 1) * 1000.0 / schema.sample_rate_hz for k in range(spec.pred_len)]
+    report = fitting_horizons(spec.pred_len, schema.sample_rate_hz)
+    checks = [("fp32", files["fp32"])]
+    if "BF16" in openvino.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES"):
+        checks.append(("bf16", files["fp32"]))
+    if "int8" in files:
+        checks.append(("int8", files["int8"]))
+    records = []
+    for variant, path in checks:
+        backend = OpenVINOBackend(path, variant, threads=2, workers=1)
+        out = onnx_forecast(backend, windows.eval_windows)
+        record = {"runtime": "openvino", "version": openvino.__version__, "variant": variant}
+        if variant == "fp32":
+            diff = float(np.abs(out.astype(np.float64) - reference).max())
+            record.update(reference="PyTorch eager", max_abs_diff_deg=diff, tolerance_deg=tolerance_deg, passed=diff <= tolerance_deg)
+        else:
+            accuracy = accuracy_delta(fp32, out, windows.eval_future_deg, horizons, report)
+            worst = max(h["mae_delta_deg"] for h in accuracy["per_horizon_ms"].values())
+            record.update(reference="onnxruntime fp32", max_abs_diff_deg=accuracy["max_abs_diff_vs_fp32_deg"],
+                          worst_mae_delta_deg=worst, mae_delta_bound_deg=MAE_DELTA_BOUND_DEG, passed=worst <= MAE_DELTA_BOUND_DEG)
+        records.append(record)
+    return records
 
 
 def jsonable(value):

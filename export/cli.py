@@ -19,6 +19,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--int8", action=argparse.BooleanOptionalAction, default=True, help="also write the int8 variant")
     p.add_argument("--int8-method", choices=("dynamic", "static"), default="static",
                    help="dynamic (weights only) or static (activations calibrated on training windows)")
+    p.add_argument("--int8-keep-fp32", default=None, metavar="RULES",
+                   help="static int8: comma-separated rules whose nodes stay fp32 (default: all of "
+                        "embeddings_and_head,concat_input,activation_product; 'none' for none; docs/performance.md)")
     p.add_argument("--exporter", choices=("dynamo", "torchscript"), default="dynamo")
     p.add_argument("--opset", type=int, default=18)
     p.add_argument("--data", nargs="+", default=None,
@@ -41,7 +44,14 @@ def _export(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
     from kneecast.export.artifact import export_checkpoint, windows_from_dataset
+    from kneecast.export.quantize import StaticOptions
     from kneecast.training.checkpoint import Checkpoint
+
+    try:
+        options = StaticOptions() if args.int8_keep_fp32 is None else StaticOptions(keep_fp32=tuple(
+            r.strip() for r in args.int8_keep_fp32.split(",") if r.strip() and r.strip() != "none"))
+    except ValueError as error:
+        raise SystemExit(f"kneecast export: --int8-keep-fp32: {error}") from None
 
     checkpoint = Checkpoint.load(args.checkpoint)
     moved = replace(checkpoint.data, data=tuple(args.data)) if args.data and checkpoint.data else None
@@ -50,7 +60,7 @@ def _export(args: argparse.Namespace) -> int:
     except ValueError as error:
         raise SystemExit(f"kneecast export: {args.checkpoint}: {error}") from None
     manifest = export_checkpoint(checkpoint, args.out, windows_from_dataset(dataset), name=args.name, version=args.version,
-                                 int8=args.int8, int8_method=args.int8_method, exporter=args.exporter, opset=args.opset)
+                                 int8=args.int8, int8_method=args.int8_method, int8_options=options, exporter=args.exporter, opset=args.opset)
     _print_summary(manifest, args.out)
     return 0
 

@@ -119,7 +119,10 @@ def eager_forecast(model: nn.Module, normalizer: Normalizer, target_index: int, 
 
 
 def onnx_forecast(session, windows: np.ndarray, batch: int = 256) -> np.ndarray:
-    """Run an onnxruntime session over `windows` in batches (degrees)."""
-    name = session.get_inputs()[0].name
-    out = [session.run(None, {name: np.ascontiguousarray(windows[s : s + batch], np.float32)})[0] for s in range(0, len(windows), batch)]
-    return np.concatenate(out)
+    """Run an onnxruntime session (or any service backend: `run(windows)`) over `windows` in batches (degrees)."""
+    if hasattr(session, "get_inputs"):
+        name = session.get_inputs()[0].name
+        run = lambda x: session.run(None, {name: x})[0]  # noqa: E731
+    else:
+        run = session.run
+    return np.concatenate([run(np.ascontiguousarray(windows[s : s + batch], np.float32)) for s in range(0, len(windows), batch)])

@@ -46,7 +46,8 @@ class ServingPolicy(Strict):
     The names are those of the service's Settings fields, so a manifest value and a flag mean the same.
     """
 
-    variant: Literal["fp32", "int8"] | None = None
+    variant: Literal["fp32", "int8", "bf16"] | None = None  # bf16: the fp32 file computed in bfloat16 (openvino)
+    runtime: Literal["onnxruntime", "openvino"] | None = None
     max_batch: int | None = Field(None, ge=1)
     max_queue_delay_ms: float | None = Field(None, ge=0)
     inference_workers: int | None = Field(None, ge=1)
@@ -121,8 +122,23 @@ class TrainingData(Record):
     training: dict[str, Any] | None = None
 
 
+class RuntimeParity(Strict):
+    """One runtime and precision checked at export against the fp32 reference: fp32 must match PyTorch
+    within tolerance_deg; bf16 and int8 must keep their MAE delta per horizon within their stated bound."""
+
+    runtime: str
+    version: str | None = None
+    variant: Literal["fp32", "int8", "bf16"]
+    reference: str
+    max_abs_diff_deg: float
+    tolerance_deg: float | None = None  # bound on max_abs_diff_deg (fp32)
+    worst_mae_delta_deg: float | None = None
+    mae_delta_bound_deg: float | None = None  # bound on the worst per-horizon MAE delta (bf16, int8)
+    passed: bool
+
+
 class Parity(Strict):
-    """How far the fp32 graph is from PyTorch eager on real windows."""
+    """How far the fp32 graph is from PyTorch eager on real windows (and each optional runtime from it)."""
 
     windows: int = Field(ge=0)
     split: str | None = None
@@ -130,6 +146,7 @@ class Parity(Strict):
     max_abs_diff_deg: float
     mean_abs_diff_deg: float | None = None
     tolerance_deg: float | None = None
+    runtimes: list[RuntimeParity] | None = None
 
 
 class Exporter(Record):
@@ -153,6 +170,7 @@ class Quantization(Strict):
     format: str | None = None
     calibration_windows: int | None = None
     per_channel: bool | None = None
+    keep_fp32: dict[str, list[str]] | None = None  # quantizable nodes left fp32, by rule (export/quantize.py)
     accuracy: dict[str, Any] | None = None
 
 

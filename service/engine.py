@@ -22,6 +22,7 @@ import onnxruntime as ort
 
 from kneecast.manifest import ServingPolicy
 
+from .backends import VARIANT_FILES, ServedModel, open_backend
 from .batching import next_batch, wait_s
 from .metrics import ModelMetrics
 from .repository import LoadedModel, ModelRepository
@@ -56,12 +57,16 @@ def manifest_policy(repository: ModelRepository, name: str, version: int | None)
     return repository.manifest(name, version).serving or ServingPolicy()
 
 
-def load_model(settings: Settings, name: str, version: int | None = None) -> LoadedModel:
-    """One model, verified and opened with its serving config; raises repository.ModelArtifactError
-    naming file and problem. The manifest's serving block is read first: its variant picks the file."""
+def load_model(settings: Settings, name: str, version: int | None = None) -> ServedModel:
+    """One model, verified and opened with its serving config on its runtime (service.backends); raises
+    repository.ModelArtifactError naming file and problem. The manifest's serving block is read first:
+    its variant picks the file (bf16 runs the fp32 file), its runtime the backend."""
     repository = ModelRepository(settings.model_repository)
     serving = resolve_serving(settings, manifest_policy(repository, name, version))
-    return repository.load(name, version, serving.variant, session_options(serving))
+    checked = repository.load(name, version, VARIANT_FILES[serving.variant], session_options(serving))
+    backend = open_backend(serving.runtime, checked, serving.variant, serving.intra_op_threads, serving.inference_workers)
+    fields = {f: getattr(checked, f) for f in LoadedModel.__dataclass_fields__}
+    return ServedModel(**{**fields, "variant": serving.variant}, backend=backend, runtime=serving.runtime)
 
 
 @dataclass(frozen=True, slots=True)

@@ -38,7 +38,10 @@ class Settings(BaseSettings):
     default_model: str | None = Field(
         None, description=f"NAME[:VERSION] for requests that name none; default: the only model, else {BUNDLED_DEFAULT_MODEL} when served"
     )
-    variant: Literal["fp32", "int8"] = "fp32"
+    variant: Literal["fp32", "int8", "bf16"] = Field("fp32", description="bf16: the fp32 file computed in bfloat16 (--runtime openvino)")
+    runtime: Literal["onnxruntime", "openvino"] = Field(
+        "onnxruntime", description="what runs the graph (service.backends); openvino needs pip install 'kneecast[openvino]'"
+    )
 
     # onnxruntime: two cores shared with the event loop, so no spinning by default (a spinning
     # intra-op pool burns the core the event loop needs between batches). One thread per batch and
@@ -89,6 +92,7 @@ class ModelServing:
     """One model's resolved serving config: every value decided (flag > manifest > default)."""
 
     variant: str
+    runtime: str
     max_batch: int
     max_queue_delay_ms: float
     inference_workers: int

@@ -189,3 +189,34 @@ def test_every_zoo_model_exports(arch, dataset, windows, tmp_path):
     assert manifest["parity"]["max_abs_diff_deg"] <= 1e-3
     loaded = ModelRepository(tmp_path).load(arch, variant="int8")
     assert loaded.run(windows.eval_windows[:2]).shape == (2, SPEC.pred_len)
+
+
+def test_int8_keeps_the_sensitive_nodes_fp32_and_uses_uint8_activations(exported):
+    """The shipped static recipe (export/quantize.py): uint8 activations, per-channel int8 weights, and the
+    nodes each keep_fp32 rule names left unquantized in the graph."""
+    out, manifest = exported
+    q = manifest["quantization"]
+    assert (q["activation_type"], q["per_channel"], q["format"]) == ("uint8", True, "QDQ")
+    kept = q["keep_fp32"]
+    assert set(kept) == {"embeddings_and_head", "concat_input", "activation_product"}
+    assert len(kept["embeddings_and_head"]) == 3  # encoder and decoder token convolutions, the head
+    assert kept["concat_input"] and kept["activation_product"]  # DCF's output projections, q.k and a.v
+    graph = onnx.load(str(out / "model.int8.onnx")).graph
+    dequantized = {n.output[0] for n in graph.node if n.op_type == "DequantizeLinear"}
+    by_name = {n.name: n for n in graph.node}
+    for name in (n for names in kept.values() for n in names):
+        assert not any(i in dequantized for i in by_name[name].input), name
+    quantized = [n for n in graph.node if n.op_type == "MatMul" and any(i in dequantized for i in n.input)]
+    assert quantized  # the rest is int8
+    zero_points = [i for i in graph.initializer if i.name.endswith("_zero_point")]
+    assert any(z.data_type == onnx.TensorProto.UINT8 for z in zero_points)
+
+
+def test_openvino_parity_is_recorded(exported):
+    pytest.importorskip("openvino")
+    _, manifest = exported
+    records = {r["variant"]: r for r in manifest["parity"]["runtimes"]}
+    assert {"fp32", "int8"} <= set(records)
+    assert records["fp32"]["passed"] and records["fp32"]["max_abs_diff_deg"] <= 1e-3
+    assert records["int8"]["mae_delta_bound_deg"] == 0.05
+    assert records["int8"]["passed"] == (records["int8"]["worst_mae_delta_deg"] <= 0.05)
