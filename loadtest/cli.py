@@ -53,9 +53,9 @@ def register(subparsers) -> None:
         description="Checks the paper's 2.98 ms inference claim on this CPU: the paper preset and the bundled "
                     "model at batch 1, and the cost per window at each --batches size (what batching can gain). "
                     "--arch adds zoo architectures. Writes bench.json and bench.md to --out.")
-    bench.add_argument("--runs", type=int, default=1000, help="timed batch-1 runs per variant after warm-up (default 1000)")
-    bench.add_argument("--warmup", type=int, default=20, help="untimed runs first (default 20)")
-    bench.add_argument("--batch-runs", type=int, default=20, help="interleaved rounds per batch size (default 20)")
+    bench.add_argument("--runs", type=int, default=None, help="timed batch-1 runs per variant after warm-up (default 1000)")
+    bench.add_argument("--warmup", type=int, default=None, help="untimed runs first (default 20)")
+    bench.add_argument("--batch-runs", type=int, default=None, help="interleaved rounds per batch size (default 20)")
     bench.add_argument("--batches", default="8", help="comma-separated batch sizes timed per window (default 8), "
                                                       "e.g. 1,2,4,8,16")
     bench.add_argument("--threads", type=int, default=2, help="intra-op threads for torch and onnxruntime (default 2)")
@@ -64,6 +64,10 @@ def register(subparsers) -> None:
     bench.add_argument("--arch", help="also time these zoo architectures, comma-separated; 'attention' = the "
                                       "paper's ablations, Informer and Autoformer")
     bench.add_argument("--preset", default="compact", help="--arch: the size preset (default compact)")
+    bench.add_argument("--quick", action="store_true",
+                       help="fewer runs (200 batch-1 runs, 10 warm-up, 5 batch rounds) unless given: the whole table in a few minutes")
+    bench.add_argument("--int8-sweep", action="store_true",
+                       help="also time the static int8 options export/quantize.py chose between (unserved rows)")
     bench.add_argument("--models", default="models", help="model repository holding the bundled model")
     bench.add_argument("--out", type=Path, required=True, help="report folder")
     bench.set_defaults(handler=run_bench)
@@ -116,7 +120,10 @@ def run_bench(args: argparse.Namespace) -> int:
         batches = tuple(int(b) for b in args.batches.split(","))
     except ValueError:
         raise SystemExit(f"kneecast bench: --batches must be comma-separated integers, got {args.batches!r}") from None
-    bench(runs=args.runs, warmup=args.warmup, batch_runs=args.batch_runs, threads=args.threads,
+    defaults = (200, 10, 5) if args.quick else (1000, 20, 20)
+    runs, warmup, batch_runs = (default if given is None else given
+                                for given, default in zip((args.runs, args.warmup, args.batch_runs), defaults))
+    bench(runs=runs, warmup=warmup, batch_runs=batch_runs, threads=args.threads,
           models_root=Path(args.models), out_dir=args.out, batches=batches, archs=parse_archs(args.arch),
-          preset=args.preset, graph_level=args.graph_level)
+          preset=args.preset, graph_level=args.graph_level, int8_sweep=args.int8_sweep)
     return 0

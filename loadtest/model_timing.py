@@ -45,6 +45,9 @@ class Variant:
     runtime: str  # "pytorch eager fp32", "onnxruntime fp32", ...
     run: Callable[[np.ndarray], np.ndarray]  # windows [B, seq_len, C] float32 -> forecast [B, pred_len]
     params: int  # parameter count of the model
+    precision: str = "fp32"  # what its matrix products compute in: fp32, int8 or bf16 (picks its GEMM peak)
+    served: bool = True  # whether `kneecast serve` can serve it (False: a peer, for comparison)
+    gflop: float | None = None  # FLOPs per window from the graph, GFLOP
     times_ms: list[float] = field(default_factory=list)
     ms_per_window: dict[int, list[float]] = field(default_factory=dict)  # batch size -> one figure per round
 
@@ -107,16 +110,109 @@ def eager_variants(label: str, graph, params: int, threads: int, runtime: str = 
     """PyTorch eager on `threads` threads, and on 1 thread as well: on a busy 2-core machine torch's
     OpenMP team of 2 waits at every op for a descheduled thread (measured: p50 48 ms vs 2.3 ms on
     1 thread, same model), so that row shows what the thread setting, not the model, costs."""
-    variants = [Variant(label, runtime, torch_runner(graph, threads), params)]
+    variants = [Variant(label, runtime, torch_runner(graph, threads), params, served=False)]
     if threads > 1:
-        variants.append(Variant(label, "pytorch eager fp32, 1 thread", torch_runner(graph, 1), params))
+        variants.append(Variant(label, "pytorch eager fp32, 1 thread", torch_runner(graph, 1), params, served=False))
     return variants
 
 
+def openvino_runner(path: Path, variant: str, threads: int):
+    """OpenVINO exactly as `kneecast serve --runtime openvino` runs it (one engine worker)."""
+    from kneecast.service.backends import OpenVINOBackend
+
+    return OpenVINOBackend(path, variant, threads, workers=1).run
+
+
+def openvino_variants(label: str, params: int, fp32: Path, int8: Path | None, threads: int) -> list[Variant]:
+    """The variants `--runtime openvino` serves (fp32, bf16 where the CPU has it, the int8 file); none
+    without the openvino extra."""
+    try:
+        import openvino as ov
+    except ImportError:
+        return []
+    variants = [Variant(label, "openvino fp32", openvino_runner(fp32, "fp32", threads), params)]
+    if "BF16" in ov.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES"):
+        variants.append(Variant(label, "openvino bf16", openvino_runner(fp32, "bf16", threads), params, precision="bf16"))
+    if int8 is not None:
+        variants.append(Variant(label, "openvino int8 (static)", openvino_runner(int8, "int8", threads), params, precision="int8"))
+    return variants
+
+
+def peer_variants(tmp: Path, label: str, params: int, fp32: Path, heads: int, d_model: int, threads: int,
+                  calibration: np.ndarray, int8_sweep: bool) -> list[Variant]:
+    """What the service does not serve, for comparison: onnxruntime's transformer optimizer on the fp32
+    graph (attention, LayerNorm and GELU fusion), dynamic int8 (batch-dependent), OpenVINO int8 from
+    NNCF (transformer preset); with `int8_sweep`, the static QDQ options export/quantize.py chose between."""
+    from kneecast.export.quantize import StaticOptions, quantize_int8
+
+    stem = tmp / fp32.stem
+    fused = stem.with_suffix(".fused.onnx")
+    fuse_transformer(fp32, fused, heads, d_model)
+    dynamic = stem.with_suffix(".dynamic.onnx")
+    quantize_int8(fp32, dynamic, method="dynamic")
+    peers = [Variant(label, "onnxruntime fp32, transformer optimizer", ort_runner(fused, threads, "fp32", "all"), params, served=False),
+             Variant(label, "onnxruntime dynamic int8 (batch-dependent)", ort_runner(dynamic, threads, "int8"), params,
+                     precision="int8", served=False)]
+    if int8_sweep:
+        for i, (name, options) in enumerate(int8_sweep_options().items()):
+            path = stem.with_suffix(f".sweep{i}.onnx")
+            quantize_int8(fp32, path, "static", calibration, options)
+            peers.append(Variant(label, f"onnxruntime static int8, {name}", ort_runner(path, threads, "int8"), params,
+                                 precision="int8", served=False))
+    nncf_int8 = nncf_quantize(fp32, stem.with_suffix(".nncf.xml"), calibration)
+    if nncf_int8 is not None:
+        peers.append(Variant(label, "openvino int8 (NNCF, transformer preset)", openvino_runner(nncf_int8, "int8", threads),
+                             params, precision="int8", served=False))
+    return peers
+
+
+def int8_sweep_options() -> dict:
+    """The static QDQ design points around the shipped one (export/quantize.py's docstring says why it won)."""
+    from kneecast.export.quantize import StaticOptions
+
+    return {"s8s8 per-channel, all quantized (the previous export)": StaticOptions("int8", True, ()),
+            "s8s8 per-tensor, all quantized": StaticOptions("int8", False, ()),
+            "u8s8 per-tensor, all quantized": StaticOptions("uint8", False, ()),
+            "u8s8 per-channel, all quantized": StaticOptions("uint8", True, ()),
+            "u8s8 per-channel, attention products int8 too": StaticOptions(keep_fp32=("embeddings_and_head", "concat_input"))}
+
+
+def fuse_transformer(fp32: Path, out: Path, heads: int, d_model: int) -> None:
+    """onnxruntime's transformer optimizer (BERT rules: Attention, SkipLayerNormalization, BiasGelu)."""
+    from onnxruntime.transformers import optimizer
+
+    optimizer.optimize_model(str(fp32), model_type="bert", num_heads=heads, hidden_size=d_model, opt_level=1).save_model_to_file(str(out))
+
+
+def nncf_quantize(fp32: Path, out: Path, calibration: np.ndarray) -> Path | None:
+    """OpenVINO int8 by NNCF's post-training quantization (transformer preset); None without nncf."""
+    try:
+        import nncf
+        import openvino as ov
+    except ImportError:
+        return None
+    model = ov.Core().read_model(str(fp32))
+    dataset = nncf.Dataset([window[None] for window in calibration])
+    quantized = nncf.quantize(model, dataset, model_type=nncf.ModelType.TRANSFORMER, subset_size=len(calibration))
+    ov.save_model(quantized, str(out))
+    return out
+
+
+def served_variants(label: str, params: int, fp32: Path, int8: Path | None, threads: int, graph_level: str | None,
+                    served_level: str | None = None) -> list[Variant]:
+    """Every runtime and precision `kneecast serve` can serve this model with."""
+    variants = [Variant(label, "onnxruntime fp32", ort_runner(fp32, threads, "fp32", graph_level or served_level), params)]
+    if int8 is not None:
+        variants.append(Variant(label, "onnxruntime int8 (static)", ort_runner(int8, threads, "int8", graph_level or served_level),
+                                params, precision="int8"))
+    return variants + openvino_variants(label, params, fp32, int8, threads)
+
+
 def exported_variants(tmp: Path, arch: str, preset: str, threads: int, graph_level: str | None,
-                      int8_method: str | None = None, calibration: np.ndarray | None = None) -> list[Variant]:
+                      calibration: np.ndarray | None = None, int8_sweep: bool = False) -> list[Variant]:
     """An untrained `arch` at `preset` on the paper's window shape, as PyTorch eager and as onnxruntime
-    fp32 exported by the export package (and int8, quantised by `int8_method`, when given)."""
+    fp32 exported by the export package; with `calibration`, also int8 (the export's static method),
+    every other served runtime and the unserved peers."""
     import logging
 
     from kneecast.export.onnx_export import export_onnx
@@ -130,14 +226,15 @@ def exported_variants(tmp: Path, arch: str, preset: str, threads: int, graph_lev
             f"({params / 1e6:.2f} M params, untrained)"
     fp32 = tmp / f"{arch}.{preset}.onnx"
     export_onnx(graph, fp32, 128, schema.n_channels)
-    variants = [*eager_variants(label, graph, params, threads),
-                Variant(label, "onnxruntime fp32", ort_runner(fp32, threads, "fp32", graph_level), params)]
-    if int8_method:
-        int8 = fp32.with_suffix(".int8.onnx")
-        quantize_int8(fp32, int8, method=int8_method, calibration=calibration)
-        variants.append(Variant(label, f"onnxruntime int8 ({int8_method})", ort_runner(int8, threads, "int8", graph_level),
-                                params))
-    return variants
+    if calibration is None:
+        return [*eager_variants(label, graph, params, threads),
+                Variant(label, "onnxruntime fp32", ort_runner(fp32, threads, "fp32", graph_level), params, gflop=gflop(fp32))]
+    int8 = fp32.with_suffix(".int8.onnx")
+    quantize_int8(fp32, int8, "static", calibration)
+    config = graph.model.config
+    variants = [*eager_variants(label, graph, params, threads), *served_variants(label, params, fp32, int8, threads, graph_level),
+                *peer_variants(tmp, label, params, fp32, config.n_heads, config.d_model, threads, calibration, int8_sweep)]
+    return with_gflop(variants, gflop(fp32))
 
 
 def find_bundled(models_root: Path, name: str = "focalgatednet") -> Path | None:
@@ -145,7 +242,9 @@ def find_bundled(models_root: Path, name: str = "focalgatednet") -> Path | None:
     return max(versions, key=lambda p: int(p.parent.name)).parent if versions else None
 
 
-def bundled_variants(folder: Path, threads: int, graph_level: str | None) -> list[Variant]:
+def bundled_variants(tmp: Path, folder: Path, threads: int, graph_level: str | None, calibration: np.ndarray,
+                     int8_sweep: bool = False) -> list[Variant]:
+    """The bundled model's files as shipped, under every served runtime, and its unserved peers."""
     manifest = json.loads((folder / "manifest.json").read_text())
     names = [c["name"] for c in manifest["channels"]]
     config = manifest.get("config") or {}
@@ -155,21 +254,27 @@ def bundled_variants(folder: Path, threads: int, graph_level: str | None) -> lis
                               manifest["pred_len"])
     label = (f"bundled {manifest['name']} v{manifest['version']} ({manifest['preset']} preset, "
              f"{manifest['parameters'] / 1e6:.2f} M params)")
-    variants = eager_variants(label, graph, params, threads, "pytorch eager fp32 (same architecture, untrained)")
-    method = quantization_method(folder)
     served_level = (manifest.get("serving") or {}).get("graph_optimization")  # the manifest's policy, as serve reads it
-    for variant, entry in manifest["files"].items():
-        name = f"onnxruntime {variant}" + (f" ({method})" if variant == "int8" and method else "")
-        runner = ort_runner(folder / entry["path"], threads, variant, graph_level or served_level)
-        variants.append(Variant(label, name, runner, params))
+    fp32 = folder / manifest["files"]["fp32"]["path"]
+    int8 = folder / manifest["files"]["int8"]["path"] if "int8" in manifest["files"] else None
+    model_config = graph.model.config
+    variants = [*eager_variants(label, graph, params, threads, "pytorch eager fp32 (same architecture, untrained)"),
+                *served_variants(label, params, fp32, int8, threads, graph_level, served_level),
+                *peer_variants(tmp, label, params, fp32, model_config.n_heads, model_config.d_model, threads, calibration,
+                               int8_sweep)]
+    return with_gflop(variants, gflop(fp32))
+
+
+def gflop(path: Path) -> float:
+    from kneecast.loadtest.roofline import flops_per_window
+
+    return flops_per_window(path) / 1e9
+
+
+def with_gflop(variants: list[Variant], value: float) -> list[Variant]:
+    for v in variants:
+        v.gflop = value
     return variants
-
-
-def quantization_method(folder: Path | None) -> str | None:
-    """How the bundled model's int8 file was made (manifest `quantization.method`)."""
-    if folder is None:
-        return None
-    return (json.loads((folder / "manifest.json").read_text()).get("quantization") or {}).get("method")
 
 
 def sample_windows(n: int, seq_len: int = 128, seed: int = 0) -> np.ndarray:
@@ -215,37 +320,55 @@ def time_batches(variants: list[Variant], windows: np.ndarray, batches: tuple[in
                 v.ms_per_window.setdefault(b, []).append((time.perf_counter() - t0) * 1e3 / (calls * b))
 
 
-def results(variants: list[Variant]) -> list[dict]:
+def results(variants: list[Variant], peaks: dict[str, float]) -> list[dict]:
+    """One row per variant: latency, batch throughput, ratios to its model's PyTorch eager row and to the
+    floor its precision's measured GEMM peak sets (`peaks`: FLOP/s by precision)."""
     rows = []
     eager = {}
     for v in variants:
         t = np.asarray(v.times_ms)
         per_window = {b: float(np.median(ms)) for b, ms in v.ms_per_window.items()}
-        row = {"model": v.model, "runtime": v.runtime, "params": v.params, "runs": int(len(t)),
+        peak = peaks.get(v.precision)
+        floor_ms = v.gflop * 1e9 / peak * 1e3 if v.gflop is not None and peak else None
+        row = {"model": v.model, "runtime": v.runtime, "served": v.served, "precision": v.precision, "params": v.params,
+               "gflop_per_window": v.gflop, "runs": int(len(t)),
                "mean_ms": float(t.mean()), "p50_ms": float(np.percentile(t, 50)), "p99_ms": float(np.percentile(t, 99)),
-               "min_ms": float(t.min()), "max_ms": float(t.max()),
+               "min_ms": float(t.min()), "max_ms": float(t.max()), "floor_ms": floor_ms,
                "ms_per_window_by_batch": {str(b): ms for b, ms in per_window.items()},
                "batch8_windows_per_s": 1e3 / per_window[8] if 8 in per_window else None}
         base = eager.setdefault(v.model, row)  # each model's first variant: PyTorch eager, `threads` threads
         row["p50_ratio_to_eager"] = row["p50_ms"] / base["p50_ms"]
         row["p99_ratio_to_eager"] = row["p99_ms"] / base["p99_ms"]
+        row["p50_ratio_to_floor"] = row["p50_ms"] / floor_ms if floor_ms else None
         row["vs_paper_2.98ms"] = "faster" if row["p50_ms"] < PAPER_CLAIM_MS else "slower"
         rows.append(row)
     return rows
 
 
-def verdict(rows: list[dict], cpu: str, threads: int) -> str:
+def verdict(rows: list[dict], cpu: str, threads: int, peaks: dict[str, float]) -> str:
     paper = [r for r in rows if r["model"].startswith("paper preset")]
-    best = min(paper, key=lambda r: r["p50_ms"])
+    served = [r for r in paper if r["served"]] or paper
+    best, fastest = min(served, key=lambda r: r["p50_ms"]), min(paper, key=lambda r: r["p50_ms"])
     eager = next(r for r in paper if r["runtime"].startswith("pytorch eager"))
     line = (f"Paper preset at batch 1 on {cpu} ({threads} threads): PyTorch eager p50 {eager['p50_ms']:.2f} ms "
-            f"({eager['p50_ms'] / PAPER_CLAIM_MS:.1f}x the paper's {PAPER_CLAIM_MS} ms); fastest is {best['runtime']} "
-            f"at p50 {best['p50_ms']:.2f} ms / p99 {best['p99_ms']:.2f} ms, "
-            + ("within" if best["p50_ms"] <= PAPER_CLAIM_MS else "NOT within") + f" {PAPER_CLAIM_MS} ms.")
-    bundled = [r for r in rows if r["model"].startswith("bundled")]
+            f"({eager['p50_ms'] / PAPER_CLAIM_MS:.1f}x the paper's {PAPER_CLAIM_MS} ms); the fastest the service serves is "
+            f"{best['runtime']} at p50 {best['p50_ms']:.2f} ms / p99 {best['p99_ms']:.2f} ms, "
+            + ("within" if best["p50_ms"] <= PAPER_CLAIM_MS else "NOT within") + f" {PAPER_CLAIM_MS} ms")
+    if fastest is not best:
+        line += f" (fastest peer: {fastest['runtime']}, p50 {fastest['p50_ms']:.2f} ms)"
+    floors = {r["precision"]: r["floor_ms"] for r in paper if r["floor_ms"]}
+    if floors and best["gflop_per_window"]:
+        precision, floor = min(floors.items(), key=lambda kv: kv[1])
+        line += (f". Floor: {best['gflop_per_window']:.2f} GFLOP per window at this machine's best measured GEMM peak "
+                 f"({precision}, {peaks[precision] / 1e12:.2f} TOPS on {threads} threads) is {floor:.2f} ms, so "
+                 f"{PAPER_CLAIM_MS} ms is " + ("above the floor: reachable in principle" if floor <= PAPER_CLAIM_MS
+                                               else "below this machine's floor: out of reach here")
+                 + f"; the served best is {best['p50_ms'] / best['floor_ms']:.1f}x its own floor ({best['floor_ms']:.2f} ms)")
+    line += "."
+    bundled = [r for r in rows if r["model"].startswith("bundled") and r["served"]]
     if bundled:
         b = min(bundled, key=lambda r: r["p50_ms"])
-        line += (f" The bundled model's fastest ({b['runtime']}) is p50 {b['p50_ms']:.2f} ms / p99 {b['p99_ms']:.2f} ms, "
+        line += (f" The bundled model's fastest served ({b['runtime']}) is p50 {b['p50_ms']:.2f} ms / p99 {b['p99_ms']:.2f} ms, "
                  + ("within" if b["p99_ms"] <= PAPER_CLAIM_MS else "NOT within") + f" {PAPER_CLAIM_MS} ms at p99.")
     return line
 
@@ -253,18 +376,24 @@ def verdict(rows: list[dict], cpu: str, threads: int) -> str:
 def markdown(report: dict) -> str:
     m = report["machine"]
     batches = report["batches"]
+    peaks = ", ".join(f"{p} {v / 1e9:.0f} GFLOP/s" for p, v in report["gemm_peaks_flops"].items())
     lines = [f"Batch-1 inference, {report['threads']} threads, {report['runs']} timed runs per variant after "
              f"{report['warmup']} warm-up; ms per window at batch {', '.join(map(str, batches))} is the median of "
-             f"{report['batch_runs']} interleaved rounds. CPU: {m['cpu_model']} ({m['cores']} cores).", "",
-             "| model | runtime | p50 ms | p99 ms | mean ms | min ms | p50 / eager | p99 / eager | batch-8 windows/s |"
-             + "".join(f" ms/window @{b} |" for b in batches),
-             "|---|---|---:|---:|---:|---:|---:|---:|---:|" + "---:|" * len(batches)]
+             f"{report['batch_runs']} interleaved rounds. CPU: {m['cpu_model']} ({m['cores']} cores; "
+             f"{' '.join(report['cpu_flags']) or 'no AVX-512'}). Measured GEMM peaks ({report['threads']} threads): {peaks}; "
+             "floor = FLOPs per window / the row's precision's peak.", "",
+             "| model | runtime | served | p50 ms | p99 ms | mean ms | min ms | floor ms | p50 / floor | p50 / eager | "
+             "p99 / eager | batch-8 windows/s |" + "".join(f" ms/window @{b} |" for b in batches),
+             "|---|---|:---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|" + "---:|" * len(batches)]
     for r in report["results"]:
-        lines.append(f"| {r['model']} | {r['runtime']} | {r['p50_ms']:.2f} | {r['p99_ms']:.2f} | {r['mean_ms']:.2f} | "
-                     f"{r['min_ms']:.2f} | {r['p50_ratio_to_eager']:.2f} | {r['p99_ratio_to_eager']:.2f} | "
+        lines.append(f"| {r['model']} | {r['runtime']} | {'yes' if r['served'] else 'no'} | {r['p50_ms']:.2f} | "
+                     f"{r['p99_ms']:.2f} | {r['mean_ms']:.2f} | {r['min_ms']:.2f} | {fmt(r['floor_ms'])} | "
+                     f"{fmt(r['p50_ratio_to_floor'], 1)} | {r['p50_ratio_to_eager']:.2f} | {r['p99_ratio_to_eager']:.2f} | "
                      f"{fmt(r['batch8_windows_per_s'], 0)} |"
                      + "".join(f" {r['ms_per_window_by_batch'][str(b)]:.2f} |" for b in batches))
-    lines += ["", f"Verdict: {report['verdict']}"]
+    gflop = {r["model"]: r["gflop_per_window"] for r in report["results"] if r["gflop_per_window"]}
+    lines += ["", "FLOPs per window (from the graph): " + "; ".join(f"{k}: {v:.3f} GFLOP" for k, v in gflop.items()),
+              "", f"Verdict: {report['verdict']}"]
     return "\n".join(lines) + "\n"
 
 
@@ -283,7 +412,9 @@ def parse_archs(text: str | None) -> tuple[str, ...]:
 
 def bench(runs: int, warmup: int, batch_runs: int, threads: int, models_root: Path, out_dir: Path,
           batches: tuple[int, ...] = DEFAULT_BATCHES, archs: tuple[str, ...] = (), preset: str = "compact",
-          graph_level: str | None = None) -> dict:
+          graph_level: str | None = None, int8_sweep: bool = False) -> dict:
+    from kneecast.loadtest.roofline import cpu_flags, gemm_peaks
+
     if runs < 1 or warmup < 0 or batch_runs < 1 or threads < 1 or not batches or min(batches) < 1:
         raise SystemExit("kneecast bench: --runs, --batch-runs, --threads and every --batches size must be >= 1, "
                          "--warmup >= 0")
@@ -293,24 +424,24 @@ def bench(runs: int, warmup: int, batch_runs: int, threads: int, models_root: Pa
     windows = sample_windows(64)
     folder = find_bundled(models_root)
     with tempfile.TemporaryDirectory() as tmp:
-        # 16 calibration windows: ranges only shift the int8 accuracy, never its speed. The paper
-        # preset's int8 uses the bundled model's method, so the two int8 rows are alike.
-        variants = exported_variants(Path(tmp), "focalgatednet", "paper", threads, graph_level,
-                                     quantization_method(folder) or "static", windows[:16])
+        # 16 calibration windows: ranges only shift the int8 accuracy, never its speed.
+        calibration = windows[:16]
+        variants = exported_variants(Path(tmp), "focalgatednet", "paper", threads, graph_level, calibration, int8_sweep)
         if folder is None:
             print(f"note: no bundled model under {models_root}/focalgatednet/; timing the paper preset only")
         else:
-            variants += bundled_variants(folder, threads, graph_level)
+            variants += bundled_variants(Path(tmp), folder, threads, graph_level, calibration, int8_sweep)
         for arch in archs:
             variants += exported_variants(Path(tmp), arch, preset, threads, graph_level)
+        peaks = gemm_peaks(Path(tmp), threads)
         time_batch_one(variants, windows, runs, warmup)
         time_batches(variants, windows, tuple(batches), batch_runs)
     m = machine()
-    rows = results(variants)
+    rows = results(variants, peaks)
     report = {"paper_claim_ms": PAPER_CLAIM_MS, "threads": threads, "runs": runs, "warmup": warmup,
               "batch_runs": batch_runs, "batches": list(batches), "graph_level": graph_level or "as kneecast serve",
-              "machine": m, "bundled_model": str(folder) if folder else None,
-              "results": rows, "verdict": verdict(rows, m["cpu_model"], threads)}
+              "machine": m, "cpu_flags": cpu_flags(), "gemm_peaks_flops": peaks, "bundled_model": str(folder) if folder else None,
+              "results": rows, "verdict": verdict(rows, m["cpu_model"], threads, peaks)}
     write_json(report, out_dir / "bench.json")
     (out_dir / "bench.md").write_text(markdown(report))
     print(markdown(report))

@@ -33,6 +33,16 @@ def test_short_bench_reports(tmp_path, capsys):
         if r["runtime"].split(" (")[0] == "pytorch eager fp32":  # the baseline, threads = 2
             assert r["p50_ratio_to_eager"] == 1.0 and r["p99_ratio_to_eager"] == 1.0
     assert "2.98 ms" in report["verdict"]
+    # Served or not, the floor its precision's measured GEMM peak sets, FLOPs from the graph.
+    assert set(report["gemm_peaks_flops"]) >= {"fp32", "int8"} and "floor" in report["verdict"]
+    for r in rows:
+        assert isinstance(r["served"], bool) and r["floor_ms"] > 0 and r["p50_ratio_to_floor"] > 0
+        assert r["served"] == (r["runtime"] in ("onnxruntime fp32", "onnxruntime int8 (static)") or r["runtime"].startswith("openvino ")
+                               and "NNCF" not in r["runtime"])
+    paper_gflop = {r["gflop_per_window"] for r in rows if r["model"].startswith("paper")}
+    assert len(paper_gflop) == 1 and 6.1 < paper_gflop.pop() < 6.3  # the 6.21 GFLOP per window
+    peers = {r["runtime"] for r in rows if not r["served"]}
+    assert {"onnxruntime fp32, transformer optimizer", "onnxruntime dynamic int8 (batch-dependent)"} <= peers
     markdown = (tmp_path / "bench.md").read_text()
     assert "| min ms | p50 / eager | p99 / eager |" in markdown and markdown.count("| onnxruntime int8") == 2
 
