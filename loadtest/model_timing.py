@@ -167,14 +167,10 @@ def peer_variants(tmp: Path, label: str, params: int, fp32: Path, heads: int, d_
 
 
 def int8_sweep_options() -> dict:
-    """The static QDQ design points around the shipped one (export/quantize.py's docstring says why it won)."""
-    from kneecast.export.quantize import StaticOptions
+    """The static QDQ design points around the shipped one (export/int8_sweep.py has their accuracy)."""
+    from kneecast.export.int8_sweep import OPTIONS, SHIPPED
 
-    return {"s8s8 per-channel, all quantized (the previous export)": StaticOptions("int8", True, ()),
-            "s8s8 per-tensor, all quantized": StaticOptions("int8", False, ()),
-            "u8s8 per-tensor, all quantized": StaticOptions("uint8", False, ()),
-            "u8s8 per-channel, all quantized": StaticOptions("uint8", True, ()),
-            "u8s8 per-channel, attention products int8 too": StaticOptions(keep_fp32=("embeddings_and_head", "concat_input"))}
+    return {name: options for name, options in OPTIONS.items() if name != SHIPPED}  # the shipped one is a served row
 
 
 def fuse_transformer(fp32: Path, out: Path, heads: int, d_model: int) -> None:
@@ -382,13 +378,13 @@ def markdown(report: dict) -> str:
              f"{report['batch_runs']} interleaved rounds. CPU: {m['cpu_model']} ({m['cores']} cores; "
              f"{' '.join(report['cpu_flags']) or 'no AVX-512'}). Measured GEMM peaks ({report['threads']} threads): {peaks}; "
              "floor = FLOPs per window / the row's precision's peak.", "",
-             "| model | runtime | served | p50 ms | p99 ms | mean ms | min ms | floor ms | p50 / floor | p50 / eager | "
-             "p99 / eager | batch-8 windows/s |" + "".join(f" ms/window @{b} |" for b in batches),
+             "| model | runtime | served | p50 ms | p99 ms | mean ms | min ms | p50 / eager | p99 / eager | floor ms | "
+             "p50 / floor | batch-8 windows/s |" + "".join(f" ms/window @{b} |" for b in batches),
              "|---|---|:---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|" + "---:|" * len(batches)]
     for r in report["results"]:
         lines.append(f"| {r['model']} | {r['runtime']} | {'yes' if r['served'] else 'no'} | {r['p50_ms']:.2f} | "
-                     f"{r['p99_ms']:.2f} | {r['mean_ms']:.2f} | {r['min_ms']:.2f} | {fmt(r['floor_ms'])} | "
-                     f"{fmt(r['p50_ratio_to_floor'], 1)} | {r['p50_ratio_to_eager']:.2f} | {r['p99_ratio_to_eager']:.2f} | "
+                     f"{r['p99_ms']:.2f} | {r['mean_ms']:.2f} | {r['min_ms']:.2f} | {r['p50_ratio_to_eager']:.2f} | "
+                     f"{r['p99_ratio_to_eager']:.2f} | {fmt(r['floor_ms'])} | {fmt(r['p50_ratio_to_floor'], 1)} | "
                      f"{fmt(r['batch8_windows_per_s'], 0)} |"
                      + "".join(f" {r['ms_per_window_by_batch'][str(b)]:.2f} |" for b in batches))
     gflop = {r["model"]: r["gflop_per_window"] for r in report["results"] if r["gflop_per_window"]}
