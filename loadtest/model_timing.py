@@ -2,11 +2,15 @@
 
 It checks the paper's 2.98 ms at batch 1. Two models side by side in one run: the `paper` preset
 (d_model 512, 8 heads, 3+2 layers, d_ff 2048; untrained weights, which cost exactly what trained ones
-do) and the bundled model. Each runs as PyTorch eager fp32 (what the paper's code does) and as the
-onnxruntime variants we ship (fp32, int8; the paper preset is exported and quantised in a temp folder
-with the export package's own functions, so it is the same graph the service would serve). Every variant computes the same thing: raw window in,
-degrees out, normalisation included. `archs` adds zoo architectures (untrained, at `preset`) as
-PyTorch eager and onnxruntime fp32, exported the same way.
+do) and the bundled model. Each runs under every runtime and precision the service can serve
+(`served`: onnxruntime fp32 and int8; with the openvino extra, OpenVINO fp32, bf16 and int8; the
+paper preset is exported and quantised in a temp folder with the export package's own functions, so
+it is the same graph the service would serve) and as peers the service does not serve (PyTorch eager,
+what the paper's code does; onnxruntime's transformer optimizer; dynamic int8; OpenVINO int8 from
+NNCF; with `int8_sweep`, the static int8 options export/quantize.py chose between). Every variant
+computes the same thing: raw window in, degrees out, normalisation included. Each row also has the
+floor its precision allows (loadtest/roofline.py: FLOPs from the graph / this machine's measured GEMM
+peak). `archs` adds zoo architectures (untrained, at `preset`) as PyTorch eager and onnxruntime fp32.
 
 Timing: `threads` intra-op threads everywhere, warm-up first, then the timed batch-1 runs round-robin
 in blocks over all variants, so that background load on a shared machine hits every variant alike;

@@ -29,7 +29,7 @@ def chain(out: Path, preset: str = "paper", variant: str = "int8", runtime: str 
     checkpoint, folder = out / "checkpoint.pt", out / "models" / MODEL_NAME / "1"
     kneecast = [sys.executable, "-m", "kneecast.cli"]
     server_args = (f"--model-repository {out / 'models'} --variant {variant} --runtime {runtime} "
-                   f"--inference-workers 1 --intra-op-threads {threads} --max-batch 1")
+                   f"--inference-workers 1 --intra-op-threads {threads} --max-batch 2")
     commands = [
         [*kneecast, "train", "focalgatednet", "--preset", preset, "--out", str(checkpoint), "--subjects", "1",
          "--minutes", str(minutes), "--epochs", "1", "--max-train-windows", str(train_windows),
@@ -48,7 +48,7 @@ def run(out: Path, **options) -> list[dict]:
 
     out.mkdir(parents=True, exist_ok=True)
     for command in chain(out, **options):
-        print("$", shlex.join(command[2:] if command[1:3] == ["-m", "kneecast.cli"] else command), flush=True)
+        print("$ kneecast", shlex.join(command[3:]), flush=True)  # command[:3]: this python -m kneecast.cli
         subprocess.run(command, check=True)
     rows = []
     for folder in sorted(out.glob("loadtest-*"), key=lambda p: int(p.name.split("-")[1])):

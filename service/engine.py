@@ -51,6 +51,14 @@ def session_options(serving: ModelServing | Settings) -> ort.SessionOptions:
     return options
 
 
+def verify_only_options() -> ort.SessionOptions:
+    """For a file another runtime serves: onnxruntime only checks its graph against the manifest."""
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = options.inter_op_num_threads = 1
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
+    return options
+
+
 def manifest_policy(repository: ModelRepository, name: str, version: int | None) -> ServingPolicy:
     """A model's `serving` block, read before loading (its variant picks the file to verify and open).
     The manifest model validates the block: a bad one is a ModelArtifactError naming the file."""
@@ -63,7 +71,8 @@ def load_model(settings: Settings, name: str, version: int | None = None) -> Ser
     its variant picks the file (bf16 runs the fp32 file), its runtime the backend."""
     repository = ModelRepository(settings.model_repository)
     serving = resolve_serving(settings, manifest_policy(repository, name, version))
-    checked = repository.load(name, version, VARIANT_FILES[serving.variant], session_options(serving))
+    options = session_options(serving) if serving.runtime == "onnxruntime" else verify_only_options()
+    checked = repository.load(name, version, VARIANT_FILES[serving.variant], options)
     backend = open_backend(serving.runtime, checked, serving.variant, serving.intra_op_threads, serving.inference_workers)
     fields = {f: getattr(checked, f) for f in LoadedModel.__dataclass_fields__}
     return ServedModel(**{**fields, "variant": serving.variant}, backend=backend, runtime=serving.runtime)
