@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shlex
 import subprocess
 import sys
@@ -49,7 +50,10 @@ def run(out: Path, **options) -> list[dict]:
     out.mkdir(parents=True, exist_ok=True)
     for command in chain(out, **options):
         print("$ kneecast", shlex.join(command[3:]), flush=True)  # command[:3]: this python -m kneecast.cli
-        subprocess.run(command, check=True)
+        # torch on one thread for train/export: on a shared 2-core machine a team of two stalls at every
+        # op for a descheduled thread (docs/performance.md); serve's onnxruntime sets its own threads.
+        env = {**os.environ, "OMP_NUM_THREADS": "1"} if command[3] in ("train", "export") else None
+        subprocess.run(command, check=True, env=env)
     rows = []
     for folder in sorted(out.glob("loadtest-*"), key=lambda p: int(p.name.split("-")[1])):
         report = json.loads((folder / "loadtest.json").read_text())
