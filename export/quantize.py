@@ -74,7 +74,7 @@ def fp32_nodes(model: onnx.ModelProto, rules: tuple[str, ...]) -> dict[str, list
         return source is not None and source.op_type == "Concat"
 
     chosen = {
-        "embeddings_and_head": [n.name for n in candidates if n.op_type == "Conv"] + [candidates[-1].name][: len(candidates)],
+        "embeddings_and_head": list(dict.fromkeys([n.name for n in candidates if n.op_type == "Conv"] + [n.name for n in candidates[-1:]])),
         "concat_input": [n.name for n in candidates if n.op_type == "MatMul" and fed_by_concat(n)],
         "activation_product": [n.name for n in candidates if n.op_type == "MatMul" and n.input[1] not in constants],
     }
