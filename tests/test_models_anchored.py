@@ -11,8 +11,11 @@ from kneecast.training.zoo import ModelShape, build
 
 SHAPE = ModelShape(WindowSpec(seq_len=24, label_len=8, pred_len=12), n_channels=3, target_index=1)
 TINY = dict(d_model=16, n_heads=2, d_ff=32)
-VARIANTS = {"focalgatednet-anchored": "constant-velocity", "focalgatednet-anchored-persistence": "persistence"}
-EXACT = {"focalgatednet-anchored": 1e-6, "focalgatednet-anchored-persistence": 0.0}  # the blend: p + 1 * (cv - p)
+VARIANTS = {"focalgatednet-anchored": "constant-velocity", "focalgatednet-anchored-persistence": "persistence",
+            "focalgatednet-anchored-step1": "constant-velocity", "focalgatednet-anchored-slope": "persistence"}
+# the blend: p + 1 * (cv - p); the slope: p + 0 * (cv - p)
+EXACT = {"focalgatednet-anchored": 1e-6, "focalgatednet-anchored-persistence": 0.0,
+         "focalgatednet-anchored-step1": 1e-6, "focalgatednet-anchored-slope": 0.0}
 
 
 def window(batch: int, seed: int = 1) -> torch.Tensor:
@@ -92,3 +95,27 @@ def test_correction_ramps_from_zero_at_the_present():
     with torch.no_grad():
         steps = (torch.arange(1, SHAPE.spec.pred_len + 1) / 4).clamp(max=1)
         torch.testing.assert_close(ramped(x) - floor, (flat(x) - floor) * steps, atol=1e-5, rtol=1e-4)
+
+
+@pytest.mark.parametrize("name", ["focalgatednet-anchored-step1", "focalgatednet-anchored-slope"])
+def test_exact_first_step_leaves_step_one_at_the_anchor(name):
+    """Whatever the correction learned, step 1 is the anchor alone (constant velocity for step1, persistence
+    plus the learned slope for slope) and step 2 on is corrected."""
+    model = tiny(name).eval()
+    torch.nn.init.normal_(model.core.head.weight, std=0.5)
+    with torch.no_grad():
+        model.blend.fill_(0.01)  # a learned slope weight of 0.2 (slope) / a blend off constant velocity (step1)
+        x = window(4)
+        out, anchor = model(x), model.anchor(x)
+    torch.testing.assert_close(out[:, 0], anchor[:, 0], atol=1e-6, rtol=0)
+    assert (out[:, 1:] - anchor[:, 1:]).abs().min() > 0
+    if name.endswith("step1"):  # the blend's departure is ramped too: step 1 is constant velocity exactly
+        torch.testing.assert_close(out[:, 0], build("constant-velocity", SHAPE)(x)[:, 0], atol=1e-6, rtol=0)
+    else:  # the slope is not ramped: step 1 learns how much of the velocity to extrapolate
+        held, velocity = build("persistence", SHAPE)(x), build("constant-velocity", SHAPE)(x)
+        torch.testing.assert_close(out[:, 0], (held + 0.2 * (velocity - held))[:, 0], atol=1e-5, rtol=1e-5)
+
+
+def test_exact_first_step_needs_a_ramp():
+    with pytest.raises(ValueError, match="exact_first_step needs a ramp over at least 2 steps"):
+        tiny("focalgatednet-anchored-step1", ramp_steps=1)

@@ -74,6 +74,8 @@ class TrainConfig:
     patience: int = option(3, "epochs without validation improvement before stopping")
     batch_size: int = option(32, "windows per step")
     runs: int = option(1, "independent seeds; the best by validation loss is kept (paper: 10)")
+    keep_untrained: bool = option(False, "model selection includes the untrained model (epoch 0): a model that starts "
+                                  "as a floor (focalgatednet-anchored*) then never ends worse than it on validation")
     seed: int = option(0, "training seed")
     max_train_windows: int | None = option(None, "a fresh random subset of this many windows per epoch (default: all)")
     max_val_windows: int | None = option(None, "a fixed evenly spaced subset for validation (default: all)")

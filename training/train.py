@@ -1,7 +1,8 @@
 """The paper's training protocol, deterministic and resumable.
 
 Adam at 1e-4 halved after every epoch, at most 10 epochs, early stopping after 3 epochs without a
-better validation loss (the best epoch's weights are kept), batch 32, MSE on the normalised target,
+better validation loss (the best epoch's weights are kept; with `keep_untrained` the untrained model
+is epoch 0 and competes too), batch 32, MSE on the normalised target,
 and `runs` independent seeds of which the best by validation loss wins (the paper uses 10).
 
 Determinism: run r starts from torch seed (seed, r); epoch e shuffles with numpy seed (seed, r, e) and
@@ -106,6 +107,10 @@ def fit(arch: str, dataset: Dataset, preset: str = "compact", config: TrainConfi
         optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
         if current is None:
             current = {"epoch": 0, "best_val": float("inf"), "best_state": None, "bad_epochs": 0, "history": []}
+            if config.keep_untrained:  # epoch 0 competes: for a floor-initialised model, that floor
+                current["best_val"] = _val_loss(model, dataset, config, device)
+                current["best_state"] = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
+                current["history"].append({"epoch": 0, "lr": 0.0, "train_loss": None, "val_loss": current["best_val"]})
         else:  # resume this run where its last finished epoch left it
             model.load_state_dict(current["model"])
             optimizer.load_state_dict(current["optimizer"])

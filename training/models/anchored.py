@@ -30,7 +30,7 @@ from kneecast.training.models.floors import ConstantVelocity, FloorConfig, Persi
 from kneecast.training.models.focalgatednet import PRESETS, FocalGatedNet, FocalGatedNetConfig
 from kneecast.training.models.config import ModelShape, make_config
 
-ANCHORS = ("blend", "persistence", "constant-velocity")
+ANCHORS = ("blend", "slope", "persistence", "constant-velocity")
 # Adam moves a parameter by ~lr per step whatever its gradient's scale; with this gain the per-step
 # blend weights can cross their [0, 1] range within the few hundred steps of a CPU budget.
 BLEND_GAIN = 20.0
@@ -41,6 +41,7 @@ class AnchoredConfig(FocalGatedNetConfig):
     anchor: str = "blend"  # the floor the correction is added to: see ANCHORS and AnchoredFocalGatedNet
     fit_len: int = 10  # constant velocity: samples its slope is fitted on
     ramp_steps: int | None = None  # scale the correction at step h by min(1, h / ramp_steps); None: pred_len; 0: none
+    exact_first_step: bool = False  # ramp from step 1 instead: min(1, (h - 1) / (ramp_steps - 1)), step 1 IS the anchor
 
     def __post_init__(self):
         super().__post_init__()
@@ -48,6 +49,8 @@ class AnchoredConfig(FocalGatedNetConfig):
             raise ValueError(f"anchor must be one of {', '.join(ANCHORS)}, got {self.anchor!r}")
         if self.ramp_steps is not None and self.ramp_steps < 0:
             raise ValueError(f"ramp_steps must be >= 0, got {self.ramp_steps}")
+        if self.exact_first_step and (self.pred_len if self.ramp_steps is None else self.ramp_steps) < 2:
+            raise ValueError("exact_first_step needs a ramp over at least 2 steps (ramp_steps >= 2, or pred_len >= 2)")
         if not 2 <= self.fit_len <= self.seq_len:
             raise ValueError(f"fit_len must be in 2..seq_len ({self.seq_len}), got {self.fit_len}")
 
@@ -58,7 +61,9 @@ class AnchoredFocalGatedNet(nn.Module):
     extrapolating the slope wins at 1-20 ms and loses at 100 ms, so each horizon learns how much of it
     to keep, and the untrained model is still exactly constant velocity. The weights' departure from 1
     is ramped like the correction, so near the present the anchor stays constant velocity, the better
-    floor there (both versions are measured in docs/report/accuracy.md)."""
+    floor there (both versions are measured in docs/report/accuracy.md). "slope": persistence + w_h
+    (constant velocity - persistence) with w_h starting at 0 and not ramped: the persistence anchor that
+    wins at long horizons, with a learned slope for the first steps."""
 
     def __init__(self, config: AnchoredConfig):
         super().__init__()
@@ -66,7 +71,8 @@ class AnchoredFocalGatedNet(nn.Module):
         floor = dict(pred_len=c.pred_len, target_index=c.target_index, fit_len=c.fit_len)
         self.persistence = Persistence(FloorConfig(kind="persistence", **floor))
         self.velocity = ConstantVelocity(FloorConfig(kind="constant-velocity", **floor))
-        self.blend = nn.Parameter(torch.zeros(c.pred_len), requires_grad=c.anchor == "blend")  # w_h = 1 + gain * blend
+        # blend: w_h = 1 + gain * ramp_h * blend_h; slope: w_h = gain * blend_h
+        self.blend = nn.Parameter(torch.zeros(c.pred_len), requires_grad=c.anchor in ("blend", "slope"))
         core_fields = {k: getattr(c, k) for k in FocalGatedNetConfig.__dataclass_fields__}
         self.core = FocalGatedNet(FocalGatedNetConfig(**core_fields))
         nn.init.zeros_(self.core.head.weight)  # untrained model == the floor
@@ -76,7 +82,12 @@ class AnchoredFocalGatedNet(nn.Module):
         self.register_buffer("target_mask", target, persistent=False)  # [C] one-hot of the knee
         steps = torch.arange(1, c.pred_len + 1, dtype=torch.float32)
         ramp_steps = c.pred_len if c.ramp_steps is None else c.ramp_steps
-        ramp = (steps / ramp_steps).clamp(max=1.0) if ramp_steps else torch.ones(c.pred_len)
+        if not ramp_steps:
+            ramp = torch.ones(c.pred_len)
+        elif c.exact_first_step:
+            ramp = ((steps - 1) / (ramp_steps - 1)).clamp(max=1.0)
+        else:
+            ramp = (steps / ramp_steps).clamp(max=1.0)
         self.register_buffer("ramp", ramp, persistent=False)  # [pred_len]
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # [B, seq_len, C] -> [B, pred_len]
@@ -90,7 +101,10 @@ class AnchoredFocalGatedNet(nn.Module):
         if self.config.anchor == "constant-velocity":
             return self.velocity(x)
         held = self.persistence(x)
-        weight = 1.0 + BLEND_GAIN * self.ramp * self.blend  # [pred_len]: near the present, constant velocity
+        if self.config.anchor == "slope":
+            weight = BLEND_GAIN * self.blend  # [pred_len]: untrained, persistence
+        else:
+            weight = 1.0 + BLEND_GAIN * self.ramp * self.blend  # [pred_len]: near the present, constant velocity
         return held + weight * (self.velocity(x) - held)
 
 
@@ -101,6 +115,16 @@ def _build(shape: ModelShape, preset: str, overrides: dict, **switches) -> Ancho
 def build_anchored(shape: ModelShape, preset: str = "compact", **overrides) -> AnchoredFocalGatedNet:
     """FocalGatedNet (DCF + GLU) as a correction over a learned per-step blend of the two floors."""
     return _build(shape, preset, overrides, dcf=True, glu=True, anchor="blend")
+
+
+def build_anchored_step1(shape: ModelShape, preset: str = "compact", **overrides) -> AnchoredFocalGatedNet:
+    """As `build_anchored`, with the ramp starting at step 1: the 1-step forecast is exactly constant velocity."""
+    return _build(shape, preset, overrides, dcf=True, glu=True, anchor="blend", exact_first_step=True)
+
+
+def build_anchored_slope(shape: ModelShape, preset: str = "compact", **overrides) -> AnchoredFocalGatedNet:
+    """Persistence plus a learned per-step slope (starting at 0), the correction ramped from step 1."""
+    return _build(shape, preset, overrides, dcf=True, glu=True, anchor="slope", exact_first_step=True)
 
 
 def build_anchored_persistence(shape: ModelShape, preset: str = "compact", **overrides) -> AnchoredFocalGatedNet:

@@ -50,7 +50,8 @@ def run_one(arch, dataset, args, seed, path: Path) -> dict:
         return json.loads(path.read_text())
     overrides = {} if arch in FLOORS else dict(args.override)
     config = TrainConfig(epochs=args.epochs, lr=args.lr, seed=seed, max_train_windows=args.max_train_windows,
-                         max_val_windows=512, progress=False, overrides=overrides)
+                         max_val_windows=512, progress=False, overrides=overrides,
+                         keep_untrained=args.keep_untrained)
     started = time.perf_counter()
     model, log = fit(arch, dataset, "compact", config)
     metrics, _, _ = evaluate(model, dataset, "test", horizons_ms=HORIZONS, limit=args.test_windows)
@@ -116,6 +117,7 @@ def main() -> None:
     p.add_argument("--eval-stride", type=int, default=25)
     p.add_argument("--test-windows", type=int, default=2000)
     p.add_argument("--envelope", action="store_true", help="EMG band-pass, rectify, low-pass first (gait/transforms.py)")
+    p.add_argument("--keep-untrained", action="store_true", help="model selection includes epoch 0 (the untrained model)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--override", action="append", default=[], type=lambda kv: (kv.split("=")[0], json.loads(kv.split("=")[1])),
                    help="model config field=JSON value for the learned models, e.g. ramp=false (repeatable)")
