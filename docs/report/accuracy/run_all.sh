@@ -17,5 +17,21 @@ biomechzoo)  # leave-one-subject-out, 3 held-out subjects (fold i: seed i), EMG 
   $PY $C --data $ZOO --protocol loso --held-out HC030,HC038,HC044 --envelope \
     --archs persistence,constant-velocity,focalgatednet-anchored,focalgatednet,nlinear,lstm \
     --seeds 0,1,2 --paired-seeds --max-train-windows 800 --eval-stride 5 --out docs/report/accuracy/biomechzoo ;;
-*) echo "usage: $0 synthetic|uci|biomechzoo" >&2; exit 2 ;;
+uci-zoo|biomechzoo-zoo)  # every zoo model and both floors at 400 steps (4 x 3200 windows), 3 seeds, in 2
+  # processes side by side (the heavy attention models split between them), then one pass that writes the tables
+  ALL=persistence,constant-velocity,nlinear,dlinear,lstm,gru,focalgatednet-anchored,focalgatednet,focalgatednet-glu-only,focalgatednet-dcf-only,transformer,focalgatednet-anchored-persistence,focalgatednet-anchored-step1,focalgatednet-anchored-slope,informer,autoformer
+  HALF1=persistence,constant-velocity,nlinear,dlinear,lstm,gru,focalgatednet-anchored,focalgatednet-glu-only,transformer,informer
+  HALF2=focalgatednet,focalgatednet-dcf-only,focalgatednet-anchored-persistence,focalgatednet-anchored-step1,focalgatednet-anchored-slope,autoformer
+  if [ "$1" = uci-zoo ]; then
+    set -- --data ../shared/data/real/uci_lowerlimb_1Nmar.txt --format uci_lowerlimb --seeds 0,1,2 \
+      --max-train-windows 3200 --train-stride 1 --eval-stride 1 --out docs/report/accuracy/uci-3200
+  else
+    set -- --data $ZOO --protocol loso --held-out HC030,HC038,HC044 --envelope --seeds 0,1,2 --paired-seeds \
+      --max-train-windows 3200 --eval-stride 5 --out docs/report/accuracy/biomechzoo-3200
+  fi
+  $PY $C --archs $HALF1 "$@" > /dev/null & first=$!
+  $PY $C --archs $HALF2 "$@" > /dev/null
+  wait $first
+  $PY $C --archs $ALL "$@" ;;
+*) echo "usage: $0 synthetic|uci|biomechzoo|uci-zoo|biomechzoo-zoo" >&2; exit 2 ;;
 esac
