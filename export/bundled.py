@@ -1,6 +1,8 @@
 """The bundled default model `models/focalgatednet/1/`: one fixed recipe, rebuilt bit-for-bit.
 
-FocalGatedNet's compact preset on the fixed-seed synthetic benchmark (the paper's 40 channels in
+`focalgatednet-anchored` (FocalGatedNet's compact preset as a correction over a learned blend of
+persistence and constant velocity: training/models/anchored.py, the variant that won issue 10's
+comparison, docs/report/accuracy.md) on the fixed-seed synthetic benchmark (the paper's 40 channels in
 schema order, 128 samples in, 100 steps of the 1 kHz knee angle out), trained by the paper's protocol
 with the training budget reduced to minutes on 2 CPU cores, then exported fp32 + int8. Everything that
 could vary between runs is pinned: the data seed, the training seed, and torch's thread count (float
@@ -16,7 +18,8 @@ from pathlib import Path
 
 @dataclass(frozen=True)
 class Recipe:
-    arch: str = "focalgatednet"
+    name: str = "focalgatednet"  # what the service, tests and clients ask for; the manifest's architecture says which variant
+    arch: str = "focalgatednet-anchored"
     preset: str = "compact"
     data: str = "synthetic"
     subjects: int = 2
@@ -61,7 +64,7 @@ def build_bundled(out_dir: str | Path, recipe: Recipe = Recipe(), checkpoint_pat
                                  out_checkpoint=checkpoint_path or Path(tmp) / "checkpoint.pt")
     dataset = build_dataset(trials, spec, data, source=data.describe())
     return export_checkpoint(
-        checkpoint, out_dir, windows_from_dataset(dataset), name=recipe.arch, int8_method=recipe.int8_method,
+        checkpoint, out_dir, windows_from_dataset(dataset), name=recipe.name, int8_method=recipe.int8_method,
         recipe={"command": "make model", **asdict(recipe)},
     )
 

@@ -189,3 +189,22 @@ def test_every_zoo_model_exports(arch, dataset, windows, tmp_path):
     assert manifest["parity"]["max_abs_diff_deg"] <= 1e-3
     loaded = ModelRepository(tmp_path).load(arch, variant="int8")
     assert loaded.run(windows.eval_windows[:2]).shape == (2, SPEC.pred_len)
+
+
+def test_bundled_model_is_what_the_default_recipe_builds():
+    """models/focalgatednet/1 is the output of `make model` at this commit: its manifest records the
+    default recipe (the winning variant, served under the name the clients use) and the exact config
+    the zoo builds for that architecture now, so a recipe or model change without a rebuild fails here."""
+    from dataclasses import asdict
+
+    from kneecast.export.bundled import Recipe
+    from kneecast.training.models.config import ModelShape
+
+    manifest = json.loads((ROOT / "models" / "focalgatednet" / "1" / "manifest.json").read_text())
+    recipe = Recipe()
+    assert manifest["recipe"] == {"command": "make model", **asdict(recipe)}
+    assert (manifest["name"], manifest["architecture"]) == ("focalgatednet", "focalgatednet-anchored") == (recipe.name, recipe.arch)
+    assert (manifest["channel_schema"], manifest["seq_len"], manifest["pred_len"]) == ("paper40", 128, 100)
+    spec = WindowSpec(manifest["seq_len"], manifest["label_len"], manifest["pred_len"])
+    shape = ModelShape(spec, n_channels=len(manifest["channels"]), target_index=manifest["config"]["target_index"])
+    assert manifest["config"] == json.loads(json.dumps(asdict(build(recipe.arch, shape, preset=recipe.preset).config)))

@@ -98,7 +98,7 @@ def test_correction_ramps_from_zero_at_the_present():
 
 
 @pytest.mark.parametrize("name", ["focalgatednet-anchored-step1", "focalgatednet-anchored-slope"])
-def test_exact_first_step_leaves_step_one_at_the_anchor(name):
+def test_ramp_from_step_one_leaves_step_one_at_the_anchor(name):
     """Whatever the correction learned, step 1 is the anchor alone (constant velocity for step1, persistence
     plus the learned slope for slope) and step 2 on is corrected."""
     model = tiny(name).eval()
@@ -116,6 +116,6 @@ def test_exact_first_step_leaves_step_one_at_the_anchor(name):
         torch.testing.assert_close(out[:, 0], (held + 0.2 * (velocity - held))[:, 0], atol=1e-5, rtol=1e-5)
 
 
-def test_exact_first_step_needs_a_ramp():
-    with pytest.raises(ValueError, match="exact_first_step needs a ramp over at least 2 steps"):
+def test_ramp_from_step_one_needs_two_steps():
+    with pytest.raises(ValueError, match="a ramp from step 1 needs at least 2 steps"):
         tiny("focalgatednet-anchored-step1", ramp_steps=1)

@@ -22,6 +22,7 @@ The core is the paper's model, unchanged (docs/FIDELITY.md), with the same DCF/G
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import torch
 from torch import nn
@@ -41,7 +42,7 @@ class AnchoredConfig(FocalGatedNetConfig):
     anchor: str = "blend"  # the floor the correction is added to: see ANCHORS and AnchoredFocalGatedNet
     fit_len: int = 10  # constant velocity: samples its slope is fitted on
     ramp_steps: int | None = None  # scale the correction at step h by min(1, h / ramp_steps); None: pred_len; 0: none
-    exact_first_step: bool = False  # ramp from step 1 instead: min(1, (h - 1) / (ramp_steps - 1)), step 1 IS the anchor
+    ramp_origin: ClassVar[int] = 0  # the step whose correction is zero: ramp_h = min(1, (h - origin) / (ramp_steps - origin))
 
     def __post_init__(self):
         super().__post_init__()
@@ -49,10 +50,18 @@ class AnchoredConfig(FocalGatedNetConfig):
             raise ValueError(f"anchor must be one of {', '.join(ANCHORS)}, got {self.anchor!r}")
         if self.ramp_steps is not None and self.ramp_steps < 0:
             raise ValueError(f"ramp_steps must be >= 0, got {self.ramp_steps}")
-        if self.exact_first_step and (self.pred_len if self.ramp_steps is None else self.ramp_steps) < 2:
-            raise ValueError("exact_first_step needs a ramp over at least 2 steps (ramp_steps >= 2, or pred_len >= 2)")
+        if self.ramp_origin and (self.pred_len if self.ramp_steps is None else self.ramp_steps) < 2:
+            raise ValueError("a ramp from step 1 needs at least 2 steps (ramp_steps >= 2, or pred_len >= 2)")
         if not 2 <= self.fit_len <= self.seq_len:
             raise ValueError(f"fit_len must be in 2..seq_len ({self.seq_len}), got {self.fit_len}")
+
+
+@dataclass(frozen=True)
+class FirstStepAnchoredConfig(AnchoredConfig):
+    """The ramp starts at step 1: the 1-step forecast is the anchor alone, whatever the training did.
+    A subclass, not a field, so the served variant's config (and its bundled manifest) is unchanged."""
+
+    ramp_origin: ClassVar[int] = 1
 
 
 class AnchoredFocalGatedNet(nn.Module):
@@ -82,12 +91,8 @@ class AnchoredFocalGatedNet(nn.Module):
         self.register_buffer("target_mask", target, persistent=False)  # [C] one-hot of the knee
         steps = torch.arange(1, c.pred_len + 1, dtype=torch.float32)
         ramp_steps = c.pred_len if c.ramp_steps is None else c.ramp_steps
-        if not ramp_steps:
-            ramp = torch.ones(c.pred_len)
-        elif c.exact_first_step:
-            ramp = ((steps - 1) / (ramp_steps - 1)).clamp(max=1.0)
-        else:
-            ramp = (steps / ramp_steps).clamp(max=1.0)
+        origin = c.ramp_origin
+        ramp = ((steps - origin) / (ramp_steps - origin)).clamp(max=1.0) if ramp_steps else torch.ones(c.pred_len)
         self.register_buffer("ramp", ramp, persistent=False)  # [pred_len]
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # [B, seq_len, C] -> [B, pred_len]
@@ -108,8 +113,8 @@ class AnchoredFocalGatedNet(nn.Module):
         return held + weight * (self.velocity(x) - held)
 
 
-def _build(shape: ModelShape, preset: str, overrides: dict, **switches) -> AnchoredFocalGatedNet:
-    return AnchoredFocalGatedNet(make_config(AnchoredConfig, shape, PRESETS, preset, {**switches, **overrides}))
+def _build(shape: ModelShape, preset: str, overrides: dict, config=AnchoredConfig, **switches) -> AnchoredFocalGatedNet:
+    return AnchoredFocalGatedNet(make_config(config, shape, PRESETS, preset, {**switches, **overrides}))
 
 
 def build_anchored(shape: ModelShape, preset: str = "compact", **overrides) -> AnchoredFocalGatedNet:
@@ -119,12 +124,12 @@ def build_anchored(shape: ModelShape, preset: str = "compact", **overrides) -> A
 
 def build_anchored_step1(shape: ModelShape, preset: str = "compact", **overrides) -> AnchoredFocalGatedNet:
     """As `build_anchored`, with the ramp starting at step 1: the 1-step forecast is exactly constant velocity."""
-    return _build(shape, preset, overrides, dcf=True, glu=True, anchor="blend", exact_first_step=True)
+    return _build(shape, preset, overrides, dcf=True, glu=True, anchor="blend", config=FirstStepAnchoredConfig)
 
 
 def build_anchored_slope(shape: ModelShape, preset: str = "compact", **overrides) -> AnchoredFocalGatedNet:
     """Persistence plus a learned per-step slope (starting at 0), the correction ramped from step 1."""
-    return _build(shape, preset, overrides, dcf=True, glu=True, anchor="slope", exact_first_step=True)
+    return _build(shape, preset, overrides, dcf=True, glu=True, anchor="slope", config=FirstStepAnchoredConfig)
 
 
 def build_anchored_persistence(shape: ModelShape, preset: str = "compact", **overrides) -> AnchoredFocalGatedNet:

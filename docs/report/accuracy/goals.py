@@ -11,28 +11,30 @@ from __future__ import annotations
 import argparse
 import json
 
-VARIANT, FLOORS = "focalgatednet-anchored", ("persistence", "constant-velocity")
+FLOORS = ("persistence", "constant-velocity")
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("summary")
+    p.add_argument("--variant", default="focalgatednet-anchored", help="the model checked (default: the served one)")
     p.add_argument("--extra", help="a kneecast experiment results.json whose other models join the comparison")
     args = p.parse_args()
+    variant = args.variant
     summary = json.load(open(args.summary))["summary"]
     rows = {a: {h: (v["mae"], max(v["mae_seed_std"], v["mae_fold_std"])) for h, v in s.items()} for a, s in summary.items()}
     if args.extra:
         for arch, result in json.load(open(args.extra))["models"].items():
             if arch not in rows:
                 rows[arch] = {h: (m["mae"], 0.0) for h, m in result["metrics"]["at"].items()}
-    horizons = list(rows[VARIANT])
+    horizons = list(rows[variant])
     print("| | " + " | ".join(f"{h} ms" for h in horizons) + " |")
     print("|---|" + "---:|" * len(horizons))
     floor_line, best_line = [], []
     for h in horizons:
-        mine, spread = rows[VARIANT][h]
+        mine, spread = rows[variant][h]
         floor = min(rows[f][h][0] for f in FLOORS)
-        others = {a: r[h] for a, r in rows.items() if a != VARIANT and a not in FLOORS and h in r}
+        others = {a: r[h] for a, r in rows.items() if a != variant and a not in FLOORS and h in r}
         best_arch = min(others, key=lambda a: others[a][0])
         best, best_spread = others[best_arch]
         floor_line.append(f"{mine:.3f} vs {floor:.3f} {'ok' if mine <= floor else 'WORSE'}")
