@@ -91,6 +91,7 @@ def table(summary: dict, metric: str = "mae") -> str:
     head = "| Model | " + " | ".join(f"{h} ms" for h in TABLE_HORIZONS) + " |"
     lines = [head, "|---|" + "---:|" * len(TABLE_HORIZONS)]
     best = {h: min(s[str(h)][metric] for s in summary.values()) for h in TABLE_HORIZONS}
+    most = max(s[str(TABLE_HORIZONS[0])]["n"] for s in summary.values())
     for arch, s in summary.items():
         cells = []
         for h in TABLE_HORIZONS:
@@ -99,8 +100,45 @@ def table(summary: dict, metric: str = "mae") -> str:
             if metric == "mae" and v["n"] > 1 and (v["mae_seed_std"] > 0 or v["mae_fold_std"] > 0):
                 cell += f" ±{max(v['mae_seed_std'], v['mae_fold_std']):.3f}"
             cells.append(f"**{cell}**" if v[metric] == best[h] else cell)
-        lines.append(f"| {arch}{' (floor)' if arch in FLOORS else ''} | " + " | ".join(cells) + " |")
+        runs = s[str(TABLE_HORIZONS[0])]["n"]
+        fewer = f" ({runs} of {most} runs)" if arch not in FLOORS and runs < most else ""  # a partial row says so
+        lines.append(f"| {arch}{' (floor)' if arch in FLOORS else ''}{fewer} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+def train_all(args, out: Path, archs: list[str], folds: list, seeds: list[int]) -> tuple[list[dict], list[dict]]:
+    """Every (fold, arch, seed) run, resumed from `out/runs/` where stored; also each fold's data summary."""
+    base = DataConfig(data=(args.data,), format=args.format, train_stride=args.train_stride, eval_stride=args.eval_stride)
+    trials = load(base, args.envelope)
+    runs, summaries = [], []
+    for i, fold in enumerate(folds):
+        data = replace(base, protocol=args.protocol, subject=fold)
+        dataset = build_dataset(trials, WindowSpec(128, 64, 100), data, source=args.data)
+        summaries.append(dataset.summary)
+        print(f"fold {fold}: {dataset.summary['windows']}", flush=True)
+        for arch in archs:
+            for seed in run_seeds(arch, i, seeds, args.paired_seeds):
+                result = run_one(arch, dataset, args, seed, out / "runs" / f"{fold or 'paper'}-{arch}-{seed}.json")
+                runs.append(result | {"fold": fold or "paper"})
+    return runs, summaries
+
+
+def run_seeds(arch: str, fold_index: int, seeds: list[int], paired: bool) -> list[int]:
+    if arch in FLOORS:
+        return [0]
+    return [seeds[fold_index % len(seeds)]] if paired else seeds
+
+
+def stored_runs(out: Path, archs: list[str], folds: list, seeds: list[int], paired: bool) -> list[dict]:
+    """The runs already in `out/runs/` (no data loaded, nothing trained): the tables of what has run so far."""
+    runs = []
+    for i, fold in enumerate(folds):
+        for arch in archs:
+            for seed in run_seeds(arch, i, seeds, paired):
+                path = out / "runs" / f"{fold or 'paper'}-{arch}-{seed}.json"
+                if path.exists():
+                    runs.append(json.loads(path.read_text()) | {"fold": fold or "paper"})
+    return runs
 
 
 def main() -> None:
@@ -123,31 +161,26 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--override", action="append", default=[], type=lambda kv: (kv.split("=")[0], json.loads(kv.split("=")[1])),
                    help="model config field=JSON value for the learned models, e.g. ramp=false (repeatable)")
+    p.add_argument("--tables-only", action="store_true", help="train nothing: the tables of the runs stored in --out")
     p.add_argument("--out", required=True)
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     out = Path(args.out)
     started = time.perf_counter()
-    base = DataConfig(data=(args.data,), format=args.format, train_stride=args.train_stride, eval_stride=args.eval_stride)
-    trials = load(base, args.envelope)
     archs, seeds = args.archs.split(","), [int(s) for s in args.seeds.split(",")]
     folds = args.held_out.split(",") if args.protocol == "loso" else [None]
-    runs, summaries = [], []
-    for i, fold in enumerate(folds):
-        data = replace(base, protocol=args.protocol, subject=fold)
-        dataset = build_dataset(trials, WindowSpec(128, 64, 100), data, source=args.data)
-        summaries.append(dataset.summary)
-        print(f"fold {fold}: {dataset.summary['windows']}", flush=True)
-        for arch in archs:
-            fold_seeds = [seeds[i % len(seeds)]] if args.paired_seeds else seeds
-            for seed in ([0] if arch in FLOORS else fold_seeds):
-                result = run_one(arch, dataset, args, seed, out / "runs" / f"{fold or 'paper'}-{arch}-{seed}.json")
-                runs.append(result | {"fold": fold or "paper"})
+    if args.tables_only:
+        previous = out / "summary.json"  # keep the data summaries a training invocation wrote
+        runs = stored_runs(out, archs, folds, seeds, args.paired_seeds)
+        summaries = json.loads(previous.read_text())["data"] if previous.exists() else []
+        archs = [a for a in archs if any(r["arch"] == a for r in runs)]
+    else:
+        runs, summaries = train_all(args, out, archs, folds, seeds)
     summary = summarise(runs, archs)
     cpu = [r["cpu_seconds"] for r in runs if "cpu_seconds" in r]
     (out / "summary.json").write_text(json.dumps({"args": vars(args), "data": summaries, "summary": summary}, indent=1))
     spread = "seeds" if args.protocol == "paper" else "seeds or held-out subjects, whichever is larger"
-    report = [f"# {args.data}, protocol {args.protocol}" + (f" (held out: {args.held_out})" if fold else ""), "",
+    report = [f"# {args.data}, protocol {args.protocol}" + (f" (held out: {args.held_out})" if args.protocol == "loso" else ""), "",
               f"Seeds {args.seeds}; {args.epochs} epochs x {args.max_train_windows} windows, lr {args.lr} halved per epoch; "
               f"train stride {args.train_stride}, eval stride {args.eval_stride}, {args.test_windows} test windows"
               f"{'; EMG envelope' if args.envelope else ''}. Generated by `compare.py` in "
