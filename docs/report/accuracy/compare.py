@@ -50,16 +50,19 @@ def run_one(arch, dataset, args, seed, path: Path) -> dict:
         return json.loads(path.read_text())
     overrides = {} if arch in FLOORS else dict(args.override)
     config = TrainConfig(epochs=args.epochs, lr=args.lr, seed=seed, max_train_windows=args.max_train_windows,
-                         max_val_windows=512, progress=False, overrides=overrides)
-    started = time.perf_counter()
+                         max_val_windows=512, progress=False, overrides=overrides,
+                         keep_untrained=args.keep_untrained)
+    started, cpu_started = time.perf_counter(), time.process_time()
     model, log = fit(arch, dataset, "compact", config)
     metrics, _, _ = evaluate(model, dataset, "test", horizons_ms=HORIZONS, limit=args.test_windows)
-    result = {"arch": arch, "seed": seed, "seconds": time.perf_counter() - started, "at": metrics["at"],
+    # wall-clock depends on the other jobs on the cores; CPU time is what the run would take on an idle core
+    result = {"arch": arch, "seed": seed, "seconds": time.perf_counter() - started,
+              "cpu_seconds": time.process_time() - cpu_started, "at": metrics["at"],
               "val_loss": log["best_val_loss"], "epochs": log["runs"][0]["epochs"]}
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(result))
     a = result["at"]
-    print(f"  {arch} seed {seed}: {result['seconds']:.0f} s, MAE at 1/20/60/100: "
+    print(f"  {arch} seed {seed}: {result['seconds']:.0f} s ({result['cpu_seconds']:.0f} s CPU), MAE at 1/20/60/100: "
           + " / ".join(f"{a[h]['mae']:.3f}" for h in ("1", "20", "60", "100")), flush=True)
     return result
 
@@ -88,6 +91,7 @@ def table(summary: dict, metric: str = "mae") -> str:
     head = "| Model | " + " | ".join(f"{h} ms" for h in TABLE_HORIZONS) + " |"
     lines = [head, "|---|" + "---:|" * len(TABLE_HORIZONS)]
     best = {h: min(s[str(h)][metric] for s in summary.values()) for h in TABLE_HORIZONS}
+    most = max(s[str(TABLE_HORIZONS[0])]["n"] for s in summary.values())
     for arch, s in summary.items():
         cells = []
         for h in TABLE_HORIZONS:
@@ -96,8 +100,45 @@ def table(summary: dict, metric: str = "mae") -> str:
             if metric == "mae" and v["n"] > 1 and (v["mae_seed_std"] > 0 or v["mae_fold_std"] > 0):
                 cell += f" ±{max(v['mae_seed_std'], v['mae_fold_std']):.3f}"
             cells.append(f"**{cell}**" if v[metric] == best[h] else cell)
-        lines.append(f"| {arch}{' (floor)' if arch in FLOORS else ''} | " + " | ".join(cells) + " |")
+        runs = s[str(TABLE_HORIZONS[0])]["n"]
+        fewer = f" ({runs} of {most} runs)" if arch not in FLOORS and runs < most else ""  # a partial row says so
+        lines.append(f"| {arch}{' (floor)' if arch in FLOORS else ''}{fewer} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+def train_all(args, out: Path, archs: list[str], folds: list, seeds: list[int]) -> tuple[list[dict], list[dict]]:
+    """Every (fold, arch, seed) run, resumed from `out/runs/` where stored; also each fold's data summary."""
+    base = DataConfig(data=(args.data,), format=args.format, train_stride=args.train_stride, eval_stride=args.eval_stride)
+    trials = load(base, args.envelope)
+    runs, summaries = [], []
+    for i, fold in enumerate(folds):
+        data = replace(base, protocol=args.protocol, subject=fold)
+        dataset = build_dataset(trials, WindowSpec(128, 64, 100), data, source=args.data)
+        summaries.append(dataset.summary)
+        print(f"fold {fold}: {dataset.summary['windows']}", flush=True)
+        for arch in archs:
+            for seed in run_seeds(arch, i, seeds, args.paired_seeds):
+                result = run_one(arch, dataset, args, seed, out / "runs" / f"{fold or 'paper'}-{arch}-{seed}.json")
+                runs.append(result | {"fold": fold or "paper"})
+    return runs, summaries
+
+
+def run_seeds(arch: str, fold_index: int, seeds: list[int], paired: bool) -> list[int]:
+    if arch in FLOORS:
+        return [0]
+    return [seeds[fold_index % len(seeds)]] if paired else seeds
+
+
+def stored_runs(out: Path, archs: list[str], folds: list, seeds: list[int], paired: bool) -> list[dict]:
+    """The runs already in `out/runs/` (no data loaded, nothing trained): the tables of what has run so far."""
+    runs = []
+    for i, fold in enumerate(folds):
+        for arch in archs:
+            for seed in run_seeds(arch, i, seeds, paired):
+                path = out / "runs" / f"{fold or 'paper'}-{arch}-{seed}.json"
+                if path.exists():
+                    runs.append(json.loads(path.read_text()) | {"fold": fold or "paper"})
+    return runs
 
 
 def main() -> None:
@@ -116,37 +157,36 @@ def main() -> None:
     p.add_argument("--eval-stride", type=int, default=25)
     p.add_argument("--test-windows", type=int, default=2000)
     p.add_argument("--envelope", action="store_true", help="EMG band-pass, rectify, low-pass first (gait/transforms.py)")
+    p.add_argument("--keep-untrained", action="store_true", help="model selection includes epoch 0 (the untrained model)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--override", action="append", default=[], type=lambda kv: (kv.split("=")[0], json.loads(kv.split("=")[1])),
                    help="model config field=JSON value for the learned models, e.g. ramp=false (repeatable)")
+    p.add_argument("--tables-only", action="store_true", help="train nothing: the tables of the runs stored in --out")
     p.add_argument("--out", required=True)
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     out = Path(args.out)
     started = time.perf_counter()
-    base = DataConfig(data=(args.data,), format=args.format, train_stride=args.train_stride, eval_stride=args.eval_stride)
-    trials = load(base, args.envelope)
     archs, seeds = args.archs.split(","), [int(s) for s in args.seeds.split(",")]
     folds = args.held_out.split(",") if args.protocol == "loso" else [None]
-    runs, summaries = [], []
-    for i, fold in enumerate(folds):
-        data = replace(base, protocol=args.protocol, subject=fold)
-        dataset = build_dataset(trials, WindowSpec(128, 64, 100), data, source=args.data)
-        summaries.append(dataset.summary)
-        print(f"fold {fold}: {dataset.summary['windows']}", flush=True)
-        for arch in archs:
-            fold_seeds = [seeds[i % len(seeds)]] if args.paired_seeds else seeds
-            for seed in ([0] if arch in FLOORS else fold_seeds):
-                result = run_one(arch, dataset, args, seed, out / "runs" / f"{fold or 'paper'}-{arch}-{seed}.json")
-                runs.append(result | {"fold": fold or "paper"})
+    if args.tables_only:
+        previous = out / "summary.json"  # keep the data summaries a training invocation wrote
+        runs = stored_runs(out, archs, folds, seeds, args.paired_seeds)
+        summaries = json.loads(previous.read_text())["data"] if previous.exists() else []
+        archs = [a for a in archs if any(r["arch"] == a for r in runs)]
+    else:
+        runs, summaries = train_all(args, out, archs, folds, seeds)
     summary = summarise(runs, archs)
+    cpu = [r["cpu_seconds"] for r in runs if "cpu_seconds" in r]
     (out / "summary.json").write_text(json.dumps({"args": vars(args), "data": summaries, "summary": summary}, indent=1))
     spread = "seeds" if args.protocol == "paper" else "seeds or held-out subjects, whichever is larger"
-    report = [f"# {args.data}, protocol {args.protocol}" + (f" (held out: {args.held_out})" if fold else ""), "",
+    report = [f"# {args.data}, protocol {args.protocol}" + (f" (held out: {args.held_out})" if args.protocol == "loso" else ""), "",
               f"Seeds {args.seeds}; {args.epochs} epochs x {args.max_train_windows} windows, lr {args.lr} halved per epoch; "
               f"train stride {args.train_stride}, eval stride {args.eval_stride}, {args.test_windows} test windows"
               f"{'; EMG envelope' if args.envelope else ''}. Generated by `compare.py` in "
-              f"{(time.perf_counter() - started) / 60:.1f} min (this invocation).", "",
+              f"{(time.perf_counter() - started) / 60:.1f} min (this invocation); the {len(runs)} runs took "
+              f"{sum(r['seconds'] for r in runs) / 60:.1f} min of wall-clock one after another"
+              + (f", {sum(cpu) / 60:.1f} min of CPU ({len(cpu)} runs timed)" if cpu else "") + ".", "",
               f"## MAE (deg) at step h, mean ± std across {spread}", "", table(summary), "",
               "## RMSE (deg) at step h", "", table(summary, "rmse"), ""]
     (out / "report.md").write_text("\n".join(report))
