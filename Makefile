@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 HOST ?= 127.0.0.1
 PORT ?= 8000
 
-.PHONY: serve test chromium model experiment bench loadtest clean
+.PHONY: serve test chromium haproxy model experiment bench loadtest clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -24,7 +24,7 @@ $(VENV)/.dev-installed: pyproject.toml setup.py | $(BIN)/python
 serve: $(VENV)/.serve-installed
 	$(BIN)/kneecast serve --host $(HOST) --port $(PORT)
 
-test: $(VENV)/.dev-installed chromium
+test: $(VENV)/.dev-installed chromium haproxy
 	$(BIN)/python -m pytest
 
 # Headless Chromium for tests/test_ui.py (Debian package; needs root). Without it that test skips, saying why.
@@ -32,6 +32,12 @@ chromium:
 	@command -v chromium >/dev/null || { [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null \
 		&& DEBIAN_FRONTEND=noninteractive apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium; } \
 		|| echo "chromium not installed (needs root and apt-get): tests/test_ui.py's browser test will skip"
+
+# HAProxy for the multi-replica run (`kneecast loadtest --replicas`, tests/test_replicas.py; Debian package, needs root).
+haproxy:
+	@command -v haproxy >/dev/null || { [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null \
+		&& DEBIAN_FRONTEND=noninteractive apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq haproxy; } \
+		|| echo "haproxy not installed (needs root and apt-get): tests/test_replicas.py will skip"
 
 # Rebuild the bundled default model bit-for-bit (see docs/models.md, "The bundled model").
 model: $(VENV)/.dev-installed

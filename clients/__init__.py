@@ -9,6 +9,7 @@ import importlib
 _EXPORTS = {
     "KneecastError": "kneecast.clients.stream", "Notice": "kneecast.clients.stream", "Prediction": "kneecast.clients.stream",
     "Ready": "kneecast.clients.stream", "StreamClient": "kneecast.clients.stream",
+    "Backoff": "kneecast.clients.stream", "Reconnected": "kneecast.clients.stream", "ReconnectingStream": "kneecast.clients.stream",
     "PredictResult": "kneecast.clients.http", "predict": "kneecast.clients.http",
 }
 __all__ = sorted(_EXPORTS)

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import random
 import time
 from dataclasses import dataclass, field
 from typing import Any, Sequence
@@ -257,6 +258,8 @@ class StreamClient:
             return closing
         except (ConnectionClosed, asyncio.TimeoutError):
             pass
+        except RuntimeError:  # websockets' ConcurrencyError: another task is reading; it will see the message
+            pass
         return self._closed_error(error)
 
     def _closed_error(self, error: ConnectionClosed) -> KneecastError:
@@ -264,3 +267,250 @@ class StreamClient:
         reason = error.rcvd.reason if error.rcvd is not None else "no close frame"
         return KneecastError("connection_closed", f"server closed the session (code {code}): {reason}",
                              close_code=code)
+
+
+# Codes after which a new session on the same URL (another replica behind a balancer, or the same
+# server restarted) can succeed; unauthorized and message_too_large would only fail again.
+RECONNECT_CODES = frozenset({"connection_closed", "connection_failed", "shutting_down", "too_many_sessions",
+                             "idle_timeout", "internal_error"})
+PERMANENT_CLOSE_CODES = (1008, 1009)  # policy violation (token), message too big
+
+
+def worth_reconnecting(error: KneecastError) -> bool:
+    return error.code in RECONNECT_CODES and error.close_code not in PERMANENT_CLOSE_CODES
+
+
+@dataclass(frozen=True)
+class Backoff:
+    """Reconnect delays: the first try at once, then `initial_s` doubling up to `max_s`, each with
+    jitter (half to all of it) so that the clients of one crashed server do not return in lockstep;
+    give up `give_up_s` after the connection was lost."""
+
+    initial_s: float = 0.05
+    max_s: float = 2.0
+    give_up_s: float = 60.0
+
+    def delays(self):
+        yield 0.0
+        delay = self.initial_s
+        while True:
+            yield random.uniform(0.5, 1.0) * delay
+            delay = min(2 * delay, self.max_s)
+
+
+@dataclass(frozen=True)
+class Reconnected:
+    """`ReconnectingStream.recv()` returns this once a lost session has been replaced: the new
+    session's `ready`, the frames replayed into it (first seq and count), the connection attempts
+    it took and how long the stream was down (loss noticed -> replay sent), in seconds."""
+
+    ready: Ready
+    error: str  # what ended the previous session, as a KneecastError message
+    attempts: int
+    down_s: float
+    replayed_from: int | None
+    replayed_frames: int
+
+
+class FrameHistory:
+    """The last frames sent, as one contiguous block, so a new session can be given a full window.
+
+    Mirrors the server's buffer rules (PROTOCOL.md 1.4): a short gap is held (the last frame
+    repeated), a long one restarts the history, late frames are not kept."""
+
+    def __init__(self, keep: int, max_gap_frames: int):
+        self.keep, self.max_gap_frames = keep, max_gap_frames
+        self.first_seq: int | None = None  # seq of frames[0]
+        self.frames: np.ndarray | None = None  # [n, C]
+
+    @property
+    def next_seq(self) -> int | None:
+        return None if self.first_seq is None else self.first_seq + len(self.frames)
+
+    def add(self, seq: int, frames: np.ndarray) -> None:
+        expected = self.next_seq
+        if expected is None or seq - expected > self.max_gap_frames:
+            self.first_seq, self.frames = seq, frames[-self.keep:].copy()
+            self.first_seq = seq + len(frames) - len(self.frames)
+            return
+        if seq < expected:  # late or duplicate: the server keeps only what is new
+            frames = frames[expected - seq:]
+            if len(frames) == 0:
+                return
+        elif seq > expected:
+            frames = np.concatenate([np.repeat(self.frames[-1:], seq - expected, axis=0), frames])
+        joined = np.concatenate([self.frames, frames])
+        self.first_seq += len(joined) - min(len(joined), self.keep)
+        self.frames = joined[-self.keep:]
+
+    def since(self, seq: int) -> np.ndarray:
+        """Frames from `seq` on (those the history still holds)."""
+        return self.frames[max(0, seq - self.first_seq):]
+
+
+class ReconnectingStream:
+    """A streaming session that outlives its connection (docs/PROTOCOL.md 1.8).
+
+        stream = ReconnectingStream(url, encoding="binary", horizons_ms=[20, 60])
+        await stream.start()
+        await stream.send_frames(frames)    # never blocks on an outage: frames go to the history
+        message = await stream.recv()       # Prediction, Notice or Reconnected
+
+    When the connection is lost (a crash, a restart, shutdown's `shutting_down` + 1001, a full
+    server's `too_many_sessions`), it connects again with `backoff`, sends the same `start`, and
+    replays the last seq_len frames with their own seq numbers, chosen so that the replayed window
+    ends on the old session's stride phase: the new session's first forecast is the next one the
+    old session would have made, at once, without warming. Frames sent during the outage are kept
+    (the last seq_len + stride of them) and are in the replay. Predictions whose seq was already
+    delivered (the old session forecast a window just before it died) are not returned twice.
+    """
+
+    def __init__(self, url: str, *, token: str | None = None, backoff: Backoff = Backoff(),
+                 open_timeout: float = 5.0, **start_options: Any):
+        self.url, self.token, self.backoff, self.open_timeout = url, token, backoff, open_timeout
+        self.start_options = start_options
+        self.client: StreamClient | None = None  # None while reconnecting
+        self.ready: Ready | None = None
+        self.history: FrameHistory | None = None
+        self.next_seq = 0
+        self.phase_seq: int | None = None  # seq of the first window of the stream: windows end at phase + j*stride
+        self.last_prediction_seq = -1
+        self.reconnects = 0
+        self._reconnecting: asyncio.Task | None = None
+        self._closed = False
+
+    async def start(self) -> Ready:
+        self.client, self.ready = await self._open()
+        self.history = FrameHistory(self.ready.seq_len + self.ready.stride, self.ready.limits["max_gap_frames"])
+        return self.ready
+
+    async def _open(self) -> tuple[StreamClient, Ready]:
+        client = StreamClient(self.url, token=self.token, open_timeout=self.open_timeout)
+        try:
+            await client.connect()
+            return client, await client.start(**self.start_options)
+        except StopAsyncIteration:  # closed normally (1001) before `ready`: a server going away
+            await quiet_close(client)
+            raise KneecastError("connection_closed", "server closed the session before ready", close_code=1001) from None
+        except BaseException:
+            await quiet_close(client)
+            raise
+
+    async def send_frames(self, frames: np.ndarray, seq: int | None = None) -> int:
+        """Send frames [n, C] in the session's encoding, or keep them for the replay while the
+        connection is down; returns their first seq."""
+        frames = np.asarray(frames, dtype=np.float32)
+        if frames.ndim == 1:
+            frames = frames[None, :]
+        first = self.next_seq if seq is None else int(seq)
+        self.next_seq = first + len(frames)
+        if self.phase_seq is None:
+            self.phase_seq = first + self.ready.seq_len - 1
+        self.history.add(first, frames)
+        if self.client is not None:
+            try:
+                await self.client.send_frames(frames, seq=first)
+            except KneecastError as error:
+                self._lost(error)
+        return first
+
+    async def recv(self, timeout: float | None = None) -> "Message | Reconnected":
+        """The next message; a lost connection is replaced (and reported as `Reconnected`) rather
+        than raised. Recoverable server errors raise `KneecastError` as with `StreamClient`."""
+        while True:
+            if self._closed:
+                raise StopAsyncIteration
+            if self.client is None:
+                return await self._reconnecting
+            client = self.client
+            try:
+                message = await client.recv(timeout)
+            except StopAsyncIteration:
+                if self._closed:
+                    raise
+                self._lost(KneecastError("connection_closed", "server closed the session (code 1001)", close_code=1001), client)
+                continue
+            except KneecastError as error:
+                if not worth_reconnecting(error):
+                    raise
+                self._lost(error, client)
+                continue
+            if isinstance(message, Prediction):
+                if message.seq <= self.last_prediction_seq:
+                    continue  # the old session already delivered this window
+                self.last_prediction_seq = message.seq
+            return message
+
+    def _lost(self, error: KneecastError, client: StreamClient | None = None) -> None:
+        if not worth_reconnecting(error):
+            raise error
+        if self._reconnecting is None or self._reconnecting.done():
+            if client is not None and client is not self.client:
+                return  # a late error of a session already replaced
+            self.client = None
+            self._reconnecting = asyncio.create_task(self._reconnect(error))
+
+    async def _reconnect(self, cause: KneecastError) -> Reconnected:
+        lost_at = time.perf_counter()
+        old, self.client = self.client, None
+        if old is not None:
+            await quiet_close(old)
+        attempts = 0
+        for delay in self.backoff.delays():
+            if time.perf_counter() + delay - lost_at > self.backoff.give_up_s:
+                raise KneecastError("reconnect_failed", f"no new session on {self.url} within {self.backoff.give_up_s:g} s "
+                                                        f"({attempts} attempts) after: {cause.message}")
+            await asyncio.sleep(delay)
+            attempts += 1
+            try:
+                client, ready = await self._open()
+            except KneecastError as error:
+                if not worth_reconnecting(error):
+                    raise
+                continue
+            try:
+                replayed_from, replayed = await self._replay(client)
+            except KneecastError as error:
+                await quiet_close(client)
+                if not worth_reconnecting(error):
+                    raise
+                continue
+            self.client, self.ready = client, ready  # no await since the replay's last send: nothing missed
+            self.reconnects += 1
+            return Reconnected(ready, str(cause), attempts, time.perf_counter() - lost_at, replayed_from, replayed)
+        raise AssertionError("unreachable: Backoff.delays() never ends")
+
+    async def _replay(self, client: StreamClient) -> tuple[int | None, int]:
+        """Send the new session the history: seq_len frames ending on a window of the old session's
+        phase, then the rest; again while the caller added frames meanwhile."""
+        history, stride, seq_len = self.history, self.ready.stride, self.ready.seq_len
+        if history.next_seq is None:
+            return None, 0
+        last = history.next_seq - 1
+        window_end = last - (last - self.phase_seq) % stride if last >= self.phase_seq else last
+        first = max(history.first_seq, window_end - seq_len + 1)
+        replayed_from, sent_to = first, first
+        while sent_to < history.next_seq:
+            sent_to = max(sent_to, history.first_seq)  # the caller's own long gap restarted the history
+            frames = history.since(sent_to)
+            end = window_end + 1 if sent_to < window_end + 1 else sent_to + len(frames)
+            await client.send_frames(frames[:end - sent_to], seq=sent_to)
+            sent_to = end
+        return replayed_from, sent_to - replayed_from
+
+    async def close(self) -> None:
+        self._closed = True
+        if self._reconnecting is not None and not self._reconnecting.done():
+            self._reconnecting.cancel()
+            await asyncio.gather(self._reconnecting, return_exceptions=True)
+        if self.client is not None:
+            await self.client.close()
+            self.client = None
+
+
+async def quiet_close(client: StreamClient, timeout: float = 1.0) -> None:
+    """Close a connection that may already be dead, without waiting long for its closing handshake."""
+    try:
+        await asyncio.wait_for(client.close(), timeout)
+    except (asyncio.TimeoutError, ConnectionClosed, OSError):
+        pass
