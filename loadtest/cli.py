@@ -46,6 +46,18 @@ def register(subparsers) -> None:
     load.add_argument("--observer-cost", type=int, metavar="N",
                       help="one session's p99 without and with N read-only observers, --rounds interleaved (its own server)")
     load.add_argument("--rounds", type=int, default=3, help="--observer-cost: rounds of (0, N) observers (default 3)")
+    load.add_argument("--chaos", action="store_true",
+                      help="the healthy load as measured here, plus a hostile mix (--mix) for --duration s, after a "
+                           "--baseline-duration run of the healthy load alone; server RSS, fds and readiness sampled (chaos.*)")
+    load.add_argument("--mix", help="--chaos: ACTOR=COUNT,... of slow_reader, disconnect, garbage, oversize, nan, "
+                                    "session_flood, half_open (default: 2,2,1,1,1,1,4 of them)")
+    load.add_argument("--baseline-duration", type=float, default=30.0,
+                      help="--chaos: seconds of the healthy load alone first, for the p99 ratio (0: none; default 30)")
+    load.add_argument("--sample-interval", type=float, default=1.0, help="--chaos: seconds between server samples (default 1)")
+    load.add_argument("--replicas", type=int, metavar="N",
+                      help="N `kneecast serve` replicas behind HAProxy (`make haproxy`); --kill-at s into the run one "
+                           "replica is killed with SIGKILL and its clients reconnect (replicas.*)")
+    load.add_argument("--kill-at", type=float, help="--replicas: seconds into the run to kill a replica (default: half of --duration)")
     load.set_defaults(handler=run_loadtest)
 
     bench = subparsers.add_parser(
@@ -101,7 +113,21 @@ def run_loadtest(args: argparse.Namespace) -> int:
                         drain_s=args.drain, token=args.token, aligned=args.aligned)
     if args.url and not args.url.startswith(("ws://", "wss://")):
         raise SystemExit(f"--url must be a ws:// or wss:// URL of /v1/stream, got {args.url!r}")
-    if args.sweep:
+    if args.chaos:
+        from kneecast.loadtest.chaos import chaos, chaos_markdown, parse_mix
+
+        try:
+            mix = parse_mix(args.mix)
+        except ValueError as error:
+            raise SystemExit(f"kneecast loadtest: {error}") from None
+        print(chaos_markdown(chaos(config, args.out, args.url, server_args, mix, args.baseline_duration, args.sample_interval)))
+    elif args.replicas:
+        from kneecast.loadtest.replicas import replicas, replicas_markdown
+
+        if args.url:
+            raise SystemExit("kneecast loadtest: --replicas starts its own replicas and balancer; it takes no --url")
+        print(replicas_markdown(replicas(config, args.replicas, args.out, server_args, args.kill_at)))
+    elif args.sweep:
         print(sweep_markdown(sweep(config, args.out, args.url, server_args, args.budget_ms, args.max_sessions, args.retries)))
     else:
         print(run_markdown(loadtest(config, args.out, args.url, server_args)))

@@ -1,0 +1,418 @@
+"""`kneecast loadtest --chaos`: healthy real-time sessions, measured as `loadtest` measures them,
+while a hostile mix attacks the same server; the server's RSS, open fds and readiness sampled
+throughout (docs/performance.md, "Soak and chaos").
+
+The hostile mix runs in its own process, so its work never delays the healthy sessions' sender
+and skews their latency; the sampler is a thread. Each hostile actor loops until the run ends:
+
+- `slow_reader`: a started session streaming at 1 kHz that reads one message a second;
+- `disconnect`: start, stream 200 frames, drop the TCP connection without a close frame;
+- `garbage`: random bytes, broken JSON, unknown types, wrong-length binary frames;
+- `oversize`: one message over `max_message_bytes` (the server closes with 1009);
+- `nan`: a started session streaming frames with NaN in them;
+- `session_flood`: bursts of 20 sessions opened, started and closed at once;
+- `half_open`: a WebSocket that never sends, never reads, never closes, or a TCP connection that
+  sends half a handshake and stalls.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import json
+import multiprocessing
+import os
+import re
+import struct
+import threading
+import time
+from collections import Counter
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from urllib.parse import urlsplit
+
+import httpx
+import numpy as np
+from websockets.asyncio.client import connect
+from websockets.exceptions import ConnectionClosed, InvalidHandshake
+
+from kneecast.clients.http import http_base
+from kneecast.loadtest import report, server_metrics
+from kneecast.loadtest.load_generator import LoadConfig
+from kneecast.loadtest.stream_load import delivered, measure, stream_frames, target
+
+# The issue's mix: how many of each actor run at once.
+DEFAULT_MIX = {"slow_reader": 2, "disconnect": 2, "garbage": 1, "oversize": 1, "nan": 1, "session_flood": 1, "half_open": 4}
+# The soak's goals (issue 12): what `goals` checks.
+MAX_RSS_GROWTH = 0.05
+MAX_P99_RATIO = 1.5
+MIN_HEALTHY_DELIVERED = 0.995
+# Codes that mean the server itself failed, whoever saw them.
+INTERNAL_CODES = ("internal_error", "inference_failed")
+
+
+def parse_mix(text: str | None) -> dict[str, int]:
+    """"slow_reader=2,nan=1" -> counts (actors not named: 0); None: the default mix."""
+    if not text:
+        return dict(DEFAULT_MIX)
+    mix = {}
+    for part in text.split(","):
+        name, _, count = part.partition("=")
+        name = name.strip()
+        if name not in ACTORS or not count.strip().isdigit():
+            raise ValueError(f"--mix: {part!r} is not ACTOR=COUNT with ACTOR one of {', '.join(ACTORS)}")
+        mix[name] = int(count)
+    return mix
+
+
+# --- the hostile actors (run in the mix's own process) ---------------------------------------------------
+
+
+@dataclasses.dataclass
+class Tally:
+    """What the hostile side saw: server error codes, close codes, connections made and refused."""
+
+    codes: Counter = dataclasses.field(default_factory=Counter)
+    closes: Counter = dataclasses.field(default_factory=Counter)
+    connections: int = 0
+    refused: int = 0
+
+    def message(self, data) -> None:
+        if isinstance(data, str) and data.startswith('{"type":"error"'):
+            self.codes[json.loads(data)["code"]] += 1
+
+    def closed(self, error: ConnectionClosed) -> None:
+        self.closes[str(error.rcvd.code) if error.rcvd else "no close frame"] += 1
+
+
+class Hostile:
+    """Shared by the actors: the URL, the model's shape, a stop time and the tally."""
+
+    def __init__(self, url: str, n_channels: int, max_message_bytes: int, until: float):
+        self.url, self.n_channels, self.max_message_bytes, self.until = url, n_channels, max_message_bytes, until
+        self.tally = Tally()
+        self.rng = np.random.default_rng(0)
+
+    def running(self) -> bool:
+        return time.monotonic() < self.until
+
+    def frames(self, seq: int, n: int = 10, nan: bool = False) -> bytes:
+        data = self.rng.standard_normal((n, self.n_channels)).astype("<f4")
+        if nan:
+            data[self.rng.integers(n), self.rng.integers(self.n_channels)] = np.nan
+        return struct.pack("<QI", seq, n) + data.tobytes()
+
+    async def session(self, **kwargs):
+        self.tally.connections += 1
+        return await connect(self.url, open_timeout=5, compression=None, max_size=None, **kwargs)
+
+    async def started(self, **kwargs):
+        ws = await self.session(**kwargs)
+        await ws.send(json.dumps({"type": "start", "encoding": "binary"}))
+        return ws
+
+    async def forever(self, attack) -> None:
+        """Run one attack after another until the end, counting how each connection ended."""
+        while self.running():
+            try:
+                await attack()
+            except ConnectionClosed as error:
+                self.tally.closed(error)
+            except (OSError, InvalidHandshake, asyncio.TimeoutError):
+                self.tally.refused += 1
+                await asyncio.sleep(0.1)
+
+    async def drain(self, ws, seconds: float) -> None:
+        """Read (and tally) what the server sends for `seconds`."""
+        end = time.monotonic() + seconds
+        while (left := end - time.monotonic()) > 0:
+            try:
+                self.tally.message(await asyncio.wait_for(ws.recv(), left))
+            except asyncio.TimeoutError:
+                return
+
+    async def slow_reader(self) -> None:
+        async with await self.started(max_queue=1) as ws:
+            for k in range(3000):  # 3 s of frames at 1 kHz, one message read per second
+                await ws.send(self.frames(10 * k))
+                if k % 100 == 0:
+                    self.tally.message(await ws.recv())
+                await asyncio.sleep(0.01)
+                if not self.running():
+                    return
+
+    async def disconnect(self) -> None:
+        ws = await self.started()
+        for k in range(20):
+            await ws.send(self.frames(10 * k))
+            await asyncio.sleep(0.01)
+        ws.transport.abort()  # no close frame: the server sees the TCP connection die
+        await asyncio.sleep(0.05)
+
+    async def garbage(self) -> None:
+        async with await self.session() as ws:
+            junk = [os.urandom(int(self.rng.integers(1, 300))), b"\xff" * 11, "{not json", '{"type": "warp"}', "[1, 2]",
+                    '{"type": "frames", "seq": -1, "data": [[1]]}', '{"type": "start", "stride": 0}']
+            for message in junk:
+                await ws.send(message)
+            await ws.send(json.dumps({"type": "start", "encoding": "binary"}))
+            await ws.send(struct.pack("<QI", 0, 10) + b"\0" * 17)  # wrong length for 10 frames
+            await ws.send(self.frames(0)[:-4])
+            await self.drain(ws, 0.3)
+
+    async def oversize(self) -> None:
+        async with await self.started() as ws:
+            await ws.send(b"\0" * int(1.5 * self.max_message_bytes))
+            await self.drain(ws, 2.0)
+
+    async def nan(self) -> None:
+        async with await self.started() as ws:
+            for k in range(200):
+                await ws.send(self.frames(10 * k, nan=True))
+                await asyncio.sleep(0.01)
+            await self.drain(ws, 0.2)
+
+    async def session_flood(self) -> None:
+        async def one():
+            try:
+                async with await self.started() as ws:
+                    await self.drain(ws, 0.05)
+            except ConnectionClosed as error:
+                self.tally.closed(error)
+
+        await asyncio.gather(*(one() for _ in range(20)))
+        await asyncio.sleep(0.5)
+
+    async def half_open(self) -> None:
+        if self.rng.random() < 0.5:
+            ws = await self.session(ping_interval=None)
+            ws.transport.pause_reading()  # never reads, never sends, never closes
+            await asyncio.sleep(min(10.0, max(0.0, self.until - time.monotonic())))
+            ws.transport.abort()
+            return
+        parts = urlsplit(self.url)
+        reader, writer = await asyncio.open_connection(parts.hostname, parts.port)
+        self.tally.connections += 1
+        writer.write(f"GET {parts.path} HTTP/1.1\r\nHost: {parts.netloc}\r\nUpgrade: websocket\r\n".encode())
+        await writer.drain()  # the rest of the handshake never comes
+        try:
+            await asyncio.wait_for(reader.read(), min(10.0, max(0.1, self.until - time.monotonic())))
+        except asyncio.TimeoutError:
+            pass
+        writer.transport.abort()
+
+
+ACTORS = ("slow_reader", "disconnect", "garbage", "oversize", "nan", "session_flood", "half_open")
+
+
+async def hostile_mix(url: str, mix: dict[str, int], seconds: float, n_channels: int, max_message_bytes: int) -> dict:
+    hostile = Hostile(url, n_channels, max_message_bytes, time.monotonic() + seconds)
+    tasks = [hostile.forever(getattr(hostile, name)) for name, count in mix.items() for _ in range(count)]
+    await asyncio.wait_for(asyncio.gather(*tasks), seconds + 30)
+    tally = hostile.tally
+    return {"codes": dict(tally.codes), "closes": dict(tally.closes), "connections": tally.connections, "refused": tally.refused}
+
+
+def run_hostile_mix(*args) -> dict:
+    """Entry point of the mix's process."""
+    return asyncio.run(hostile_mix(*args))
+
+
+# --- sampling the server ----------------------------------------------------------------------------------
+
+
+def process_memory(pid: int) -> tuple[float, int]:
+    """(RSS in MiB, open file descriptors) of a process, from /proc."""
+    with open(f"/proc/{pid}/status") as f:
+        rss_kib = next(int(line.split()[1]) for line in f if line.startswith("VmRSS:"))
+    return rss_kib / 1024.0, len(os.listdir(f"/proc/{pid}/fd"))
+
+
+class Sampler(threading.Thread):
+    """Every `interval_s`: readiness (GET /v2/health/ready) and, for a local server, RSS and fds."""
+
+    def __init__(self, http_url: str, pid: int | None, interval_s: float):
+        super().__init__(name="kneecast-chaos-sampler", daemon=True)
+        self.http_url, self.pid, self.interval_s = http_url, pid, interval_s
+        self.samples: list[dict] = []
+        self.stopping = threading.Event()
+        self.t0 = time.perf_counter()
+
+    def run(self) -> None:
+        with httpx.Client(timeout=2.0) as http:
+            while not self.stopping.is_set():
+                sample = {"t_s": round(time.perf_counter() - self.t0, 3)}
+                try:
+                    sample["ready"] = http.get(f"{self.http_url}/v2/health/ready").status_code == 200
+                except httpx.HTTPError:
+                    sample["ready"] = False
+                if self.pid:
+                    sample["rss_mib"], sample["open_fds"] = process_memory(self.pid)
+                self.samples.append(sample)
+                self.stopping.wait(self.interval_s)
+
+    def stop(self) -> list[dict]:
+        self.stopping.set()
+        self.join()
+        return self.samples
+
+
+def rss_growth(samples: list[dict], warmup_s: float) -> float | None:
+    """RSS at the end (median of the last quarter of the samples after warm-up) over RSS just after
+    warm-up (median of the first quarter), minus 1."""
+    after = [s["rss_mib"] for s in samples if "rss_mib" in s and s["t_s"] >= warmup_s]
+    if len(after) < 4:
+        return None
+    quarter = len(after) // 4
+    return float(np.median(after[-quarter:]) / np.median(after[:quarter]) - 1.0)
+
+
+# --- the run ----------------------------------------------------------------------------------------------
+
+
+def internal_errors(result: dict, server_log: Path | None) -> dict:
+    counters = result["server_metrics"]["counters"]
+    by_server = sum(v for k, v in counters.items() if any(f"code={c}" in k for c in INTERNAL_CODES))
+    hostile = result["hostile"]
+    seen = sum(hostile["codes"].get(c, 0) for c in INTERNAL_CODES) + hostile["closes"].get("1011", 0)
+    tracebacks = None
+    if server_log is not None and server_log.exists():
+        tracebacks = len(re.findall(r"^Traceback", server_log.read_text(errors="replace"), flags=re.M))
+    return {"server_counters": by_server, "seen_by_clients": seen, "server_log_tracebacks": tracebacks,
+            "total": by_server + seen + (tracebacks or 0)}
+
+
+def goals(result: dict, baseline: dict | None) -> dict:
+    """Issue 12's soak goals, each as {value, limit, met}."""
+    p99 = result["latency_ms"]["p99"]
+    base_p99 = baseline["latency_ms"]["p99"] if baseline else None
+    ratio = p99 / base_p99 if p99 and base_p99 else None
+    growth = result["rss_growth"]
+    checks = {
+        "internal_errors": (result["internal_errors"]["total"], 0, result["internal_errors"]["total"] == 0),
+        "rss_growth_after_warmup": (growth, MAX_RSS_GROWTH, growth is not None and growth <= MAX_RSS_GROWTH),
+        "healthy_p99_over_baseline": (ratio, MAX_P99_RATIO, ratio is not None and ratio <= MAX_P99_RATIO),
+        "healthy_delivered": (delivered(result), MIN_HEALTHY_DELIVERED, delivered(result) >= MIN_HEALTHY_DELIVERED),
+        "ready_throughout": (result["ready_fraction"], 1.0, result["ready_fraction"] == 1.0),
+    }
+    return {name: {"value": value, "limit": limit, "met": bool(met)} for name, (value, limit, met) in checks.items()}
+
+
+def chaos(config: LoadConfig, out_dir: Path, url: str | None, server_args: list[str], mix: dict[str, int],
+          baseline_s: float = 30.0, sample_interval_s: float = 1.0, warmup_fraction: float = 0.2) -> dict:
+    """A baseline run of the healthy load alone (`baseline_s`, 0 for none), then the same load for
+    `config.duration_s` with the hostile mix on the same server. Writes chaos.json, chaos.md,
+    chaos.png (healthy latency, with and without the mix) and chaos-server.png (RSS, fds, readiness)."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with target(url, out_dir, server_args) as (ws_url, pid):
+        frames = stream_frames(ws_url, config.token)
+        base = http_base(ws_url)
+        config = dataclasses.replace(config, url=ws_url)
+        baseline = None
+        if baseline_s > 0:
+            baseline = measure(dataclasses.replace(config, duration_s=baseline_s), frames, pid)
+            baseline_histogram = baseline.pop("_histogram")
+        max_bytes = server_limits(base)
+        sampler = Sampler(base, pid, sample_interval_s)
+        sampler.start()
+        with ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn")) as pool:
+            hostile = pool.submit(run_hostile_mix, ws_url, mix, config.duration_s, frames.shape[1], max_bytes)
+            result = measure(config, frames, pid)
+            result["hostile"] = hostile.result()
+        samples = sampler.stop()
+    histogram = result.pop("_histogram")
+    server_log = None if url else out_dir / "server.log"
+    warmup_s = warmup_fraction * config.duration_s
+    result.update(mix=mix, samples=samples, warmup_s=warmup_s, rss_growth=rss_growth(samples, warmup_s),
+                  ready_fraction=sum(s["ready"] for s in samples) / max(1, len(samples)),
+                  internal_errors=internal_errors(result, server_log),
+                  errors_by_code=errors_by_code(result), baseline=baseline)
+    result["goals"] = goals(result, baseline)
+    report.write_json(result, out_dir / "chaos.json")
+    (out_dir / "chaos.md").write_text(chaos_markdown(result))
+    histograms = [("healthy, with the hostile mix", histogram)]
+    if baseline:
+        histograms.insert(0, ("healthy alone (baseline)", baseline_histogram))
+    report.latency_plot(histograms, out_dir / "chaos.png", f"kneecast chaos: {config.sessions} healthy session(s) x "
+                                                            f"{config.rate_hz:g} Hz, stride {config.stride}")
+    server_plot(samples, out_dir / "chaos-server.png")
+    return result
+
+
+def server_limits(http_url: str) -> int:
+    """The server's `max_message_bytes`, from the `ready` of a throwaway session (the oversize actor exceeds it)."""
+    from kneecast.clients.stream import StreamClient
+
+    async def ask() -> int:
+        async with StreamClient(http_url.replace("http", "ws", 1) + "/v1/stream") as client:
+            return (await client.start()).limits["max_message_bytes"]
+
+    return asyncio.run(ask())
+
+
+def errors_by_code(result: dict) -> dict:
+    """Error codes as the server counted them (kneecast_errors_total) and as each side saw them."""
+    counted = {}
+    for key, value in result["server_metrics"]["counters"].items():
+        if key.startswith("kneecast_errors_total{code="):
+            counted[key.split("=", 1)[1].rstrip("}")] = value
+    return {"server": counted, "hostile": result["hostile"]["codes"], "healthy": result["errors"],
+            "hostile_close_codes": result["hostile"]["closes"]}
+
+
+def chaos_markdown(result: dict) -> str:
+    c, lines = result["config"], []
+    mix = ", ".join(f"{name} x{count}" for name, count in result["mix"].items() if count)
+    lines += [f"Chaos run: {c['sessions']} healthy session(s) x {c['rate_hz']:g} Hz, stride {c['stride']}, {c['encoding']}, "
+              f"{c['duration_s']:g} s, hostile mix: {mix}; on {result['machine']['cpu_model']} ({result['machine']['cores']} cores)",
+              "", "| run | p50 ms | p90 ms | p99 ms | p99.9 ms | max ms | forecasts/s | stale replaced | missing | errors | server CPU (cores) |",
+              "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    runs = [("baseline (healthy alone)", result["baseline"])] if result["baseline"] else []
+    for name, run in runs + [("with the hostile mix", result)]:
+        lines.append(f"| {name} |" + report.row_markdown(run).split("|", 2)[2].rstrip())
+    lines += ["", "| goal | value | limit | met |", "|---|---:|---:|:---:|"]
+    for name, goal in result["goals"].items():
+        lines.append(f"| {name} | {report.fmt(goal['value'], 4)} | {goal['limit']:g} | {'yes' if goal['met'] else 'NO'} |")
+    errors = result["errors_by_code"]
+    hostile = result["hostile"]
+    rss = [s["rss_mib"] for s in result["samples"] if "rss_mib" in s]
+    fds = [s["open_fds"] for s in result["samples"] if "open_fds" in s]
+    lines += ["", f"Hostile side: {hostile['connections']} connections ({hostile['refused']} refused or timed out); "
+                  "close codes " + (", ".join(f"{k}: {v}" for k, v in sorted(errors["hostile_close_codes"].items())) or "none") + ".",
+              "", "Errors by code, as the server counted them: " +
+              (", ".join(f"`{k}` {v:g}" for k, v in sorted(errors["server"].items())) or "none") +
+              f"; healthy sessions' errors: {errors['healthy'] or 'none'}.",
+              "", f"Internal errors: {result['internal_errors']}.",
+              f"Readiness: {result['ready_fraction']:.1%} of {len(result['samples'])} samples ready."]
+    if rss:
+        lines.append(f"Server RSS {min(rss):.1f}-{max(rss):.1f} MiB (growth after the {result['warmup_s']:g} s warm-up: "
+                     f"{report.fmt(result['rss_growth'] and 100 * result['rss_growth'])} %); open fds {min(fds)}-{max(fds)}.")
+    return "\n".join(lines) + "\n"
+
+
+def server_plot(samples: list[dict], path: Path) -> None:
+    """RSS and open fds of the server over the run, not-ready samples marked in red."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, rss = plt.subplots(figsize=(12, 4))
+    t = [s["t_s"] for s in samples]
+    if any("rss_mib" in s for s in samples):
+        rss.plot(t, [s.get("rss_mib") for s in samples], label="server RSS, MiB", color="tab:blue")
+        fds = rss.twinx()
+        fds.plot(t, [s.get("open_fds") for s in samples], label="open fds", color="tab:orange")
+        fds.set_ylabel("open file descriptors")
+        fds.legend(loc="upper right", fontsize=8)
+    not_ready = [s["t_s"] for s in samples if not s["ready"]]
+    for x in not_ready:
+        rss.axvline(x, color="red", alpha=0.4)
+    rss.set_xlabel(f"seconds into the hostile run (red: not ready, {len(not_ready)} of {len(samples)} samples)")
+    rss.set_ylabel("MiB")
+    rss.grid(True, alpha=0.3)
+    rss.legend(loc="upper left", fontsize=8)
+    rss.set_title("kneecast chaos: the server over time")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
