@@ -50,15 +50,16 @@ class CpuMeter:
 
 
 class ServerProcess:
-    """`kneecast serve` on 127.0.0.1:free-port, ready (health/ready is 200) when entered.
+    """`kneecast serve` on 127.0.0.1:free-port (or `port`, e.g. to restart a server where it was), ready
+    (health/ready is 200) when entered.
 
     `extra_args` go to `kneecast serve` as they are; `env` adds environment variables (the
     service's settings object reads KNEECAST_* variables).
     """
 
     def __init__(self, extra_args: list[str] | None = None, env: dict[str, str] | None = None,
-                 ready_timeout_s: float = 120.0, log_path: Path | None = None):
-        self.port = free_port()
+                 ready_timeout_s: float = 120.0, log_path: Path | None = None, port: int | None = None):
+        self.port = port or free_port()
         self.extra_args = extra_args or []
         self.env = {**os.environ, **(env or {})}
         self.ready_timeout_s = ready_timeout_s
