@@ -407,11 +407,12 @@ class ReconnectingStream:
         if self.phase_seq is None:
             self.phase_seq = first + self.ready.seq_len - 1
         self.history.add(first, frames)
-        if self.client is not None:
+        client = self.client
+        if client is not None:
             try:
-                await self.client.send_frames(frames, seq=first)
+                await client.send_frames(frames, seq=first)
             except KneecastError as error:
-                self._lost(error)
+                self._lost(error, client)
         return first
 
     async def recv(self, timeout: float | None = None) -> "Message | Reconnected":
@@ -421,7 +422,7 @@ class ReconnectingStream:
             if self._closed:
                 raise StopAsyncIteration
             if self.client is None:
-                return await self._reconnecting
+                return await asyncio.wait_for(asyncio.shield(self._reconnecting), timeout)
             client = self.client
             try:
                 message = await client.recv(timeout)
@@ -441,20 +442,18 @@ class ReconnectingStream:
                 self.last_prediction_seq = message.seq
             return message
 
-    def _lost(self, error: KneecastError, client: StreamClient | None = None) -> None:
+    def _lost(self, error: KneecastError, client: StreamClient) -> None:
+        """`client` failed with `error`: replace it, unless it already is being (or was) replaced."""
         if not worth_reconnecting(error):
             raise error
-        if self._reconnecting is None or self._reconnecting.done():
-            if client is not None and client is not self.client:
-                return  # a late error of a session already replaced
-            self.client = None
-            self._reconnecting = asyncio.create_task(self._reconnect(error))
+        if client is not self.client:
+            return
+        self.client = None
+        self._reconnecting = asyncio.create_task(self._reconnect(error, client))
 
-    async def _reconnect(self, cause: KneecastError) -> Reconnected:
+    async def _reconnect(self, cause: KneecastError, old: StreamClient) -> Reconnected:
         lost_at = time.perf_counter()
-        old, self.client = self.client, None
-        if old is not None:
-            await quiet_close(old)
+        await quiet_close(old)
         attempts = 0
         for delay in self.backoff.delays():
             if time.perf_counter() + delay - lost_at > self.backoff.give_up_s:

@@ -6,4 +6,6 @@
 - `frame_cost`: `kneecast loadtest --frames-cost`, the server's CPU per 1000 frames.
 - `server_process`: `kneecast serve` in a subprocess, and the one CPU accounting of all the figures.
 - `server_metrics`: /metrics scrapes and their difference; `report`: JSON, Markdown and plots.
+- `chaos`: `kneecast loadtest --chaos`, the healthy load beside a hostile mix, server RSS/fds/readiness sampled.
+- `replicas`: `kneecast loadtest --replicas N`, replicas behind HAProxy, one killed, reconnecting sessions.
 """

@@ -1,6 +1,6 @@
 """`kneecast loadtest --chaos`: healthy real-time sessions, measured as `loadtest` measures them,
 while a hostile mix attacks the same server; the server's RSS, open fds and readiness sampled
-throughout (docs/performance.md, "Soak and chaos").
+throughout (docs/deploy.md, "Soak and chaos").
 
 The hostile mix runs in its own process, so its work never delays the healthy sessions' sender
 and skews their latency; the sampler is a thread. Each hostile actor loops until the run ends:
@@ -37,7 +37,7 @@ from websockets.asyncio.client import connect
 from websockets.exceptions import ConnectionClosed, InvalidHandshake
 
 from kneecast.clients.http import http_base
-from kneecast.loadtest import report, server_metrics
+from kneecast.loadtest import report
 from kneecast.loadtest.load_generator import LoadConfig
 from kneecast.loadtest.stream_load import delivered, measure, stream_frames, target
 
