@@ -39,6 +39,7 @@ from websockets.exceptions import ConnectionClosed, InvalidHandshake
 from kneecast.clients.http import http_base
 from kneecast.loadtest import report
 from kneecast.loadtest.load_generator import LoadConfig
+from kneecast.loadtest.server_process import CpuMeter
 from kneecast.loadtest.stream_load import delivered, measure, stream_frames, target
 
 # The issue's mix: how many of each actor run at once.
@@ -214,8 +215,11 @@ async def hostile_mix(url: str, mix: dict[str, int], seconds: float, n_channels:
 
 
 def run_hostile_mix(*args) -> dict:
-    """Entry point of the mix's process."""
-    return asyncio.run(hostile_mix(*args))
+    """Entry point of the mix's process; its own CPU use is reported, since it shares the machine with the server."""
+    meter = CpuMeter(os.getpid())
+    meter.start()
+    result = asyncio.run(hostile_mix(*args))
+    return {**result, "cpu": meter.stop()}
 
 
 # --- sampling the server ----------------------------------------------------------------------------------
@@ -377,7 +381,8 @@ def chaos_markdown(result: dict) -> str:
     hostile = result["hostile"]
     rss = [s["rss_mib"] for s in result["samples"] if "rss_mib" in s]
     fds = [s["open_fds"] for s in result["samples"] if "open_fds" in s]
-    lines += ["", f"Hostile side: {hostile['connections']} connections ({hostile['refused']} refused or timed out); "
+    lines += ["", f"Hostile side: {report.fmt(hostile['cpu']['cores_used'])} cores of CPU, server {report.fmt(result['server_cpu'] and result['server_cpu']['cores_used'])} "
+                  f"cores; {hostile['connections']} connections ({hostile['refused']} refused or timed out); "
                   "close codes " + (", ".join(f"{k}: {v}" for k, v in sorted(errors["hostile_close_codes"].items())) or "none") + ".",
               "", "Errors by code, as the server counted them: " +
               (", ".join(f"`{k}` {v:g}" for k, v in sorted(errors["server"].items())) or "none") +
