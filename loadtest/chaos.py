@@ -89,10 +89,12 @@ class Tally:
 class Hostile:
     """Shared by the actors: the URL, the model's shape, a stop time and the tally."""
 
-    def __init__(self, url: str, n_channels: int, max_message_bytes: int, until: float):
+    def __init__(self, url: str, token: str | None, n_channels: int, max_message_bytes: int, until: float):
         self.url, self.n_channels, self.max_message_bytes, self.until = url, n_channels, max_message_bytes, until
+        self.headers = {"Authorization": f"Bearer {token}"} if token else None  # hostile, but let in
         self.tally = Tally()
         self.rng = np.random.default_rng(0)
+        self.half_opened = 0
 
     def running(self) -> bool:
         return time.monotonic() < self.until
@@ -105,7 +107,7 @@ class Hostile:
 
     async def session(self, **kwargs):
         self.tally.connections += 1
-        return await connect(self.url, open_timeout=5, compression=None, max_size=None, **kwargs)
+        return await connect(self.url, open_timeout=5, compression=None, max_size=None, additional_headers=self.headers, **kwargs)
 
     async def started(self, **kwargs):
         ws = await self.session(**kwargs)
@@ -134,7 +136,7 @@ class Hostile:
 
     async def slow_reader(self) -> None:
         async with await self.started(max_queue=1) as ws:
-            for k in range(3000):  # 3 s of frames at 1 kHz, one message read per second
+            for k in range(3000):  # 30 s of frames at 1 kHz, one message read per second
                 await ws.send(self.frames(10 * k))
                 if k % 100 == 0:
                     self.tally.message(await ws.recv())
@@ -185,7 +187,8 @@ class Hostile:
         await asyncio.sleep(0.5)
 
     async def half_open(self) -> None:
-        if self.rng.random() < 0.5:
+        self.half_opened += 1
+        if self.half_opened % 2:  # alternately: a silent WebSocket, a stalled handshake
             ws = await self.session(ping_interval=None)
             ws.transport.pause_reading()  # never reads, never sends, never closes
             await asyncio.sleep(min(10.0, max(0.0, self.until - time.monotonic())))
@@ -206,8 +209,9 @@ class Hostile:
 ACTORS = ("slow_reader", "disconnect", "garbage", "oversize", "nan", "session_flood", "half_open")
 
 
-async def hostile_mix(url: str, mix: dict[str, int], seconds: float, n_channels: int, max_message_bytes: int) -> dict:
-    hostile = Hostile(url, n_channels, max_message_bytes, time.monotonic() + seconds)
+async def hostile_mix(url: str, token: str | None, mix: dict[str, int], seconds: float, n_channels: int,
+                      max_message_bytes: int) -> dict:
+    hostile = Hostile(url, token, n_channels, max_message_bytes, time.monotonic() + seconds)
     tasks = [hostile.forever(getattr(hostile, name)) for name, count in mix.items() for _ in range(count)]
     await asyncio.wait_for(asyncio.gather(*tasks), seconds + 30)
     tally = hostile.tally
@@ -316,11 +320,11 @@ def chaos(config: LoadConfig, out_dir: Path, url: str | None, server_args: list[
         if baseline_s > 0:
             baseline = measure(dataclasses.replace(config, duration_s=baseline_s), frames, pid)
             baseline_histogram = baseline.pop("_histogram")
-        max_bytes = server_limits(base)
+        max_bytes = server_limits(base, config.token)
         sampler = Sampler(base, pid, sample_interval_s)
         sampler.start()
         with ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn")) as pool:
-            hostile = pool.submit(run_hostile_mix, ws_url, mix, config.duration_s, frames.shape[1], max_bytes)
+            hostile = pool.submit(run_hostile_mix, ws_url, config.token, mix, config.duration_s, frames.shape[1], max_bytes)
             result = measure(config, frames, pid)
             result["hostile"] = hostile.result()
         samples = sampler.stop()
@@ -343,12 +347,12 @@ def chaos(config: LoadConfig, out_dir: Path, url: str | None, server_args: list[
     return result
 
 
-def server_limits(http_url: str) -> int:
+def server_limits(http_url: str, token: str | None) -> int:
     """The server's `max_message_bytes`, from the `ready` of a throwaway session (the oversize actor exceeds it)."""
     from kneecast.clients.stream import StreamClient
 
     async def ask() -> int:
-        async with StreamClient(http_url.replace("http", "ws", 1) + "/v1/stream") as client:
+        async with StreamClient(http_url.replace("http", "ws", 1) + "/v1/stream", token=token) as client:
             return (await client.start()).limits["max_message_bytes"]
 
     return asyncio.run(ask())
