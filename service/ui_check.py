@@ -31,7 +31,9 @@ class Chromium:
 
     def __init__(self, binary: str, width: int = 1280, height: int = 900):
         self.binary, self.size = binary, (width, height)
-        self.profile = tempfile.TemporaryDirectory(prefix="kneecast-chromium-")
+        # Chromium's helper processes can still write to the profile after the browser exits: a
+        # leftover temporary folder is harmless, a cleanup race failing the caller is not.
+        self.profile = tempfile.TemporaryDirectory(prefix="kneecast-chromium-", ignore_cleanup_errors=True)
         self.process: subprocess.Popen | None = None
         self.ws = None
         self.next_id = 0
