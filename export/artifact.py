@@ -86,7 +86,7 @@ def export_checkpoint(
     `recipe` (how to rebuild this artifact) is recorded in the manifest when given."""
     out_dir = Path(out_dir)
     if version is None:
-        if not out_dir.name.isdigit():
+        if not (out_dir.name.isascii() and out_dir.name.isdigit()):
             raise ExportError(f"{out_dir}: give --version or export into a numbered folder models/<name>/<version>/")
         version = int(out_dir.name)
     name = name or checkpoint.arch

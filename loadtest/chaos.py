@@ -13,6 +13,10 @@ and skews their latency; the sampler is a thread. Each hostile actor loops until
 - `session_flood`: bursts of 20 sessions opened, started and closed at once;
 - `half_open`: a WebSocket that never sends, never reads, never closes, or a TCP connection that
   sends half a handshake and stalls.
+
+Against a server on loopback the mix connects from its own address (HOSTILE_ADDRESS), as an attacker
+is another host than the controllers: the server's per-address connection budget
+(`--max-connection-rate`) then applies to it and not to the healthy sessions.
 """
 
 from __future__ import annotations
@@ -48,6 +52,8 @@ DEFAULT_MIX = {"slow_reader": 2, "disconnect": 2, "garbage": 1, "oversize": 1, "
 MAX_RSS_GROWTH = 0.05
 MAX_P99_RATIO = 1.5
 MIN_HEALTHY_DELIVERED = 0.995
+KEEPALIVE_TIMEOUT = "keepalive ping timeout"  # the reason uvicorn closes a peer that left a ping unanswered with
+HOSTILE_ADDRESS = "127.0.0.2"  # Linux routes all of 127.0.0.0/8 to loopback
 # Codes that mean the server itself failed, whoever saw them.
 INTERNAL_CODES = ("internal_error", "inference_failed")
 
@@ -83,7 +89,11 @@ class Tally:
             self.codes[json.loads(data)["code"]] += 1
 
     def closed(self, error: ConnectionClosed) -> None:
-        self.closes[str(error.rcvd.code) if error.rcvd else "no close frame"] += 1
+        close = error.rcvd
+        if close is None:
+            self.closes["no close frame"] += 1
+        else:  # 1011 is also the keepalive's "the peer read too slowly to answer a ping": not an internal error
+            self.closes[f"{close.code} {KEEPALIVE_TIMEOUT}" if close.reason == KEEPALIVE_TIMEOUT else str(close.code)] += 1
 
 
 class Hostile:
@@ -92,6 +102,8 @@ class Hostile:
     def __init__(self, url: str, token: str | None, n_channels: int, max_message_bytes: int, until: float):
         self.url, self.n_channels, self.max_message_bytes, self.until = url, n_channels, max_message_bytes, until
         self.headers = {"Authorization": f"Bearer {token}"} if token else None  # hostile, but let in
+        host = urlsplit(url).hostname
+        self.local_addr = (HOSTILE_ADDRESS, 0) if host in ("127.0.0.1", "localhost") else None
         self.tally = Tally()
         self.rng = np.random.default_rng(0)
         self.half_opened = 0
@@ -107,7 +119,8 @@ class Hostile:
 
     async def session(self, **kwargs):
         self.tally.connections += 1
-        return await connect(self.url, open_timeout=5, compression=None, max_size=None, additional_headers=self.headers, **kwargs)
+        return await connect(self.url, open_timeout=5, compression=None, max_size=None, additional_headers=self.headers,
+                             local_addr=self.local_addr, **kwargs)  # fmt: skip
 
     async def started(self, **kwargs):
         ws = await self.session(**kwargs)
@@ -195,7 +208,7 @@ class Hostile:
             ws.transport.abort()
             return
         parts = urlsplit(self.url)
-        reader, writer = await asyncio.open_connection(parts.hostname, parts.port)
+        reader, writer = await asyncio.open_connection(parts.hostname, parts.port, local_addr=self.local_addr)
         self.tally.connections += 1
         writer.write(f"GET {parts.path} HTTP/1.1\r\nHost: {parts.netloc}\r\nUpgrade: websocket\r\n".encode())
         await writer.drain()  # the rest of the handshake never comes
@@ -364,8 +377,9 @@ def errors_by_code(result: dict) -> dict:
     for key, value in result["server_metrics"]["counters"].items():
         if key.startswith("kneecast_errors_total{code="):
             counted[key.split("=", 1)[1].rstrip("}")] = value
+    refused = sum(v for k, v in result["server_metrics"]["counters"].items() if k.startswith("kneecast_connections_refused_total"))
     return {"server": counted, "hostile": result["hostile"]["codes"], "healthy": result["errors"],
-            "hostile_close_codes": result["hostile"]["closes"]}
+            "hostile_close_codes": result["hostile"]["closes"], "connections_refused_by_server": refused}
 
 
 def chaos_markdown(result: dict) -> str:
@@ -386,7 +400,8 @@ def chaos_markdown(result: dict) -> str:
     rss = [s["rss_mib"] for s in result["samples"] if "rss_mib" in s]
     fds = [s["open_fds"] for s in result["samples"] if "open_fds" in s]
     lines += ["", f"Hostile side: {report.fmt(hostile['cpu']['cores_used'])} cores of CPU, server {report.fmt(result['server_cpu'] and result['server_cpu']['cores_used'])} "
-                  f"cores; {hostile['connections']} connections ({hostile['refused']} refused or timed out); "
+                  f"cores; {hostile['connections']} connections ({hostile['refused']} refused or timed out; "
+                  f"{report.fmt(errors['connections_refused_by_server'])} refused by the server's per-address budget); "
                   "close codes " + (", ".join(f"{k}: {v}" for k, v in sorted(errors["hostile_close_codes"].items())) or "none") + ".",
               "", "Errors by code, as the server counted them: " +
               (", ".join(f"`{k}` {v:g}" for k, v in sorted(errors["server"].items())) or "none") +

@@ -196,7 +196,9 @@ def haproxy(backend_ports: list[int], out_dir: Path, ready_timeout_s: float = 20
 @contextlib.contextmanager
 def replica_processes(n: int, server_args: list[str], out_dir: Path):
     """N `kneecast serve` replicas, started at the same time (each loads and warms its model)."""
-    servers = [ServerProcess(server_args, log_path=out_dir / f"replica{i + 1}.log") for i in range(n)]
+    # the balancer keeps the per-client connection budget (deploy/haproxy/haproxy.cfg): here every client is HAProxy
+    replica_args = ["--max-connection-rate", "0", *server_args]
+    servers = [ServerProcess(replica_args, log_path=out_dir / f"replica{i + 1}.log") for i in range(n)]
     with contextlib.ExitStack() as stack:
         with concurrent.futures.ThreadPoolExecutor(n) as pool:
             started = [pool.submit(server.__enter__) for server in servers]

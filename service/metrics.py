@@ -48,6 +48,10 @@ class Metrics:
             "kneecast_observer_messages_dropped", "Messages an observer socket lost because it read slower than its session", MODEL,
             registry=registry,
         )  # fmt: skip
+        self.connections_refused = Counter(
+            "kneecast_connections_refused", "New connections refused before any HTTP parsing, by reason", ["reason"], registry=registry
+        )
+        self.connections_refused.labels("rate")
         self.sessions = Gauge("kneecast_active_sessions", "Open WebSocket sessions, by the model they stream to", MODEL, registry=registry)
         self.info = Gauge("kneecast_model_info", "A served model (value 1)", ["model", "version", "variant"], registry=registry)
         self.export_error_codes(NO_MODEL)

@@ -114,7 +114,8 @@ class ModelRepository:
         folder = self.root / name
         if name not in self.names():
             raise ModelArtifactError(f"{folder}: unknown model {name!r}; the repository has {self.names() or 'none'}")
-        return sorted(int(p.name) for p in folder.iterdir() if p.is_dir() and p.name.isdigit() and int(p.name) > 0)
+        numbered = (p.name for p in folder.iterdir() if p.is_dir() and p.name.isascii() and p.name.isdigit())  # not "²", "٣"
+        return sorted(version for version in map(int, numbered) if version > 0)
 
     def list(self) -> list[tuple[str, list[int]]]:
         return [(name, self.versions(name)) for name in self.names()]

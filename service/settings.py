@@ -73,12 +73,22 @@ class Settings(BaseSettings):
     auth_token: str | None = Field(None, description="when set, `Authorization: Bearer <token>` on every route but health")
 
     # Transport limits, applied by uvicorn (service.uvicorn_server; docs/serving.md "Transport limits").
-    ws_ping_interval_s: float = Field(5.0, gt=0, description="the server pings every WebSocket this often")
-    ws_ping_timeout_s: float = Field(5.0, gt=0, description="a WebSocket peer that leaves a ping unanswered this long is dropped")
+    ws_ping_interval_s: float = Field(1.0, gt=0, description="the server pings every WebSocket this often (a ping also measures how far behind the client reads)")
+    ws_ping_timeout_s: float = Field(10.0, gt=0, description="a WebSocket peer that leaves a ping unanswered this long is dropped")
+    max_client_lag_s: float = Field(
+        1.0, gt=0, description="a WebSocket client reading further behind than this (a ping unanswered this long) gets no new forecasts computed until it catches up; its windows count as stale"
+    )
     keep_alive_timeout_s: float = Field(5.0, gt=0, description="an idle kept-alive HTTP connection is closed after this")
     header_timeout_s: float = Field(10.0, gt=0, description="a request line and headers not complete this long after they began are dropped (slow loris)")
     max_header_bytes: int = Field(16384, ge=1024, description="a request line and headers larger than this get 431")
     max_connections: int = Field(512, ge=1, description="open connections (HTTP and WebSocket) beyond which a new request gets 503")
+    max_connection_rate: float = Field(
+        50.0, ge=0, description="new connections per second from one client address beyond which it gets 429 (0: no limit; behind a load balancer, limit there)"
+    )
+    connection_burst: int = Field(100, ge=1, description="new connections one client address may open at once before max_connection_rate applies")
+    ws_send_buffer_bytes: int = Field(
+        65536, ge=0, description="kernel send buffer of a WebSocket (0: the kernel's autotuned one); a client that stops reading fills it in seconds, and its windows are then dropped before inference"
+    )
 
     # How long shutdown waits for in-flight predictions before closing sessions.
     shutdown_grace_s: float = Field(5.0, ge=0)

@@ -1,23 +1,33 @@
 """A streaming session's slot in its model's engine: the real-time policy of docs/PROTOCOL.md §1.6.
 
 The slot decides, for each completed window, whether it replaces the window still waiting for a
-batch (freshest window wins), is dropped (two forecasts already in flight), or is submitted; and, for
+batch (freshest window wins), is dropped (two forecasts already in flight, or the client reads more
+than `max_client_lag_s` behind what was sent: its forecast would be stale on arrival, and computing
+it would take the core from sessions that read), or is submitted; and, for
 each computed forecast, whether it may still be sent (never out of seq order). Every window that is
 not sent is counted stale, once. The WebSocket side (service.stream) only sends what the slot allows.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 from .engine import InferenceEngine, WindowContext, WorkItem
 
 MAX_IN_FLIGHT = 2  # one computing, one computed but not yet written: the client reads slower than we forecast
+CLIENT_LAG_EXTENSION = "kneecast.client_lag_s"  # the ASGI scope extension service.uvicorn_server provides
+
+
+def never_lagging() -> float:
+    return 0.0
 
 
 class StreamSlot:
-    def __init__(self, engine: InferenceEngine):
+    def __init__(self, engine: InferenceEngine, client_lag_s: Callable[[], float] = never_lagging, max_client_lag_s: float = 1.0):
         self.engine = engine
+        self.client_lag_s, self.max_client_lag_s = client_lag_s, max_client_lag_s
         self.waiting: WorkItem | None = None  # the newest submitted item, replaceable until a worker takes it
         self.in_flight: list[WorkItem] = []  # submitted and not yet released, oldest first
         self.last_sent_seq = -1
@@ -28,6 +38,9 @@ class StreamSlot:
         never forecast). Returns the new item to deliver, or None when the window took the waiting
         item's place or was dropped."""
         self.count_stale(superseded)
+        if self.client_lag_s() > self.max_client_lag_s:
+            self.count_stale(1)
+            return None
         if self.waiting is not None and self.engine.replace(self.waiting, window, context):
             self.count_stale(1)
             return None

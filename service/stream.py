@@ -26,7 +26,7 @@ from .engine import WindowContext, WorkItem
 from .frames import FrameBuffer
 from .observers import Mirrored, Observer
 from .runtime import ModelRuntime, Runtime
-from .slots import StreamSlot
+from .slots import CLIENT_LAG_EXTENSION, StreamSlot, never_lagging
 from .tensors import check_finite, decode_json_frames
 
 log = logging.getLogger("kneecast.stream")
@@ -128,14 +128,8 @@ class Session:
         except TimeoutError:
             await self.report(ProtocolError("idle_timeout", f"no message for {idle:g} s"))
 
-    def check_size(self, size: int) -> None:
-        limit = self.rt.settings.max_message_bytes
-        if size > limit:
-            raise ProtocolError("message_too_large", f"message of {size} bytes exceeds the limit of {limit} bytes")
-
     async def on_text(self, text: str, received: float) -> None:
-        if len(text) * 4 > self.rt.settings.max_message_bytes:  # only then is the UTF-8 size worth computing
-            self.check_size(len(text.encode()))
+        # (a message over max_message_bytes never gets here: service.uvicorn_server refuses it unread)
         try:
             message = ClientMessage.validate_json(text)
         except ValidationError as error:
@@ -151,7 +145,6 @@ class Session:
             await self.on_start(message)
 
     async def on_binary(self, payload: bytes, received: float) -> None:
-        self.check_size(len(payload))
         self.require("binary", None)
         if self.substreams is not None:
             return await self.on_substream(*self.substreams.decode_binary(payload, self.rt.settings.max_frames_per_message), received)
@@ -180,7 +173,8 @@ class Session:
             model.seq_len, model.n_channels, start.stride, settings.max_frames_per_message, settings.max_gap_frames, order,
             served.new_transform(),
         )
-        self.served, self.slot, self.start = served, StreamSlot(served.engine), start
+        client_lag_s = (self.ws.scope.get("extensions") or {}).get(CLIENT_LAG_EXTENSION, never_lagging)
+        self.served, self.slot, self.start = served, StreamSlot(served.engine, client_lag_s, settings.max_client_lag_s), start
         served.metrics.sessions.inc()
         ready = Ready(
             session=self.id, model=model.name, version=model.version, variant=model.variant, channels=self.channels,

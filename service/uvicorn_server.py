@@ -2,12 +2,20 @@
 
 from __future__ import annotations
 
+import socket
+import time
+
 import uvicorn
 from uvicorn.protocols.http.httptools_impl import STATUS_LINE, HttpToolsProtocol
+from uvicorn.protocols.websockets.websockets_sansio_impl import WebSocketsSansIOProtocol
+from websockets.exceptions import PayloadTooBig
 
+from .admission import ConnectionRate
 from .app import create_app
+from .metrics import Metrics
 from .runtime import Runtime
 from .settings import Settings
+from .slots import CLIENT_LAG_EXTENSION
 
 
 class GracefulServer(uvicorn.Server):
@@ -25,23 +33,68 @@ class GracefulServer(uvicorn.Server):
         await super().shutdown(sockets)
 
 
+REFUSED_LINGER_S = 1.0  # how long a refused connection waits for its client's EOF before closing anyway
+
+
 class HeadersTooLarge(Exception):
     pass
 
 
 class BoundedHttpProtocol(HttpToolsProtocol):
-    """uvicorn's httptools protocol with the two request limits it lacks: it waits forever for a request
-    that never completes (a slow loris, a half-open socket) and takes headers of any size. Here a request
-    line and headers must be complete within `header_timeout_s` of their first byte (of the connection's
-    opening, for its first request) and within `max_header_bytes`, else the connection is dropped (431)."""
+    """uvicorn's httptools protocol with the limits it lacks:
+    - it waits forever for a request that never completes (a slow loris, a half-open socket) and takes
+      headers of any size: here a request line and headers must be complete within `header_timeout_s`
+      of their first byte (of the connection's opening, for its first request) and within
+      `max_header_bytes`, else the connection is dropped (431);
+    - any client may open connections as fast as it likes: here one address over its `admission`
+      budget gets a 429 before a byte of its request is parsed (service.admission);
+    - a WebSocket's kernel send buffer autotunes to megabytes, so a client that stops reading keeps its
+      windows forecast for minutes: here it is `ws_send_buffer_bytes`, and the slot's in-flight limit
+      drops that client's windows before inference once it is full (docs/PROTOCOL.md §1.6)."""
 
     header_timeout_s = 10.0
     max_header_bytes = 16384
+    ws_send_buffer_bytes = 0
+    admission: ConnectionRate | None = None
+    metrics: Metrics | None = None
+    refused, linger_timer = False, None
 
     def connection_made(self, transport) -> None:
         super().connection_made(transport)
         self.header_bytes, self.header_timer = 0, None
+        if self.admission is not None and not self.admitted(transport):
+            return
         self.expect_headers()
+
+    def admitted(self, transport) -> bool:
+        """False after refusing (429, closed) a connection from an address over its budget."""
+        peer = transport.get_extra_info("peername")
+        if not isinstance(peer, tuple):  # a Unix socket: no address to budget
+            return True
+        address = peer[0]
+        if self.admission.allow(address, time.monotonic()):
+            return True
+        body = (f"more than {self.admission.rate_per_s:g} new connections per second (bursts of {self.admission.burst}) "
+                f"from {address}; retry later").encode()  # fmt: skip
+        head = b"retry-after: %d\r\ncontent-type: text/plain; charset=utf-8\r\ncontent-length: %d\r\nconnection: close\r\n\r\n"
+        transport.write(STATUS_LINE[429] + head % (self.admission.retry_after_s(address), len(body)) + body)
+        # Linger: closing now, with the client's request unread, would send a reset that can destroy the
+        # 429 before it is read. Instead half-close, drop what arrives, and close at the client's EOF.
+        self.refused = True
+        self.connections.discard(self)  # a lingering refused socket does not count against max_connections
+        transport.write_eof()
+        self.linger_timer = self.loop.call_later(REFUSED_LINGER_S, transport.close)
+        self.metrics.connections_refused.labels("rate").inc()
+        return False
+
+    def data_received(self, data: bytes) -> None:
+        if not self.refused:
+            super().data_received(data)
+
+    def eof_received(self) -> bool | None:
+        if self.refused:
+            self.transport.close()
+        return super().eof_received()
 
     def expect_headers(self) -> None:
         if self.header_timer is None:
@@ -79,6 +132,12 @@ class BoundedHttpProtocol(HttpToolsProtocol):
         self.headers_done()  # before a WebSocket upgrade hands the socket over
         super().on_headers_complete()
 
+    def handle_websocket_upgrade(self) -> None:
+        sock = self.transport.get_extra_info("socket")
+        if self.ws_send_buffer_bytes and sock is not None:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, self.ws_send_buffer_bytes)
+        super().handle_websocket_upgrade()
+
     def send_400_response(self, msg: str) -> None:
         if self.header_bytes <= self.max_header_bytes:
             return super().send_400_response(msg)
@@ -89,22 +148,54 @@ class BoundedHttpProtocol(HttpToolsProtocol):
 
     def connection_lost(self, exc) -> None:
         self.headers_done()
+        if self.linger_timer is not None:
+            self.linger_timer.cancel()
         super().connection_lost(exc)
 
 
-def bounded_protocol(settings: Settings) -> type[BoundedHttpProtocol]:
+class KneecastWebSocketProtocol(WebSocketsSansIOProtocol):
+    """uvicorn's WebSocket protocol, plus:
+    - how far behind the client reads, for the session's slot (service.slots): the age of the keepalive
+      ping it has not answered yet, since a ping waits behind every message sent before it;
+    - a count of the messages refused over `max_message_bytes`: websockets refuses them from the frame
+      header, unread, and closes with 1009 and a reason that gives the size and the limit
+      (docs/PROTOCOL.md §3), so the app never sees them."""
+
+    metrics: Metrics | None = None
+
+    def handle_connect(self, event) -> None:
+        super().handle_connect(event)
+        if (scope := getattr(self, "scope", None)) is not None:  # none when the upgrade was refused
+            scope["extensions"][CLIENT_LAG_EXTENSION] = self.client_lag_s
+
+    def client_lag_s(self) -> float:
+        return self.loop.time() - self.ping_sent_at if self.pending_ping_payload is not None else 0.0
+
+    def handle_parser_exception(self) -> None:
+        if isinstance(self.conn.parser_exc, PayloadTooBig):
+            self.metrics.error("message_too_large")
+        super().handle_parser_exception()
+
+
+def bounded_protocol(settings: Settings, metrics: Metrics) -> type[BoundedHttpProtocol]:
     """The protocol class with this server's limits (uvicorn builds one instance per connection)."""
-    limits = {"header_timeout_s": settings.header_timeout_s, "max_header_bytes": settings.max_header_bytes}
+    limits = {
+        "header_timeout_s": settings.header_timeout_s, "max_header_bytes": settings.max_header_bytes,
+        "ws_send_buffer_bytes": settings.ws_send_buffer_bytes, "metrics": metrics,
+        "admission": ConnectionRate(settings.max_connection_rate, settings.connection_burst) if settings.max_connection_rate else None,
+    }  # fmt: skip
     return type("BoundedHttpProtocol", (BoundedHttpProtocol,), limits)
 
 
 def build_server(settings: Settings, log_level: str = "info") -> GracefulServer:
     """The configured server around its loaded, verified models; raises ModelArtifactError on a bad one."""
     app = create_app(settings)
+    metrics = app.state.runtime.metrics
     config = uvicorn.Config(
         app, host=settings.host, port=settings.port, log_level=log_level, lifespan="on",
-        http=bounded_protocol(settings),
-        ws_max_size=4 * settings.max_message_bytes,  # the hard ceiling; sessions send message_too_large below it
+        http=bounded_protocol(settings, metrics),
+        ws=type("KneecastWebSocketProtocol", (KneecastWebSocketProtocol,), {"metrics": metrics}),
+        ws_max_size=settings.max_message_bytes,
         ws_per_message_deflate=False,  # compressing 1 kHz frames costs more CPU than it saves on a LAN
         ws_ping_interval=settings.ws_ping_interval_s, ws_ping_timeout=settings.ws_ping_timeout_s,
         timeout_keep_alive=settings.keep_alive_timeout_s, limit_concurrency=settings.max_connections,

@@ -32,10 +32,11 @@ def test_short_chaos_run_reports_healthy_sessions_errors_memory_and_readiness(tm
     assert result["frames_sent"] == 2 * 8000
     # every actor reached the server: its own code, as the server counted it and as the actor saw it
     server_codes = result["errors_by_code"]["server"]
-    for code in ("invalid_json", "unknown_message_type", "invalid_message", "wrong_channel_count", "non_finite", "message_too_large"):
+    for code in ("invalid_json", "unknown_message_type", "invalid_message", "wrong_channel_count", "non_finite"):
         assert server_codes.get(code, 0) > 0, code
         assert result["hostile"]["codes"].get(code, 0) > 0, code
-    assert result["hostile"]["closes"].get("1009", 0) > 0  # oversize messages close the session
+    # oversize messages: refused unread, counted by the server, seen by the actor as the 1009 close
+    assert server_codes.get("message_too_large", 0) > 0 and result["hostile"]["closes"].get("1009", 0) > 0
     assert result["hostile"]["connections"] > 50  # the session floods
     assert server_codes.get("idle_timeout", 0) > 0  # the half-open WebSockets were reclaimed
     # no internal error, ready throughout, memory and fds sampled

@@ -63,7 +63,8 @@ def test_highest_numbered_version_wins_unless_asked(repo):
     for version in (2, 10):
         shutil.copytree(folder(repo), folder(repo, version))
         edit_manifest(repo, lambda m, v=version: m.update(version=v), version)
-    (repo.root / "focalgatednet" / "latest").mkdir()  # not a number: ignored, as in Triton
+    for other in ("latest", "²", "٣", "0"):  # not a positive ASCII number ("²".isdigit() is True): ignored, as in Triton
+        (repo.root / "focalgatednet" / other).mkdir()
     assert repo.list() == [("focalgatednet", [1, 2, 10])]
     assert repo.load("focalgatednet").version == 10
     assert repo.load("focalgatednet", version=2).version == 2

@@ -255,18 +255,22 @@ def test_every_bad_input_gets_its_code_and_the_session_keeps_working(server, ref
     assert samples["kneecast_errors_total{code=non_finite,model=focalgatednet,version=1}"] >= 4
 
 
-def test_message_too_large_closes_with_1009(server, reference):
+def test_message_too_large_is_refused_unread_and_closes_with_1009(server, reference):
+    """Refused from its frame header (the server never reads the payload): 1009, a reason with both sizes."""
+    counter = "kneecast_errors_total{code=message_too_large,model=,version=}"
+    before = metric_samples(server.url)[counter]
+
     async def main():
         async with websockets.connect(server.ws_url, max_size=None) as ws:
             await start(ws, encoding="binary")
             await ws.send(b"\x00" * (64 * 1024 + 1))
-            error = await recv(ws)
-            assert error["code"] == "message_too_large" and "65536" in error["message"]
             with pytest.raises(websockets.ConnectionClosed):
                 await recv(ws)
             assert ws.close_code == 1009
+            assert ws.close_reason == "frame with 65537 bytes exceeds limit of 65536 bytes"
 
     asyncio.run(main())
+    assert metric_samples(server.url)[counter] == before + 1
 
 
 def test_abrupt_disconnect_cleans_up_the_session(server, trial):

@@ -1,7 +1,8 @@
 """Transport limits on a real server (service.uvicorn_server, docs/serving.md "Transport limits"):
 slow-loris and half-open HTTP connections, idle keep-alive, oversize headers, the connection cap,
-and WebSocket peers that stop answering pings. Each is dropped within the stated time while a healthy
-streaming session, running throughout, loses nothing."""
+the per-address connection budget, WebSocket peers that stop answering pings, and clients that stop
+reading. Each is dropped or refused as stated while a healthy streaming session, running throughout,
+loses nothing."""
 
 from __future__ import annotations
 
@@ -25,6 +26,7 @@ from kneecast.service.settings import Settings
 MODELS = Path(__file__).resolve().parent.parent / "models"
 HEADER_TIMEOUT_S, KEEP_ALIVE_S, PING_INTERVAL_S, PING_TIMEOUT_S = 1.0, 1.0, 0.5, 0.5
 MAX_CONNECTIONS = 24
+CONNECTION_RATE, CONNECTION_BURST = 20.0, 40  # per client address: the healthy side's 127.0.0.1 stays well inside it
 SLACK_S = 2.0  # busy shared cores: a timer may fire late, never early
 
 
@@ -68,6 +70,7 @@ def server():
         model_repository=MODELS, model=["focalgatednet-biomechzoo"], warmup_runs=1, idle_timeout_s=600, predict_max_batch=2,
         header_timeout_s=HEADER_TIMEOUT_S, keep_alive_timeout_s=KEEP_ALIVE_S, max_header_bytes=4096,
         ws_ping_interval_s=PING_INTERVAL_S, ws_ping_timeout_s=PING_TIMEOUT_S, max_connections=MAX_CONNECTIONS,
+        max_connection_rate=CONNECTION_RATE, connection_burst=CONNECTION_BURST,
     )  # fmt: skip
     with BackgroundServer(settings) as running:
         yield running
@@ -89,8 +92,10 @@ def healthy(server):
     assert max(np.diff(session.forecasts)) < 1.0
 
 
-def raw_socket(server) -> socket.socket:
-    sock = socket.create_connection((server.settings.host, server.settings.port), timeout=30)
+def raw_socket(server, address: str | None = None) -> socket.socket:
+    """A TCP connection to the server, from a loopback `address` of its own if given (Linux routes 127/8)."""
+    source = (address, 0) if address else None
+    sock = socket.create_connection((server.settings.host, server.settings.port), timeout=30, source_address=source)
     sock.settimeout(30)
     return sock
 
@@ -184,4 +189,39 @@ def test_websocket_peer_that_stops_answering_pings_is_dropped(server, healthy):
         took = time.monotonic() - began
         assert [s["id"] for s in http.get("/v1/sessions").json()["sessions"]] == [healthy.session]
     assert took <= PING_INTERVAL_S + PING_TIMEOUT_S + SLACK_S, took
+    sock.close()
+
+
+def refused_by_budget(server) -> float:
+    text = httpx.get(f"{server.url}/metrics", timeout=10).text
+    return float(next(line.split()[-1] for line in text.splitlines() if line.startswith('kneecast_connections_refused_total{reason="rate"}')))
+
+
+def test_an_address_over_its_connection_budget_gets_429_before_parsing(server, healthy):
+    """One address opening connections in a loop: the burst is served, then 429 with Retry-After and a
+    body naming the address and the budget, written before its request is read; the other address's
+    session and requests are untouched, and a token later the address is served again."""
+    try:
+        raw_socket(server, "127.0.0.3").close()
+    except OSError as error:
+        pytest.skip(f"no second loopback address to connect from: {error}")
+    before = refused_by_budget(server)
+    statuses, refusal = [], b""
+    for _ in range(CONNECTION_BURST + 30):
+        sock = raw_socket(server, "127.0.0.3")
+        sock.sendall(b"GET /v2/health/live HTTP/1.1\r\nHost: kneecast\r\nConnection: close\r\n\r\n")
+        received = seconds_until_dropped(sock)[1]
+        sock.close()
+        statuses.append(int(received.split()[1]))
+        refusal = received if statuses[-1] == 429 else refusal
+    assert statuses[:CONNECTION_BURST] == [200] * CONNECTION_BURST and statuses[-1] == 429, statuses
+    assert set(statuses) == {200, 429}
+    assert b"retry-after: 1\r\n" in refusal and b"more than 20 new connections per second (bursts of 40) from 127.0.0.3" in refusal
+    assert refused_by_budget(server) == before + statuses.count(429)
+    assert httpx.get(f"{server.url}/v2/health/ready", timeout=10).status_code == 200  # 127.0.0.1: its own budget
+    assert healthy.is_alive() and not healthy.errors
+    time.sleep(1.5 / CONNECTION_RATE)
+    sock = raw_socket(server, "127.0.0.3")
+    sock.sendall(b"GET /v2/health/live HTTP/1.1\r\nHost: kneecast\r\nConnection: close\r\n\r\n")
+    assert seconds_until_dropped(sock)[1].startswith(b"HTTP/1.1 200")
     sock.close()

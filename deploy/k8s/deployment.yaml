@@ -39,8 +39,8 @@ spec:
           env:
             - {name: KNEECAST_SHUTDOWN_GRACE_S, value: "5"}
             - {name: KNEECAST_MAX_SESSIONS, value: "8"}  # 2x the sweep's 4: beyond, too_many_sessions sends clients to another pod
-            - {name: KNEECAST_WS_PING_INTERVAL_S, value: "5"}
-            - {name: KNEECAST_WS_PING_TIMEOUT_S, value: "5"}
+            - {name: KNEECAST_WS_PING_INTERVAL_S, value: "1"}  # also how a client that stops reading is noticed (max_client_lag_s)
+            - {name: KNEECAST_WS_PING_TIMEOUT_S, value: "10"}
             - name: KNEECAST_AUTH_TOKEN  # optional: create the Secret to require a bearer token (health stays public)
               valueFrom:
                 secretKeyRef: {name: kneecast-auth, key: token, optional: true}
