@@ -239,6 +239,36 @@ def run_hostile_mix(*args) -> dict:
     return {**result, "cpu": meter.stop()}
 
 
+def actor_costs(mix: dict[str, int], seconds: float, server_args: list[str], out_dir: Path) -> dict:
+    """What each actor of the mix costs the server on its own: a fresh server per actor, the actor (at its
+    count) alone for `seconds`, the server's CPU over that time (cores) and per connection made. Writes
+    actor-cost.json and actor-cost.md."""
+    from kneecast.loadtest.server_process import ServerProcess
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for name, count in mix.items():
+        if not count:
+            continue
+        with ServerProcess(server_args, log_path=out_dir / f"server-{name}.log") as server:
+            n_channels = stream_frames(server.ws_url, None).shape[1]
+            meter = CpuMeter(server.pid)
+            meter.start()
+            tally = asyncio.run(hostile_mix(server.ws_url, None, {name: count}, seconds, n_channels, server_limits(server.http_url, None)))
+            cpu = meter.stop()
+        rows.append({"actor": name, "count": count, "server_cores": cpu["cores_used"], "connections": tally["connections"],
+                     "server_ms_per_connection": round(1e3 * cpu["cpu_seconds"] / max(1, tally["connections"]), 2),
+                     "closes": tally["closes"], "codes": tally["codes"]})  # fmt: skip
+    result = {"seconds": seconds, "server_args": server_args, "machine": report.machine(), "actors": rows}
+    report.write_json(result, out_dir / "actor-cost.json")
+    lines = [f"Server CPU per hostile actor, each alone for {seconds:g} s against a fresh server"
+             f" (`{' '.join(server_args) or 'defaults'}`); on {result['machine']['cpu_model']}", "",
+             "| actor | count | server CPU (cores) | connections | server CPU ms / connection |", "|---|---:|---:|---:|---:|"]
+    lines += [f"| {r['actor']} | {r['count']} | {r['server_cores']:.3f} | {r['connections']} | {r['server_ms_per_connection']:.2f} |" for r in rows]
+    (out_dir / "actor-cost.md").write_text("\n".join(lines) + "\n")
+    return result
+
+
 # --- sampling the server ----------------------------------------------------------------------------------
 
 

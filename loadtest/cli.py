@@ -56,6 +56,9 @@ def register(subparsers) -> None:
     load.add_argument("--baseline-duration", type=float, default=30.0,
                       help="--chaos: seconds of the healthy load alone first, for the p99 ratio (0: none; default 30)")
     load.add_argument("--sample-interval", type=float, default=1.0, help="--chaos: seconds between server samples (default 1)")
+    load.add_argument("--actor-cost", action="store_true",
+                      help="--chaos: no healthy load; each actor of --mix alone for --duration s against a fresh server, "
+                           "its server CPU (actor-cost.*)")
     load.add_argument("--replicas", type=int, metavar="N",
                       help="N `kneecast serve` replicas behind HAProxy (`make haproxy`); --kill-at s into the run one "
                            "replica is killed with SIGKILL and its clients reconnect (replicas.*)")
@@ -128,6 +131,14 @@ def run_loadtest(args: argparse.Namespace) -> int:
             mix = parse_mix(args.mix)
         except ValueError as error:
             raise SystemExit(f"kneecast loadtest: {error}") from None
+        if args.actor_cost:
+            from kneecast.loadtest.chaos import actor_costs
+
+            if args.url:
+                raise SystemExit("kneecast loadtest: --actor-cost starts a server per actor; it takes no --url")
+            actor_costs(mix, args.duration, server_args, args.out)
+            print((args.out / "actor-cost.md").read_text())
+            return 0
         print(chaos_markdown(chaos(config, args.out, args.url, server_args, mix, args.baseline_duration, args.sample_interval)))
     elif args.replicas:
         from kneecast.loadtest.replicas import replicas, replicas_markdown

@@ -58,3 +58,15 @@ def test_mix_parses_and_refuses_unknown_actors():
         parse_mix("teleport=1")
     with pytest.raises(ValueError, match="'nan'"):
         parse_mix("nan")
+
+
+def test_actor_cost_measures_each_actor_alone_on_a_fresh_server(tmp_path, capsys):
+    if not (MODELS / "focalgatednet").is_dir():
+        pytest.skip(f"no model repository at {MODELS} (set KNEECAST_TEST_MODELS)")
+    assert kneecast(["loadtest", "--chaos", "--actor-cost", "--duration", "2", "--mix", "garbage=1,oversize=1,half_open=0",
+                     "--out", str(tmp_path), "--server-args", f"--model-repository {MODELS} --warmup-runs 1"]) == 0
+    assert "| oversize | 1 |" in capsys.readouterr().out
+    rows = {row["actor"]: row for row in json.loads((tmp_path / "actor-cost.json").read_text())["actors"]}
+    assert set(rows) == {"garbage", "oversize"}  # an actor at count 0 is not run
+    assert all(row["server_cores"] > 0 and row["connections"] > 0 for row in rows.values())
+    assert rows["oversize"]["closes"].get("1009", 0) > 0 and rows["garbage"]["codes"].get("invalid_json", 0) > 0
