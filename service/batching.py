@@ -16,6 +16,7 @@ class Queued(Protocol):
 
     n: int  # windows in the item
     t_enqueued: float  # perf_counter when it was queued
+    probation: bool  # from a streaming session in its first seconds (service.slots): yields to the others
     taken: bool
     cancelled: bool
 
@@ -31,15 +32,20 @@ def wait_s(queue: deque[Queued], max_batch: int, max_queue_delay_s: float, now: 
 
 
 def next_batch(queue: deque[Queued], max_batch: int) -> list[Queued]:
-    """Pop the next batch in arrival order: items while their windows fit in max_batch (an item larger
-    than max_batch goes alone). Cancelled items (closed sessions, abandoned requests) are popped and
-    dropped before they cost any inference."""
+    """Pop the next batch: items while their windows fit in max_batch (an item larger than max_batch
+    goes alone), those not on probation first, each kind in arrival order. So a session's first seconds
+    run on what the established sessions leave, and connection churn (a flood, a reconnect loop) never
+    queues ahead of a running controller. Cancelled items (closed sessions, abandoned requests) are
+    popped and dropped before they cost any inference."""
     batch, total = [], 0
-    while queue and (not batch or total + queue[0].n <= max_batch):
-        item = queue.popleft()
-        if item.cancelled:
-            continue
-        item.taken = True
-        batch.append(item)
-        total += item.n
+    for probation in (False, True):
+        for item in [item for item in queue if item.probation is probation]:
+            if not item.cancelled and batch and total + item.n > max_batch:
+                return batch
+            queue.remove(item)
+            if item.cancelled:
+                continue
+            item.taken = True
+            batch.append(item)
+            total += item.n
     return batch

@@ -91,16 +91,18 @@ class WorkItem:
     until a worker takes it, and a cancelled item is dropped before inference."""
 
     __slots__ = (
-        "windows", "n", "future", "loop", "t_enqueued", "t_submit", "taken", "cancelled", "context",
+        "windows", "n", "future", "loop", "t_enqueued", "t_submit", "probation", "taken", "cancelled", "context",
         "outputs", "queue_s", "inference_s", "batch_size",
     )  # fmt: skip
 
-    def __init__(self, windows: np.ndarray, loop: asyncio.AbstractEventLoop, context: WindowContext | None = None):
+    def __init__(self, windows: np.ndarray, loop: asyncio.AbstractEventLoop, context: WindowContext | None = None,
+                 probation: bool = False):  # fmt: skip
         self.windows = windows  # float32 [n, seq_len, channels]
         self.n = len(windows)
         self.loop = loop
         self.future: asyncio.Future = loop.create_future()
         self.t_enqueued = self.t_submit = time.perf_counter()
+        self.probation = probation
         self.taken = self.cancelled = False
         self.context = context
 
@@ -162,8 +164,8 @@ class InferenceEngine:
 
     # --- called on the event loop ------------------------------------------------------------------
 
-    def submit(self, windows: np.ndarray, context: WindowContext | None = None) -> WorkItem:
-        item = WorkItem(windows, asyncio.get_running_loop(), context)
+    def submit(self, windows: np.ndarray, context: WindowContext | None = None, probation: bool = False) -> WorkItem:
+        item = WorkItem(windows, asyncio.get_running_loop(), context, probation)
         with self._cond:
             self._queue.append(item)
             self._cond.notify()

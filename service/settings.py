@@ -61,6 +61,9 @@ class Settings(BaseSettings):
     inference_workers: int = Field(2, ge=1)
     max_batch: int = Field(2, ge=1)
     max_queue_delay_ms: float = Field(0.0, ge=0)
+    probation_s: float = Field(
+        5.0, ge=0, description="a streaming session's windows yield to those of older sessions for this long after its start, so connection churn never delays a running controller"
+    )
 
     # Limits.
     max_sessions: int = Field(64, ge=1)

@@ -3,13 +3,15 @@
 The slot decides, for each completed window, whether it replaces the window still waiting for a
 batch (freshest window wins), is dropped (two forecasts already in flight, or the client reads more
 than `max_client_lag_s` behind what was sent: its forecast would be stale on arrival, and computing
-it would take the core from sessions that read), or is submitted; and, for
+it would take the core from sessions that read), or is submitted (on probation, yielding to the
+established sessions' windows in the batcher, for the session's first `probation_s`); and, for
 each computed forecast, whether it may still be sent (never out of seq order). Every window that is
 not sent is counted stale, once. The WebSocket side (service.stream) only sends what the slot allows.
 """
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 
 import numpy as np
@@ -25,9 +27,11 @@ def never_lagging() -> float:
 
 
 class StreamSlot:
-    def __init__(self, engine: InferenceEngine, client_lag_s: Callable[[], float] = never_lagging, max_client_lag_s: float = 1.0):
+    def __init__(self, engine: InferenceEngine, client_lag_s: Callable[[], float] = never_lagging, max_client_lag_s: float = 1.0,
+                 probation_s: float = 0.0):  # fmt: skip
         self.engine = engine
         self.client_lag_s, self.max_client_lag_s = client_lag_s, max_client_lag_s
+        self.probation_until = time.perf_counter() + probation_s  # WindowContext.received's clock
         self.waiting: WorkItem | None = None  # the newest submitted item, replaceable until a worker takes it
         self.in_flight: list[WorkItem] = []  # submitted and not yet released, oldest first
         self.last_sent_seq = -1
@@ -47,7 +51,7 @@ class StreamSlot:
         if len(self.in_flight) >= MAX_IN_FLIGHT:
             self.count_stale(1)
             return None
-        self.waiting = self.engine.submit(window, context)
+        self.waiting = self.engine.submit(window, context, probation=context.received < self.probation_until)
         self.in_flight.append(self.waiting)
         return self.waiting
 

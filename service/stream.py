@@ -174,7 +174,7 @@ class Session:
             served.new_transform(),
         )
         client_lag_s = (self.ws.scope.get("extensions") or {}).get(CLIENT_LAG_EXTENSION, never_lagging)
-        self.served, self.slot, self.start = served, StreamSlot(served.engine, client_lag_s, settings.max_client_lag_s), start
+        self.served, self.slot, self.start = served, StreamSlot(served.engine, client_lag_s, settings.max_client_lag_s, settings.probation_s), start
         served.metrics.sessions.inc()
         ready = Ready(
             session=self.id, model=model.name, version=model.version, variant=model.variant, channels=self.channels,

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import time
 from collections import deque
 from pathlib import Path
 
@@ -58,6 +59,33 @@ def test_cancelled_items_are_dropped_before_inference(loop):
     dropped, kept = list(queue)[0::2], list(queue)[1::2]
     assert next_batch(queue, 2) == kept and not queue  # the two live items fill the batch of 2
     assert not any(item.taken for item in dropped)
+
+
+def test_items_on_probation_yield_to_the_others(loop):
+    """A new session's windows (probation) run on what the established sessions leave, in arrival order."""
+    queue = items(loop, 1, 1, 1, 1, 1)
+    first, second, third, fourth, fifth = queue
+    first.probation = second.probation = fifth.probation = True
+    assert next_batch(queue, 2) == [third, fourth]  # the established ones, though they arrived later
+    assert next_batch(queue, 2) == [first, second]  # then probation, oldest first
+    assert next_batch(queue, 2) == [fifth] and not queue
+
+
+def test_probation_fills_what_the_established_leave_and_never_jumps_one(loop):
+    queue = items(loop, 1, 1)
+    newcomer, established = queue
+    newcomer.probation = True
+    assert next_batch(queue, 2) == [established, newcomer] and not queue  # room left after the established one
+    queue = items(loop, 1, 1, 2)
+    newcomer, established, large = queue
+    newcomer.probation = True
+    assert next_batch(queue, 2) == [established]  # the next established item does not fit: the batch ends
+    assert next_batch(queue, 2) == [large]
+    assert next_batch(queue, 2) == [newcomer]
+    queue = items(loop, 1, 2)
+    cancelled, alone = queue
+    cancelled.probation = cancelled.cancelled = True
+    assert next_batch(queue, 2) == [alone] and not queue  # a cancelled probation item is dropped too
 
 
 def test_wait_s_waits_for_a_full_batch_until_the_oldest_item_is_due(loop):
@@ -126,6 +154,24 @@ def test_a_closed_slots_windows_are_never_computed(model):
 
     asyncio.run(main())
     assert metrics.registry.get_sample_value("kneecast_batch_size_count", {"model": "focalgatednet", "version": "1"}) == 0
+
+
+def test_a_new_sessions_windows_yield_to_an_established_sessions_until_probation_ends(model):
+    metrics = Metrics()
+    engine = InferenceEngine(model, metrics.for_model(model.name, model.version, model.variant), max_batch=1, max_queue_delay_s=0)
+    zeros = np.zeros((1, model.seq_len, model.n_channels), np.float32)
+
+    async def main():
+        established, newcomer = StreamSlot(engine), StreamSlot(engine, probation_s=60.0)
+        now = time.perf_counter()
+        first = newcomer.offer(zeros, WindowContext(127, now))
+        second = established.offer(zeros, WindowContext(127, now))
+        assert first.probation and not second.probation
+        assert engine.take_batch() == [second] and engine.take_batch() == [first]
+        later = StreamSlot(engine, probation_s=60.0)
+        assert not later.offer(zeros, WindowContext(127, now + 61.0)).probation  # its probation is over
+
+    asyncio.run(main())
 
 
 def test_one_batch_resolves_every_item_with_its_own_rows_or_the_batchs_error(model):
