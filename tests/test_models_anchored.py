@@ -12,10 +12,12 @@ from kneecast.training.zoo import ModelShape, build
 SHAPE = ModelShape(WindowSpec(seq_len=24, label_len=8, pred_len=12), n_channels=3, target_index=1)
 TINY = dict(d_model=16, n_heads=2, d_ff=32)
 VARIANTS = {"focalgatednet-anchored": "constant-velocity", "focalgatednet-anchored-persistence": "persistence",
-            "focalgatednet-anchored-step1": "constant-velocity", "focalgatednet-anchored-slope": "persistence"}
+            "focalgatednet-anchored-step1": "constant-velocity", "focalgatednet-anchored-slope": "persistence",
+            "focalgatednet-anchored-slope-ramp20": "persistence"}
 # the blend: p + 1 * (cv - p); the slope: p + 0 * (cv - p)
 EXACT = {"focalgatednet-anchored": 1e-6, "focalgatednet-anchored-persistence": 0.0,
-         "focalgatednet-anchored-step1": 1e-6, "focalgatednet-anchored-slope": 0.0}
+         "focalgatednet-anchored-step1": 1e-6, "focalgatednet-anchored-slope": 0.0,
+         "focalgatednet-anchored-slope-ramp20": 0.0}
 
 
 def window(batch: int, seed: int = 1) -> torch.Tensor:
@@ -97,7 +99,8 @@ def test_correction_ramps_from_zero_at_the_present():
         torch.testing.assert_close(ramped(x) - floor, (flat(x) - floor) * steps, atol=1e-5, rtol=1e-4)
 
 
-@pytest.mark.parametrize("name", ["focalgatednet-anchored-step1", "focalgatednet-anchored-slope"])
+@pytest.mark.parametrize("name", ["focalgatednet-anchored-step1", "focalgatednet-anchored-slope",
+                                  "focalgatednet-anchored-slope-ramp20"])
 def test_ramp_from_step_one_leaves_step_one_at_the_anchor(name):
     """Whatever the correction learned, step 1 is the anchor alone (constant velocity for step1, persistence
     plus the learned slope for slope) and step 2 on is corrected."""
@@ -119,3 +122,31 @@ def test_ramp_from_step_one_leaves_step_one_at_the_anchor(name):
 def test_ramp_from_step_one_needs_two_steps():
     with pytest.raises(ValueError, match="a ramp from step 1 needs at least 2 steps"):
         tiny("focalgatednet-anchored-step1", ramp_steps=1)
+
+
+def test_slope_ramp20_reaches_the_full_correction_at_step_20():
+    """ramp20's correction grows as (h - 1) / 19 and is whole from step 20 on (a 30-step forecast here)."""
+    shape = ModelShape(WindowSpec(seq_len=24, label_len=8, pred_len=30), n_channels=3, target_index=1)
+    torch.manual_seed(0)
+    model = build("focalgatednet-anchored-slope-ramp20", shape, **TINY)
+    expected = ((torch.arange(1, 31) - 1) / 19).clamp(max=1.0)
+    torch.testing.assert_close(model.ramp, expected, atol=1e-7, rtol=0)
+    assert model.ramp[19] == 1.0 and model.ramp[18] < 1.0
+
+
+def test_slope_cv1_step_one_is_constant_velocity_whatever_it_learned():
+    """Untrained: constant velocity at step 1, persistence after it. Trained (a non-zero correction and
+    slope weights): step 1 is still exactly constant velocity, and the slope weights act from step 2 on."""
+    model = tiny("focalgatednet-anchored-slope-cv1").eval()
+    x = window(4)
+    held, velocity = build("persistence", SHAPE)(x), build("constant-velocity", SHAPE)(x)
+    with torch.no_grad():
+        untrained = model(x)
+        torch.testing.assert_close(untrained[:, 0], velocity[:, 0], atol=1e-6, rtol=0)
+        torch.testing.assert_close(untrained[:, 1:], held[:, 1:], atol=0.0, rtol=0)
+        torch.nn.init.normal_(model.core.head.weight, std=0.5)
+        model.blend.fill_(0.01)  # slope weight 0.2 wherever it is free
+        out = model(x)
+    torch.testing.assert_close(out[:, 0], velocity[:, 0], atol=1e-6, rtol=0)
+    torch.testing.assert_close(model.anchor(x)[:, 1:], (held + 0.2 * (velocity - held))[:, 1:], atol=1e-5, rtol=1e-5)
+    assert (out[:, 1:] - model.anchor(x)[:, 1:]).abs().min() > 0

@@ -27,6 +27,8 @@ ARCHITECTURES: dict[str, str] = {
     # Levers measured for the last gaps (docs/report/accuracy.md, section 2): step 1 exactly at the floor.
     "focalgatednet-anchored-step1": "kneecast.training.models.anchored:build_anchored_step1",
     "focalgatednet-anchored-slope": "kneecast.training.models.anchored:build_anchored_slope",
+    "focalgatednet-anchored-slope-ramp20": "kneecast.training.models.anchored:build_anchored_slope_ramp20",
+    "focalgatednet-anchored-slope-cv1": "kneecast.training.models.anchored:build_anchored_slope_cv1",
     # The paper's comparison set.
     "informer": "kneecast.training.models.informer:build_informer",
     "autoformer": "kneecast.training.models.autoformer:build_autoformer",

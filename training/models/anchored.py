@@ -43,6 +43,7 @@ class AnchoredConfig(FocalGatedNetConfig):
     fit_len: int = 10  # constant velocity: samples its slope is fitted on
     ramp_steps: int | None = None  # scale the correction at step h by min(1, h / ramp_steps); None: pred_len; 0: none
     ramp_origin: ClassVar[int] = 0  # the step whose correction is zero: ramp_h = min(1, (h - origin) / (ramp_steps - origin))
+    velocity_at_step1: ClassVar[bool] = False  # slope anchor: step 1's slope weight pinned to 1 (constant velocity)
 
     def __post_init__(self):
         super().__post_init__()
@@ -64,6 +65,14 @@ class FirstStepAnchoredConfig(AnchoredConfig):
     ramp_origin: ClassVar[int] = 1
 
 
+@dataclass(frozen=True)
+class VelocityFirstStepConfig(FirstStepAnchoredConfig):
+    """The slope anchor with step 1 pinned to constant velocity (slope weight 1, no correction): on UCI the
+    learned step-1 slope ended 0.001 deg behind constant velocity; pinned, step 1 cannot lose to it."""
+
+    velocity_at_step1: ClassVar[bool] = True
+
+
 class AnchoredFocalGatedNet(nn.Module):
     """anchor "persistence" or "constant-velocity": that floor. "blend": persistence + w_h (constant
     velocity - persistence) with one learned weight per step, initialised to 1 (constant velocity):
@@ -72,7 +81,8 @@ class AnchoredFocalGatedNet(nn.Module):
     is ramped like the correction, so near the present the anchor stays constant velocity, the better
     floor there (both versions are measured in docs/report/accuracy.md). "slope": persistence + w_h
     (constant velocity - persistence) with w_h starting at 0 and not ramped: the persistence anchor that
-    wins at long horizons, with a learned slope for the first steps."""
+    wins at long horizons, with a learned slope for the first steps (with `velocity_at_step1`, step 1's
+    weight is pinned to 1: constant velocity)."""
 
     def __init__(self, config: AnchoredConfig):
         super().__init__()
@@ -82,6 +92,9 @@ class AnchoredFocalGatedNet(nn.Module):
         self.velocity = ConstantVelocity(FloorConfig(kind="constant-velocity", **floor))
         # blend: w_h = 1 + gain * ramp_h * blend_h; slope: w_h = gain * blend_h
         self.blend = nn.Parameter(torch.zeros(c.pred_len), requires_grad=c.anchor in ("blend", "slope"))
+        pinned = torch.zeros(c.pred_len)
+        pinned[0] = float(c.velocity_at_step1)
+        self.register_buffer("pinned", pinned, persistent=False)  # [pred_len]: 1 where the slope weight is fixed at 1
         core_fields = {k: getattr(c, k) for k in FocalGatedNetConfig.__dataclass_fields__}
         self.core = FocalGatedNet(FocalGatedNetConfig(**core_fields))
         nn.init.zeros_(self.core.head.weight)  # untrained model == the floor
@@ -107,7 +120,7 @@ class AnchoredFocalGatedNet(nn.Module):
             return self.velocity(x)
         held = self.persistence(x)
         if self.config.anchor == "slope":
-            weight = BLEND_GAIN * self.blend  # [pred_len]: untrained, persistence
+            weight = self.pinned + (1 - self.pinned) * BLEND_GAIN * self.blend  # [pred_len]: untrained, persistence
         else:
             weight = 1.0 + BLEND_GAIN * self.ramp * self.blend  # [pred_len]: near the present, constant velocity
         return held + weight * (self.velocity(x) - held)
@@ -130,6 +143,18 @@ def build_anchored_step1(shape: ModelShape, preset: str = "compact", **overrides
 def build_anchored_slope(shape: ModelShape, preset: str = "compact", **overrides) -> AnchoredFocalGatedNet:
     """Persistence plus a learned per-step slope (starting at 0), the correction ramped from step 1."""
     return _build(shape, preset, overrides, dcf=True, glu=True, anchor="slope", config=FirstStepAnchoredConfig)
+
+
+def build_anchored_slope_ramp20(shape: ModelShape, preset: str = "compact", **overrides) -> AnchoredFocalGatedNet:
+    """As `build_anchored_slope`, with the correction ramped over steps 1-20 only (full from step 20 on): the
+    unramped persistence anchor was 13-21% better at 40-100 ms, the ramp from step 1 still protects step 1."""
+    return _build(shape, preset, {"ramp_steps": 20, **overrides}, dcf=True, glu=True, anchor="slope",
+                  config=FirstStepAnchoredConfig)
+
+
+def build_anchored_slope_cv1(shape: ModelShape, preset: str = "compact", **overrides) -> AnchoredFocalGatedNet:
+    """As `build_anchored_slope`, with step 1 exactly constant velocity (its slope weight pinned to 1)."""
+    return _build(shape, preset, overrides, dcf=True, glu=True, anchor="slope", config=VelocityFirstStepConfig)
 
 
 def build_anchored_persistence(shape: ModelShape, preset: str = "compact", **overrides) -> AnchoredFocalGatedNet:
