@@ -40,7 +40,7 @@ import numpy as np
 from websockets.asyncio.client import connect
 from websockets.exceptions import ConnectionClosed, InvalidHandshake
 
-from kneecast.clients.http import http_base
+from kneecast.clients.http import http_base, models
 from kneecast.loadtest import report
 from kneecast.loadtest.load_generator import LoadConfig
 from kneecast.loadtest.server_process import CpuMeter
@@ -246,15 +246,16 @@ def actor_costs(mix: dict[str, int], seconds: float, server_args: list[str], out
     from kneecast.loadtest.server_process import ServerProcess
 
     out_dir.mkdir(parents=True, exist_ok=True)
-    rows = []
+    rows, shape = [], None  # shape: (channels, max_message_bytes), the same for every server of these args
     for name, count in mix.items():
         if not count:
             continue
         with ServerProcess(server_args, log_path=out_dir / f"server-{name}.log") as server:
-            n_channels = stream_frames(server.ws_url, None).shape[1]
+            if shape is None:
+                shape = len(models(server.http_url)[0]["manifest"]["channels"]), server_limits(server.http_url, None)
             meter = CpuMeter(server.pid)
             meter.start()
-            tally = asyncio.run(hostile_mix(server.ws_url, None, {name: count}, seconds, n_channels, server_limits(server.http_url, None)))
+            tally = asyncio.run(hostile_mix(server.ws_url, None, {name: count}, seconds, *shape))
             cpu = meter.stop()
         rows.append({"actor": name, "count": count, "server_cores": cpu["cores_used"], "connections": tally["connections"],
                      "server_ms_per_connection": round(1e3 * cpu["cpu_seconds"] / max(1, tally["connections"]), 2),

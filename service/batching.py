@@ -38,14 +38,13 @@ def next_batch(queue: deque[Queued], max_batch: int) -> list[Queued]:
     queues ahead of a running controller. Cancelled items (closed sessions, abandoned requests) are
     popped and dropped before they cost any inference."""
     batch, total = [], 0
-    for probation in (False, True):
-        for item in [item for item in queue if item.probation is probation]:
-            if not item.cancelled and batch and total + item.n > max_batch:
-                return batch
-            queue.remove(item)
-            if item.cancelled:
-                continue
-            item.taken = True
-            batch.append(item)
-            total += item.n
+    for item in sorted(queue, key=lambda item: item.probation):  # stable: arrival order within each kind
+        if not item.cancelled and batch and total + item.n > max_batch:
+            break
+        queue.remove(item)
+        if item.cancelled:
+            continue
+        item.taken = True
+        batch.append(item)
+        total += item.n
     return batch
