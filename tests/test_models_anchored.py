@@ -99,8 +99,8 @@ def test_correction_ramps_from_zero_at_the_present():
         torch.testing.assert_close(ramped(x) - floor, (flat(x) - floor) * steps, atol=1e-5, rtol=1e-4)
 
 
-@pytest.mark.parametrize("name", ["focalgatednet-anchored-step1", "focalgatednet-anchored-slope",
-                                  "focalgatednet-anchored-slope-ramp20"])
+@pytest.mark.parametrize("name", ["focalgatednet-anchored-step1", "focalgatednet-anchored-free-blend",
+                                  "focalgatednet-anchored-slope", "focalgatednet-anchored-slope-ramp20"])
 def test_ramp_from_step_one_leaves_step_one_at_the_anchor(name):
     """Whatever the correction learned, step 1 is the anchor alone (constant velocity for step1, persistence
     plus the learned slope for slope) and step 2 on is corrected."""
@@ -112,7 +112,7 @@ def test_ramp_from_step_one_leaves_step_one_at_the_anchor(name):
         out, anchor = model(x), model.anchor(x)
     torch.testing.assert_close(out[:, 0], anchor[:, 0], atol=1e-6, rtol=0)
     assert (out[:, 1:] - anchor[:, 1:]).abs().min() > 0
-    if name.endswith("step1"):  # the blend's departure is ramped too: step 1 is constant velocity exactly
+    if "slope" not in name:  # the blend's departure is zero at step 1: step 1 is constant velocity exactly
         torch.testing.assert_close(out[:, 0], build("constant-velocity", SHAPE)(x)[:, 0], atol=1e-6, rtol=0)
     else:  # the slope is not ramped: step 1 learns how much of the velocity to extrapolate
         held, velocity = build("persistence", SHAPE)(x), build("constant-velocity", SHAPE)(x)
@@ -150,3 +150,17 @@ def test_slope_cv1_step_one_is_constant_velocity_whatever_it_learned():
     torch.testing.assert_close(out[:, 0], velocity[:, 0], atol=1e-6, rtol=0)
     torch.testing.assert_close(model.anchor(x)[:, 1:], (held + 0.2 * (velocity - held))[:, 1:], atol=1e-5, rtol=1e-5)
     assert (out[:, 1:] - model.anchor(x)[:, 1:]).abs().min() > 0
+
+
+def test_free_blend_weights_move_unramped_from_step_two():
+    """free-blend: the blend weight is 1 + 20 * blend at every step but the first, where it stays 1; step1's
+    departure is scaled by the ramp (h - 1) / (pred_len - 1) instead."""
+    x = window(4)
+    held, velocity = build("persistence", SHAPE)(x), build("constant-velocity", SHAPE)(x)
+    for name, scale in (("focalgatednet-anchored-free-blend", None), ("focalgatednet-anchored-step1", "ramp")):
+        model = tiny(name).eval()
+        with torch.no_grad():
+            model.blend.fill_(-0.01)  # a departure of -0.2 from constant velocity wherever it is free
+            weight = 1.0 - 0.2 * (model.ramp if scale else (model.ramp > 0).float())
+            torch.testing.assert_close(model.anchor(x), held + weight * (velocity - held), atol=1e-5, rtol=1e-5)
+        assert weight[0] == 1.0 and (weight[1:] < 1.0).all()

@@ -26,6 +26,7 @@ ARCHITECTURES: dict[str, str] = {
     "focalgatednet-anchored-persistence": "kneecast.training.models.anchored:build_anchored_persistence",
     # Levers measured for the last gaps (docs/report/accuracy.md, section 2): step 1 exactly at the floor.
     "focalgatednet-anchored-step1": "kneecast.training.models.anchored:build_anchored_step1",
+    "focalgatednet-anchored-free-blend": "kneecast.training.models.anchored:build_anchored_free_blend",
     "focalgatednet-anchored-slope": "kneecast.training.models.anchored:build_anchored_slope",
     "focalgatednet-anchored-slope-ramp20": "kneecast.training.models.anchored:build_anchored_slope_ramp20",
     "focalgatednet-anchored-slope-cv1": "kneecast.training.models.anchored:build_anchored_slope_cv1",

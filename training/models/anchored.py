@@ -44,6 +44,7 @@ class AnchoredConfig(FocalGatedNetConfig):
     ramp_steps: int | None = None  # scale the correction at step h by min(1, h / ramp_steps); None: pred_len; 0: none
     ramp_origin: ClassVar[int] = 0  # the step whose correction is zero: ramp_h = min(1, (h - origin) / (ramp_steps - origin))
     velocity_at_step1: ClassVar[bool] = False  # slope anchor: step 1's slope weight pinned to 1 (constant velocity)
+    blend_ramped: ClassVar[bool] = True  # blend anchor: the weights' departure from 1 ramped like the correction
 
     def __post_init__(self):
         super().__post_init__()
@@ -71,6 +72,15 @@ class VelocityFirstStepConfig(FirstStepAnchoredConfig):
     learned step-1 slope ended 0.001 deg behind constant velocity; pinned, step 1 cannot lose to it."""
 
     velocity_at_step1: ClassVar[bool] = True
+
+
+@dataclass(frozen=True)
+class FreeBlendConfig(FirstStepAnchoredConfig):
+    """The step-1 variant whose blend weights move freely from step 2 on: ramped, the departure from
+    constant velocity at 10-20 ms is scaled by ~0.1-0.2, and the slope anchor, free there, was 6-13%
+    better on synthetic at 10-60 ms. Step 1 stays exactly constant velocity (ramp 0, weight 1)."""
+
+    blend_ramped: ClassVar[bool] = False
 
 
 class AnchoredFocalGatedNet(nn.Module):
@@ -107,6 +117,8 @@ class AnchoredFocalGatedNet(nn.Module):
         origin = c.ramp_origin
         ramp = ((steps - origin) / (ramp_steps - origin)).clamp(max=1.0) if ramp_steps else torch.ones(c.pred_len)
         self.register_buffer("ramp", ramp, persistent=False)  # [pred_len]
+        blend_scale = ramp if c.blend_ramped else (ramp > 0).float()
+        self.register_buffer("blend_scale", blend_scale, persistent=False)  # [pred_len]: how far each weight may move
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # [B, seq_len, C] -> [B, pred_len]
         last = x[:, -1:, self.config.target_index : self.config.target_index + 1]  # [B, 1, 1]
@@ -122,7 +134,7 @@ class AnchoredFocalGatedNet(nn.Module):
         if self.config.anchor == "slope":
             weight = self.pinned + (1 - self.pinned) * BLEND_GAIN * self.blend  # [pred_len]: untrained, persistence
         else:
-            weight = 1.0 + BLEND_GAIN * self.ramp * self.blend  # [pred_len]: near the present, constant velocity
+            weight = 1.0 + BLEND_GAIN * self.blend_scale * self.blend  # [pred_len]: untrained, constant velocity
         return held + weight * (self.velocity(x) - held)
 
 
@@ -138,6 +150,11 @@ def build_anchored(shape: ModelShape, preset: str = "compact", **overrides) -> A
 def build_anchored_step1(shape: ModelShape, preset: str = "compact", **overrides) -> AnchoredFocalGatedNet:
     """As `build_anchored`, with the ramp starting at step 1: the 1-step forecast is exactly constant velocity."""
     return _build(shape, preset, overrides, dcf=True, glu=True, anchor="blend", config=FirstStepAnchoredConfig)
+
+
+def build_anchored_free_blend(shape: ModelShape, preset: str = "compact", **overrides) -> AnchoredFocalGatedNet:
+    """As `build_anchored_step1`, with the blend weights of steps 2..pred_len unramped (step 1: constant velocity)."""
+    return _build(shape, preset, overrides, dcf=True, glu=True, anchor="blend", config=FreeBlendConfig)
 
 
 def build_anchored_slope(shape: ModelShape, preset: str = "compact", **overrides) -> AnchoredFocalGatedNet:

@@ -21,8 +21,8 @@ uci-zoo|biomechzoo-zoo|uci-30min)  # every zoo model and both floors, 3 seeds, i
   # attention models split 6 + 6 between them), then one pass that writes the tables. The -zoo targets: 400 steps
   # (4 x 3200 windows), resuming from the stored runs; uci-30min: UCI in at most 30 min of wall-clock on 2 idle
   # cores, 144 steps (4 x 1152 windows), into its own folder (docs/report/accuracy.md, section 3c)
-  ALL=persistence,constant-velocity,nlinear,dlinear,lstm,gru,focalgatednet-anchored,focalgatednet,focalgatednet-glu-only,focalgatednet-dcf-only,transformer,focalgatednet-anchored-persistence,focalgatednet-anchored-step1,focalgatednet-anchored-slope,focalgatednet-anchored-slope-ramp20,focalgatednet-anchored-slope-cv1,informer,autoformer
-  HALF1=persistence,constant-velocity,nlinear,dlinear,lstm,focalgatednet-anchored,focalgatednet-glu-only,transformer,informer,focalgatednet-anchored-persistence,focalgatednet-anchored-slope-ramp20
+  ALL=persistence,constant-velocity,nlinear,dlinear,lstm,gru,focalgatednet-anchored,focalgatednet,focalgatednet-glu-only,focalgatednet-dcf-only,transformer,focalgatednet-anchored-persistence,focalgatednet-anchored-step1,focalgatednet-anchored-free-blend,focalgatednet-anchored-slope,focalgatednet-anchored-slope-ramp20,focalgatednet-anchored-slope-cv1,informer,autoformer
+  HALF1=persistence,constant-velocity,nlinear,dlinear,lstm,focalgatednet-anchored,focalgatednet-glu-only,transformer,informer,focalgatednet-anchored-persistence,focalgatednet-anchored-slope-ramp20,focalgatednet-anchored-free-blend
   HALF2=gru,focalgatednet,focalgatednet-dcf-only,focalgatednet-anchored-step1,focalgatednet-anchored-slope,focalgatednet-anchored-slope-cv1,autoformer
   UCI="--data ../shared/data/real/uci_lowerlimb_1Nmar.txt --format uci_lowerlimb --seeds 0,1,2 --train-stride 1 --eval-stride 1"
   case "$1" in
