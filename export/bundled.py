@@ -1,8 +1,9 @@
 """The bundled default model `models/focalgatednet/1/`: one fixed recipe, rebuilt bit-for-bit.
 
-`focalgatednet-anchored` (FocalGatedNet's compact preset as a correction over a learned blend of
-persistence and constant velocity: training/models/anchored.py, the variant that won issue 10's
-comparison, docs/report/accuracy.md) on the fixed-seed synthetic benchmark (the paper's 40 channels in
+`focalgatednet-anchored-slope` (FocalGatedNet's compact preset as a correction over persistence plus a
+learned per-step share of the velocity: training/models/anchored.py; of issue 10's variants, the one
+with the lowest validation loss on the synthetic benchmark, and the best on its test split at every
+horizon within 5%, docs/report/accuracy.md) on the fixed-seed synthetic benchmark (the paper's 40 channels in
 schema order, 128 samples in, 100 steps of the 1 kHz knee angle out), trained by the paper's protocol
 with the training budget reduced to minutes on 2 CPU cores, then exported fp32 + int8. Everything that
 could vary between runs is pinned: the data seed, the training seed, and torch's thread count (float
@@ -19,7 +20,7 @@ from pathlib import Path
 @dataclass(frozen=True)
 class Recipe:
     name: str = "focalgatednet"  # what the service, tests and clients ask for; the manifest's architecture says which variant
-    arch: str = "focalgatednet-anchored"
+    arch: str = "focalgatednet-anchored-slope"
     preset: str = "compact"
     data: str = "synthetic"
     subjects: int = 2

@@ -234,7 +234,7 @@ def test_bundled_model_is_what_the_default_recipe_builds():
     manifest = json.loads((ROOT / "models" / "focalgatednet" / "1" / "manifest.json").read_text())
     recipe = Recipe()
     assert manifest["recipe"] == {"command": "make model", **asdict(recipe)}
-    assert (manifest["name"], manifest["architecture"]) == ("focalgatednet", "focalgatednet-anchored") == (recipe.name, recipe.arch)
+    assert (manifest["name"], manifest["architecture"]) == ("focalgatednet", "focalgatednet-anchored-slope") == (recipe.name, recipe.arch)
     assert (manifest["channel_schema"], manifest["seq_len"], manifest["pred_len"]) == ("paper40", 128, 100)
     spec = WindowSpec(manifest["seq_len"], manifest["label_len"], manifest["pred_len"])
     shape = ModelShape(spec, n_channels=len(manifest["channels"]), target_index=manifest["config"]["target_index"])

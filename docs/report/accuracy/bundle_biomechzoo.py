@@ -45,7 +45,8 @@ def add_preprocessing(folder: str | Path, specs: list[dict]) -> None:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--data", default=str(DATA))
-    p.add_argument("--arch", default="focalgatednet-anchored")
+    p.add_argument("--arch", default="focalgatednet-anchored-step1",
+                   help="default: the variant with the lowest validation loss on these recordings (docs/report/accuracy.md)")
     p.add_argument("--name", default="focalgatednet-biomechzoo")
     p.add_argument("--held-out", default="HC038")
     p.add_argument("--epochs", type=int, default=4)
