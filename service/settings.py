@@ -86,9 +86,9 @@ class Settings(BaseSettings):
     max_header_bytes: int = Field(16384, ge=1024, description="a request line and headers larger than this get 431")
     max_connections: int = Field(512, ge=1, description="open connections (HTTP and WebSocket) beyond which a new request gets 503")
     max_connection_rate: float = Field(
-        50.0, ge=0, description="new connections per second from one client address beyond which it gets 429 (0: no limit; behind a load balancer, limit there)"
+        10.0, ge=0, description="new connections per second from one client address beyond which it gets 429 (0: no limit; behind a load balancer, limit there)"
     )
-    connection_burst: int = Field(100, ge=1, description="new connections one client address may open at once before max_connection_rate applies")
+    connection_burst: int = Field(64, ge=1, description="new connections one client address may open at once before max_connection_rate applies (default: max_sessions, a whole lab's clients starting together)")
     ws_send_buffer_bytes: int = Field(
         65536, ge=0, description="kernel send buffer of a WebSocket (0: the kernel's autotuned one); a client that stops reading fills it in seconds, and its windows are then dropped before inference"
     )
