@@ -88,7 +88,7 @@ class Settings(BaseSettings):
     max_connection_rate: float = Field(
         10.0, ge=0, description="new connections per second from one client address beyond which it gets 429 (0: no limit; behind a load balancer, limit there)"
     )
-    connection_burst: int = Field(64, ge=1, description="new connections one client address may open at once before max_connection_rate applies (default: max_sessions, a whole lab's clients starting together)")
+    connection_burst: int = Field(64, ge=1, description="new connections one client address may open at once before max_connection_rate applies (64: as many as the default max_sessions, a whole lab's clients starting together)")
     ws_send_buffer_bytes: int = Field(
         65536, ge=0, description="kernel send buffer of a WebSocket (0: the kernel's autotuned one); a client that stops reading fills it in seconds, and its windows are then dropped before inference"
     )
