@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import gc
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
@@ -19,6 +20,10 @@ from .stream import stream_endpoint
 async def lifespan(app: FastAPI):
     runtime: Runtime = app.state.runtime
     await asyncio.to_thread(runtime.startup)  # warm-up: the port opens only when every model is warm
+    # Everything allocated so far (modules, routes, models) lives as long as the process: frozen, a full
+    # collection no longer walks it, which took the event loop 17-37 ms under load (docs/deploy.md).
+    gc.collect()
+    gc.freeze()
     yield
     await runtime.drain()  # a no-op when the server already drained (uvicorn_server.GracefulServer)
     await asyncio.to_thread(runtime.stop)
