@@ -79,7 +79,7 @@ class Settings(BaseSettings):
     ws_ping_interval_s: float = Field(1.0, gt=0, description="the server pings every WebSocket this often (a ping also measures how far behind the client reads)")
     ws_ping_timeout_s: float = Field(10.0, gt=0, description="a WebSocket peer that leaves a ping unanswered this long is dropped")
     max_client_lag_s: float = Field(
-        1.0, gt=0, description="a WebSocket client reading further behind than this (a ping unanswered this long) gets no new forecasts computed until it catches up; its windows count as stale"
+        0.25, gt=0, description="a WebSocket client reading further behind than this (a ping unanswered this long) gets no new forecasts computed until it catches up; its windows count as stale (0.25: a forecast read that late is past the longest horizon)"
     )
     keep_alive_timeout_s: float = Field(5.0, gt=0, description="an idle kept-alive HTTP connection is closed after this")
     header_timeout_s: float = Field(10.0, gt=0, description="a request line and headers not complete this long after they began are dropped (slow loris)")
