@@ -53,7 +53,7 @@ def test_predict_json_equals_onnxruntime(http, reference, windows):
     np.testing.assert_allclose(body["predictions"], expected[:, [99, 19]], atol=1e-4, rtol=0)
     np.testing.assert_allclose(body["trajectory"], expected, atol=1e-4, rtol=0)
     assert body["latency_ms"]["total"] >= body["latency_ms"]["inference"] > 0
-    many = np.concatenate([windows, windows[::-1], windows[:1]])  # 7 > max_batch (default 2): run in chunks
+    many = np.concatenate([windows, windows[::-1], windows[:1]])  # 7 > max_batch (default 1): run in chunks
     r = http.post("/predict", json={"windows": many.tolist(), "trajectory": True})
     np.testing.assert_allclose(r.json()["trajectory"], reference.run(many), atol=1e-4, rtol=0)
 

@@ -24,7 +24,7 @@ from kneecast.service.runtime import load_models
 from kneecast.service.settings import Settings, parse_model_ref, resolve_serving
 
 MODELS = Path(__file__).resolve().parent.parent / "models"
-SMALL_SERVING = {"variant": "int8", "max_batch": 1, "inference_workers": 1, "graph_optimization": "extended"}
+SMALL_SERVING = {"variant": "int8", "max_batch": 3, "inference_workers": 1, "graph_optimization": "extended"}
 
 
 @pytest.fixture(scope="module")
@@ -45,7 +45,7 @@ def two_models(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def server(two_models):
-    with BackgroundServer(Settings(model_repository=two_models, warmup_runs=1)) as running:  # defaults: max_batch 2, 2 workers
+    with BackgroundServer(Settings(model_repository=two_models, warmup_runs=1)) as running:  # defaults: max_batch 1, 2 workers
         yield running
 
 
@@ -56,14 +56,14 @@ def trial():
 
 def test_manifest_serving_block_sets_that_models_engine(two_models, server):
     big, small = server.runtime.pick("big"), server.runtime.pick("small")
-    assert (small.serving.variant, small.serving.max_batch, small.serving.inference_workers) == ("int8", 1, 1)
-    assert small.model.variant == "int8" and small.engine.max_batch == 1 and small.serving.graph_optimization == "extended"
-    assert (big.serving.variant, big.serving.max_batch, big.serving.inference_workers) == ("fp32", 2, 2)
+    assert (small.serving.variant, small.serving.max_batch, small.serving.inference_workers) == ("int8", 3, 1)
+    assert small.model.variant == "int8" and small.engine.max_batch == 3 and small.serving.graph_optimization == "extended"
+    assert (big.serving.variant, big.serving.max_batch, big.serving.inference_workers) == ("fp32", 1, 2)
     names = sorted(t.name for t in threading.enumerate() if t.name.startswith("kneecast-engine-small-"))
     assert names == ["kneecast-engine-small-0"]
     # precedence: a setting given explicitly beats the manifest, the manifest beats the default
     policy = ModelRepository(two_models).load("small").serving
-    assert resolve_serving(Settings(), policy).max_batch == 1
+    assert resolve_serving(Settings(), policy).max_batch == 3
     assert resolve_serving(Settings(max_batch=4), policy).max_batch == 4
     assert resolve_serving(Settings(max_batch=4), policy).variant == "int8"
     assert resolve_serving(Settings()).graph_optimization == "basic" and resolve_serving(Settings(variant="int8")).graph_optimization == "all"
@@ -93,7 +93,7 @@ def test_streams_to_both_models_at_once(two_models, server, trial):
         assert ready.variant == reference.variant and len(predictions) == (len(data) - reference.seq_len) // 10 + 1
         windows = np.stack([data[p.seq - reference.seq_len + 1 : p.seq + 1] for p in predictions]).astype(np.float32)
         np.testing.assert_allclose([p.trajectory for p in predictions], reference.run(windows), atol=1e-4, rtol=0)
-        assert all(p.batch_size <= (1 if ready.model == "small" else 2) for p in predictions)
+        assert all(p.batch_size <= (3 if ready.model == "small" else 1) for p in predictions)
     metrics = urllib.request.urlopen(f"{server.url}/metrics", timeout=10).read().decode()
     for model in ("big", "small"):
         assert f'kneecast_predictions_sent_total{{model="{model}",source="stream",version="1"}}' in metrics
