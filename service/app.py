@@ -21,7 +21,7 @@ async def lifespan(app: FastAPI):
     runtime: Runtime = app.state.runtime
     await asyncio.to_thread(runtime.startup)  # warm-up: the port opens only when every model is warm
     # Everything allocated so far (modules, routes, models) lives as long as the process: frozen, a full
-    # collection no longer walks it, which took the event loop 17-37 ms under load (docs/deploy.md).
+    # collection no longer walks it (37 ms of the event loop in a chaos run, 8 ms frozen: docs/deploy.md).
     gc.collect()
     gc.freeze()
     yield

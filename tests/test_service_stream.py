@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import gc
 import json
 import re
 import struct
@@ -116,6 +117,12 @@ def test_forecasts_at_stride_equal_onnxruntime(server, reference, trial, encodin
     assert all(p["stale_replaced"] == 0 for p in predictions)
     latency = predictions[-1]["latency_ms"]
     assert 0 < latency["inference"] <= latency["total"] and latency["queue"] >= 0
+
+
+def test_the_startup_heap_is_frozen_before_serving(server):
+    """A full collection while sessions stream walks only what they allocated, not the models, routes and
+    modules (service.app): unfrozen, one took the event loop 37 ms under the chaos mix."""
+    assert gc.get_freeze_count() > 10_000
 
 
 def test_client_channel_order_is_mapped(server, reference, trial):
