@@ -59,7 +59,7 @@ class Settings(BaseSettings):
 
     # Dynamic batcher (Triton-like): worker threads sharing one queue and the model's session.
     inference_workers: int = Field(2, ge=1)
-    max_batch: int = Field(1, ge=1)  # a batch of 2 costs this model 1.9-2x one window: batching only makes the first wait
+    max_batch: int = Field(1, ge=1)  # a batch of 2 costs this model 1.8-2x one window: batching only makes the first wait
     max_queue_delay_ms: float = Field(0.0, ge=0)
     probation_s: float = Field(
         5.0, ge=0, description="a streaming session's windows yield to those of older sessions for this long after its start, so connection churn never delays a running controller"
