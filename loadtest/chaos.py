@@ -42,9 +42,9 @@ from websockets.exceptions import ConnectionClosed, InvalidHandshake
 
 from kneecast.clients.http import http_base, models
 from kneecast.loadtest import report
-from kneecast.loadtest.load_generator import LoadConfig
-from kneecast.loadtest.server_process import CpuMeter
-from kneecast.loadtest.stream_load import delivered, measure, stream_frames, target
+from kneecast.loadtest.load_generator import LoadConfig, Phase, new_histogram, summarise
+from kneecast.loadtest.server_process import CpuMeter, cpu_seconds
+from kneecast.loadtest.stream_load import cpu_per_forecast, delivered, main_thread_cpu_seconds, measure, stream_frames, target
 
 # The issue's mix: how many of each actor run at once.
 DEFAULT_MIX = {"slow_reader": 2, "disconnect": 2, "garbage": 1, "oversize": 1, "nan": 1, "session_flood": 1, "half_open": 4}
@@ -54,6 +54,8 @@ MAX_P99_RATIO = 1.5
 MIN_HEALTHY_DELIVERED = 0.995
 KEEPALIVE_TIMEOUT = "keepalive ping timeout"  # the reason uvicorn closes a peer that left a ping unanswered with
 HOSTILE_ADDRESS = "127.0.0.2"  # Linux routes all of 127.0.0.0/8 to loopback
+MIX_LEAD_S = 3.0  # from the chaos run's set-up to its clock's start: the mix's process starts, the healthy sessions connect
+SETTLE_S = 3.0  # the start of a quiet phase after a mix phase not tallied: the mix's last connections are closing
 # Codes that mean the server itself failed, whoever saw them.
 INTERNAL_CODES = ("internal_error", "inference_failed")
 
@@ -97,10 +99,11 @@ class Tally:
 
 
 class Hostile:
-    """Shared by the actors: the URL, the model's shape, a stop time and the tally."""
+    """Shared by the actors: the URL, the model's shape, when the mix runs and the tally."""
 
-    def __init__(self, url: str, token: str | None, n_channels: int, max_message_bytes: int, until: float):
-        self.url, self.n_channels, self.max_message_bytes, self.until = url, n_channels, max_message_bytes, until
+    def __init__(self, url: str, token: str | None, n_channels: int, max_message_bytes: int, windows: list[tuple[float, float]]):
+        self.url, self.n_channels, self.max_message_bytes = url, n_channels, max_message_bytes
+        self.windows = windows  # [(on, off)], time.monotonic() seconds: when the mix runs
         self.headers = {"Authorization": f"Bearer {token}"} if token else None  # hostile, but let in
         host = urlsplit(url).hostname
         self.local_addr = (HOSTILE_ADDRESS, 0) if host in ("127.0.0.1", "localhost") else None
@@ -108,8 +111,14 @@ class Hostile:
         self.rng = np.random.default_rng(0)
         self.half_opened = 0
 
+    @property
+    def until(self) -> float:
+        """The end of the mix window running now (0 between windows)."""
+        now = time.monotonic()
+        return next((off for on, off in self.windows if on <= now < off), 0.0)
+
     def running(self) -> bool:
-        return time.monotonic() < self.until
+        return self.until > 0.0
 
     def frames(self, seq: int, n: int = 10, nan: bool = False) -> bytes:
         data = self.rng.standard_normal((n, self.n_channels)).astype("<f4")
@@ -128,15 +137,18 @@ class Hostile:
         return ws
 
     async def forever(self, attack) -> None:
-        """Run one attack after another until the end, counting how each connection ended."""
-        while self.running():
-            try:
-                await attack()
-            except ConnectionClosed as error:
-                self.tally.closed(error)
-            except (OSError, InvalidHandshake, asyncio.TimeoutError):
-                self.tally.refused += 1
-                await asyncio.sleep(0.1)
+        """In each window of the mix, one attack after another until the window ends, counting how
+        each connection ended."""
+        for on, _ in self.windows:
+            await asyncio.sleep(max(0.0, on - time.monotonic()))
+            while self.running():
+                try:
+                    await attack()
+                except ConnectionClosed as error:
+                    self.tally.closed(error)
+                except (OSError, InvalidHandshake, asyncio.TimeoutError):
+                    self.tally.refused += 1
+                    await asyncio.sleep(0.1)
 
     async def drain(self, ws, seconds: float) -> None:
         """Read (and tally) what the server sends for `seconds`."""
@@ -222,11 +234,12 @@ class Hostile:
 ACTORS = ("slow_reader", "disconnect", "garbage", "oversize", "nan", "session_flood", "half_open")
 
 
-async def hostile_mix(url: str, token: str | None, mix: dict[str, int], seconds: float, n_channels: int,
+async def hostile_mix(url: str, token: str | None, mix: dict[str, int], windows: list[tuple[float, float]], n_channels: int,
                       max_message_bytes: int) -> dict:
-    hostile = Hostile(url, token, n_channels, max_message_bytes, time.monotonic() + seconds)
+    """The mix's actors, running in each (on, off) window of time.monotonic() seconds."""
+    hostile = Hostile(url, token, n_channels, max_message_bytes, windows)
     tasks = [hostile.forever(getattr(hostile, name)) for name, count in mix.items() for _ in range(count)]
-    await asyncio.wait_for(asyncio.gather(*tasks), seconds + 30)
+    await asyncio.wait_for(asyncio.gather(*tasks), windows[-1][1] - time.monotonic() + 30)
     tally = hostile.tally
     return {"codes": dict(tally.codes), "closes": dict(tally.closes), "connections": tally.connections, "refused": tally.refused}
 
@@ -255,7 +268,8 @@ def actor_costs(mix: dict[str, int], seconds: float, server_args: list[str], out
                 shape = len(models(server.http_url)[0]["manifest"]["channels"]), server_limits(server.http_url, None)
             meter = CpuMeter(server.pid)
             meter.start()
-            tally = asyncio.run(hostile_mix(server.ws_url, None, {name: count}, seconds, *shape))
+            now = time.monotonic()
+            tally = asyncio.run(hostile_mix(server.ws_url, None, {name: count}, [(now, now + seconds)], *shape))
             cpu = meter.stop()
         rows.append({"actor": name, "count": count, "server_cores": cpu["cores_used"], "connections": tally["connections"],
                      "server_ms_per_connection": round(1e3 * cpu["cpu_seconds"] / max(1, tally["connections"]), 2),
@@ -281,19 +295,21 @@ def process_memory(pid: int) -> tuple[float, int]:
 
 
 class Sampler(threading.Thread):
-    """Every `interval_s`: readiness (GET /v2/health/ready) and, for a local server, RSS and fds."""
+    """Every `interval_s`: readiness (GET /v2/health/ready) and, for a local server, RSS, fds and CPU
+    time (all of it, and its event loop's); `t_s` counts from `t0` (perf_counter), the run's start."""
 
-    def __init__(self, http_url: str, pid: int | None, interval_s: float):
+    def __init__(self, http_url: str, pid: int | None, interval_s: float, t0: float):
         super().__init__(name="kneecast-chaos-sampler", daemon=True)
-        self.http_url, self.pid, self.interval_s = http_url, pid, interval_s
+        self.http_url, self.pid, self.interval_s, self.t0 = http_url, pid, interval_s, t0
         self.samples: list[dict] = []
         self.stopping = threading.Event()
-        self.t0 = time.perf_counter()
 
     def run(self) -> None:
         with httpx.Client(timeout=2.0) as http:
             while not self.stopping.is_set():
                 sample = {"t_s": round(time.perf_counter() - self.t0, 3)}
+                if self.pid:
+                    sample["server_cpu_s"], sample["loop_cpu_s"] = cpu_seconds(self.pid), main_thread_cpu_seconds(self.pid)
                 try:
                     sample["ready"] = http.get(f"{self.http_url}/v2/health/ready").status_code == 200
                 except httpx.HTTPError:
@@ -350,32 +366,108 @@ def goals(result: dict, baseline: dict | None) -> dict:
     return {name: {"value": value, "limit": limit, "met": bool(met)} for name, (value, limit, met) in checks.items()}
 
 
+def settle_seconds(quiet_s: float) -> float:
+    """How much of a quiet phase after a mix phase is not tallied: SETTLE_S, at most a quarter of it."""
+    return min(SETTLE_S, quiet_s / 4)
+
+
+def plan(start_at: float, baseline_s: float, mix_s: float, cycles: int) -> list[Phase]:
+    """The run's timeline from `start_at` (perf_counter): `cycles` times the healthy load alone for
+    baseline_s / cycles ("quiet-i"), then with the mix for mix_s / cycles ("mix-i"). A quiet phase after
+    a mix phase is tallied from `settle_seconds` after the mix stopped, while the mix's last connections
+    close, so that they never count as the load without the mix."""
+    quiet_s, mix_s = baseline_s / cycles, mix_s / cycles
+    settle_s = settle_seconds(quiet_s)
+    phases, t = [], start_at
+    for i in range(1, cycles + 1):
+        if quiet_s > 0:
+            phases.append(Phase(f"quiet-{i}", t + (settle_s if i > 1 else 0.0), t + quiet_s))
+            t += quiet_s
+        phases.append(Phase(f"mix-{i}", t, t + mix_s))
+        t += mix_s
+    return phases
+
+
+def phase_figures(run: dict, histograms: dict, phases: list[Phase], samples: list[dict], start_at: float) -> tuple[dict, object]:
+    """The healthy load's figures over `phases` (one kind, quiet or mix), shaped like a `measure` result,
+    and their latency histogram. Server CPU: over the samples' intervals lying inside those phases."""
+    histogram = new_histogram()
+    for phase in phases:
+        histogram.add(histograms[phase.name])
+    tallies = [run["phases"][phase.name] for phase in phases]
+    seconds = sum(t["seconds"] for t in tallies)
+    forecasts, expected = sum(t["forecasts"] for t in tallies), sum(t["expected_forecasts"] for t in tallies)
+    errors = Counter()
+    for t in tallies:
+        errors.update(t["errors"])
+    figures = {"config": {**run["config"], "duration_s": seconds}, "latency_ms": summarise(histogram),
+               "forecasts": forecasts, "expected_forecasts": expected, "missing_forecasts": expected - forecasts,
+               "stale_replaced": sum(t["stale_replaced"] for t in tallies), "forecasts_per_s": forecasts / seconds,
+               "errors": dict(errors), "server_cpu": None, "server_cpu_ms_per_forecast": None}
+    inside = [(p.start - start_at, p.end - start_at) for p in phases]
+    cpu = loop = wall = 0.0
+    for a, b in zip(samples, samples[1:]):
+        if "server_cpu_s" in a and any(lo <= a["t_s"] and b["t_s"] <= hi for lo, hi in inside):
+            cpu, loop, wall = cpu + b["server_cpu_s"] - a["server_cpu_s"], loop + b["loop_cpu_s"] - a["loop_cpu_s"], wall + b["t_s"] - a["t_s"]
+    if wall > 0:
+        cores = cpu / wall
+        figures["server_cpu"] = {"cpu_seconds": round(cores * seconds, 3), "wall_seconds": seconds, "cores_used": round(cores, 3),
+                                 "cores_available": os.cpu_count(), "sampled_seconds": round(wall, 3)}
+        figures["server_cpu_ms_per_forecast"] = cpu_per_forecast(figures["server_cpu"], loop / wall * seconds, forecasts)
+    return figures, histogram
+
+
+def cycle_rows(run: dict, cycles: int) -> list[dict]:
+    """Each cycle's healthy p99 alone and with the mix: how far the ratio moves with the machine."""
+    rows = []
+    for i in range(1, cycles + 1):
+        quiet, mix = run["phases"].get(f"quiet-{i}"), run["phases"][f"mix-{i}"]
+        quiet_p99, mix_p99 = quiet and quiet["latency_ms"]["p99"], mix["latency_ms"]["p99"]
+        rows.append({"cycle": i, "quiet_p99_ms": quiet_p99, "mix_p99_ms": mix_p99,
+                     "ratio": mix_p99 / quiet_p99 if quiet_p99 and mix_p99 else None})
+    return rows
+
+
 def chaos(config: LoadConfig, out_dir: Path, url: str | None, server_args: list[str], mix: dict[str, int],
-          baseline_s: float = 30.0, sample_interval_s: float = 1.0, warmup_fraction: float = 0.2) -> dict:
-    """A baseline run of the healthy load alone (`baseline_s`, 0 for none), then the same load for
-    `config.duration_s` with the hostile mix on the same server. Writes chaos.json, chaos.md,
-    chaos.png (healthy latency, with and without the mix) and chaos-server.png (RSS, fds, readiness)."""
+          baseline_s: float = 30.0, sample_interval_s: float = 1.0, cycles: int = 1, warmup_fraction: float = 0.2) -> dict:
+    """The healthy load, continuously, for `baseline_s` + `config.duration_s`, on one server; the
+    hostile mix runs for `config.duration_s` of it. `cycles` alternates: the load alone for
+    baseline_s / cycles, then with the mix for duration_s / cycles, so that on a machine whose speed
+    drifts the two are measured side by side (cycles 1: all the baseline first). The result's
+    latency, delivery and server CPU are the mix phases'; "baseline" holds the same for the phases
+    without it (0 s: none). Writes chaos.json, chaos.md, chaos.png (healthy latency, with and without
+    the mix) and chaos-server.png (RSS, fds, readiness, the mix's phases shaded)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     with target(url, out_dir, server_args) as (ws_url, pid):
         frames = stream_frames(ws_url, config.token)
         base = http_base(ws_url)
-        config = dataclasses.replace(config, url=ws_url)
-        baseline = None
-        if baseline_s > 0:
-            baseline = measure(dataclasses.replace(config, duration_s=baseline_s), frames, pid)
-            baseline_histogram = baseline.pop("_histogram")
         max_bytes = server_limits(base, config.token)
-        sampler = Sampler(base, pid, sample_interval_s)
+        start_at = time.perf_counter() + MIX_LEAD_S
+        phases = plan(start_at, baseline_s, config.duration_s, cycles)
+        to_monotonic = time.monotonic() - time.perf_counter()  # the mix's process keeps time.monotonic()
+        windows = [(p.start + to_monotonic, p.end + to_monotonic) for p in phases if p.name.startswith("mix")]
+        run_config = dataclasses.replace(config, url=ws_url, duration_s=baseline_s + config.duration_s)
+        sampler = Sampler(base, pid, sample_interval_s, start_at)
         sampler.start()
         with ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn")) as pool:
-            hostile = pool.submit(run_hostile_mix, ws_url, config.token, mix, config.duration_s, frames.shape[1], max_bytes)
-            result = measure(config, frames, pid)
-            result["hostile"] = hostile.result()
+            hostile = pool.submit(run_hostile_mix, ws_url, config.token, mix, windows, frames.shape[1], max_bytes)
+            run = measure(run_config, frames, pid, start_at, phases)
+            run["hostile"] = hostile.result()
         samples = sampler.stop()
-    histogram = result.pop("_histogram")
+    run.pop("_histogram")
+    phase_histograms = run.pop("_phase_histograms")
+    with_mix, histogram = phase_figures(run, phase_histograms, [p for p in phases if p.name.startswith("mix")], samples, start_at)
+    baseline = baseline_histogram = None
+    if baseline_s > 0:
+        baseline, baseline_histogram = phase_figures(run, phase_histograms, [p for p in phases if p.name.startswith("quiet")],
+                                                     samples, start_at)
+    result = {**run, **with_mix, "errors": run["errors"]}  # healthy errors: the whole run's, settling included
     server_log = None if url else out_dir / "server.log"
-    warmup_s = warmup_fraction * config.duration_s
-    result.update(mix=mix, samples=samples, warmup_s=warmup_s, rss_growth=rss_growth(samples, warmup_s),
+    warmup_s = warmup_fraction * run_config.duration_s
+    result.update(mix=mix, cycles=cycle_rows(run, cycles), samples=samples,
+                  phase_seconds={"quiet": baseline_s / cycles, "mix": config.duration_s / cycles, "settle": settle_seconds(baseline_s / cycles)},
+                  mix_windows_s=[(round(p.start - start_at, 3), round(p.end - start_at, 3)) for p in phases if p.name.startswith("mix")],
+                  warmup_s=warmup_s, rss_growth=rss_growth(samples, warmup_s),
                   ready_fraction=sum(s["ready"] for s in samples) / max(1, len(samples)),
                   internal_errors=internal_errors(result, server_log),
                   errors_by_code=errors_by_code(result), baseline=baseline)
@@ -387,7 +479,7 @@ def chaos(config: LoadConfig, out_dir: Path, url: str | None, server_args: list[
         histograms.insert(0, ("healthy alone (baseline)", baseline_histogram))
     report.latency_plot(histograms, out_dir / "chaos.png", f"kneecast chaos: {config.sessions} healthy session(s) x "
                                                             f"{config.rate_hz:g} Hz, stride {config.stride}")
-    server_plot(samples, out_dir / "chaos-server.png")
+    server_plot(samples, result["mix_windows_s"], out_dir / "chaos-server.png")
     return result
 
 
@@ -416,16 +508,25 @@ def errors_by_code(result: dict) -> dict:
 def chaos_markdown(result: dict) -> str:
     c, lines = result["config"], []
     mix = ", ".join(f"{name} x{count}" for name, count in result["mix"].items() if count)
+    cycles, baseline = result["cycles"], result["baseline"]
+    seconds = result["phase_seconds"]
+    layout = (f"{len(cycles)} cycles of {seconds['quiet']:g} s alone then {seconds['mix']:g} s with the mix; a quiet phase after "
+              f"a mix phase is counted from {seconds['settle']:g} s after the mix stopped" if baseline and len(cycles) > 1 else
+              f"{seconds['quiet']:g} s alone, then with the mix" if baseline else "no baseline")
     lines += [f"Chaos run: {c['sessions']} healthy session(s) x {c['rate_hz']:g} Hz, stride {c['stride']}, {c['encoding']}, "
-              f"{c['duration_s']:g} s, hostile mix: {mix}; on {result['machine']['cpu_model']} ({result['machine']['cores']} cores)",
-              "", "| run | p50 ms | p90 ms | p99 ms | p99.9 ms | max ms | forecasts/s | stale replaced | missing | errors | server CPU (cores) |",
-              "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+              f"{c['duration_s']:g} s of hostile mix: {mix}; on {result['machine']['cpu_model']} ({result['machine']['cores']} cores)",
+              "", f"The healthy sessions ran throughout: {layout}.",
+              "", "| run | p50 ms | p90 ms | p99 ms | p99.9 ms | max ms | forecasts/s | stale replaced | missing | errors | server CPU (cores) "
+              "| server CPU ms / forecast (loop + other) |", "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     runs = [("baseline (healthy alone)", result["baseline"])] if result["baseline"] else []
     for name, run in runs + [("with the hostile mix", result)]:
         lines.append(f"| {name} |" + report.row_markdown(run).split("|", 2)[2].rstrip())
     lines += ["", "| goal | value | limit | met |", "|---|---:|---:|:---:|"]
     for name, goal in result["goals"].items():
         lines.append(f"| {name} | {report.fmt(goal['value'], 4)} | {goal['limit']:g} | {'yes' if goal['met'] else 'NO'} |")
+    if baseline and len(cycles) > 1:
+        lines += ["", "| cycle | p99 alone ms | p99 with the mix ms | ratio |", "|---:|---:|---:|---:|"]
+        lines += [f"| {r['cycle']} | {report.fmt(r['quiet_p99_ms'])} | {report.fmt(r['mix_p99_ms'])} | {report.fmt(r['ratio'])} |" for r in cycles]
     errors = result["errors_by_code"]
     hostile = result["hostile"]
     rss = [s["rss_mib"] for s in result["samples"] if "rss_mib" in s]
@@ -445,8 +546,8 @@ def chaos_markdown(result: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def server_plot(samples: list[dict], path: Path) -> None:
-    """RSS and open fds of the server over the run, not-ready samples marked in red."""
+def server_plot(samples: list[dict], mix_windows_s: list[tuple[float, float]], path: Path) -> None:
+    """RSS and open fds of the server over the run, the mix's phases shaded, not-ready samples marked in red."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -460,10 +561,12 @@ def server_plot(samples: list[dict], path: Path) -> None:
         fds.plot(t, [s.get("open_fds") for s in samples], label="open fds", color="tab:orange")
         fds.set_ylabel("open file descriptors")
         fds.legend(loc="upper right", fontsize=8)
+    for start, end in mix_windows_s:
+        rss.axvspan(start, end, color="grey", alpha=0.15, lw=0)
     not_ready = [s["t_s"] for s in samples if not s["ready"]]
     for x in not_ready:
         rss.axvline(x, color="red", alpha=0.4)
-    rss.set_xlabel(f"seconds into the hostile run (red: not ready, {len(not_ready)} of {len(samples)} samples)")
+    rss.set_xlabel(f"seconds into the run (grey: the hostile mix; red: not ready, {len(not_ready)} of {len(samples)} samples)")
     rss.set_ylabel("MiB")
     rss.grid(True, alpha=0.3)
     rss.legend(loc="upper left", fontsize=8)

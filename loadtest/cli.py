@@ -49,12 +49,16 @@ def register(subparsers) -> None:
                       help="one session's p99 without and with N read-only observers, --rounds interleaved (its own server)")
     load.add_argument("--rounds", type=int, default=3, help="--observer-cost: rounds of (0, N) observers (default 3)")
     load.add_argument("--chaos", action="store_true",
-                      help="the healthy load as measured here, plus a hostile mix (--mix) for --duration s, after a "
-                           "--baseline-duration run of the healthy load alone; server RSS, fds and readiness sampled (chaos.*)")
+                      help="the healthy load as measured here, plus a hostile mix (--mix) for --duration s, after "
+                           "--baseline-duration s of the healthy load alone (--cycles: alternating); server RSS, fds, "
+                           "CPU and readiness sampled (chaos.*)")
     load.add_argument("--mix", help="--chaos: ACTOR=COUNT,... of slow_reader, disconnect, garbage, oversize, nan, "
                                     "session_flood, half_open (default: 2,2,1,1,1,1,4 of them)")
     load.add_argument("--baseline-duration", type=float, default=30.0,
                       help="--chaos: seconds of the healthy load alone first, for the p99 ratio (0: none; default 30)")
+    load.add_argument("--cycles", type=int, default=1,
+                      help="--chaos: alternate this many times between --baseline-duration/N s alone and --duration/N s "
+                           "with the mix, so the p99 ratio compares neighbours on a machine whose speed drifts (default 1)")
     load.add_argument("--sample-interval", type=float, default=1.0, help="--chaos: seconds between server samples (default 1)")
     load.add_argument("--actor-cost", action="store_true",
                       help="--chaos: no healthy load; each actor of --mix alone for --duration s against a fresh server, "
@@ -139,7 +143,9 @@ def run_loadtest(args: argparse.Namespace) -> int:
             actor_costs(mix, args.duration, server_args, args.out)
             print((args.out / "actor-cost.md").read_text())
             return 0
-        print(chaos_markdown(chaos(config, args.out, args.url, server_args, mix, args.baseline_duration, args.sample_interval)))
+        if args.cycles < 1 or args.baseline_duration < 0:
+            raise SystemExit(f"kneecast loadtest: --cycles must be >= 1 and --baseline-duration >= 0, got {args.cycles}, {args.baseline_duration}")
+        print(chaos_markdown(chaos(config, args.out, args.url, server_args, mix, args.baseline_duration, args.sample_interval, args.cycles)))
     elif args.replicas:
         from kneecast.loadtest.replicas import replicas, replicas_markdown
 

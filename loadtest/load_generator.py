@@ -11,11 +11,16 @@ asks for the worst case of all sending in the same millisecond.
 
 Bounded: every session sends exactly `duration * rate / chunk` messages, then waits at most `drain_s`
 for the forecasts still due; the whole run has a hard deadline on top of that.
+
+Phases (`loadtest --chaos`): a run's timeline may be cut into named stretches, each forecast tallied
+in the one where its completing message was scheduled, so one continuous run gives the figures of
+its quiet and its hostile stretches side by side.
 """
 
 from __future__ import annotations
 
 import asyncio
+import bisect
 import json
 import time
 from collections import Counter
@@ -96,6 +101,49 @@ class FramePayloads:
         return '{"type":"frames","seq":%d,"data":%s}' % (seq, block)
 
 
+@dataclass(frozen=True)
+class Phase:
+    """A stretch of a run's timeline (time.perf_counter seconds) whose forecasts are tallied apart: a
+    forecast belongs to the phase in which the message completing its window was scheduled."""
+
+    name: str
+    start: float
+    end: float
+
+
+@dataclass
+class PhaseTally:
+    histogram: HdrHistogram = field(default_factory=new_histogram)
+    forecasts: int = 0
+    expected_forecasts: int = 0
+    stale_replaced: int = 0
+    errors: Counter = field(default_factory=Counter)
+
+    def summary(self, seconds: float) -> dict:
+        return {"seconds": seconds, "latency_ms": summarise(self.histogram), "forecasts": self.forecasts,
+                "expected_forecasts": self.expected_forecasts, "missing_forecasts": self.expected_forecasts - self.forecasts,
+                "stale_replaced": self.stale_replaced, "forecasts_per_s": self.forecasts / seconds if seconds > 0 else 0.0,
+                "errors": dict(self.errors)}
+
+
+class Timeline:
+    """Which phase an instant falls in (None: between phases, not tallied); phases do not overlap."""
+
+    def __init__(self, phases: list[Phase]):
+        self.phases = sorted(phases, key=lambda phase: phase.start)
+        self.starts = [phase.start for phase in self.phases]
+        self.tallies = {phase.name: PhaseTally() for phase in self.phases}
+
+    def at(self, t: float) -> PhaseTally | None:
+        i = bisect.bisect_right(self.starts, t) - 1
+        if i >= 0 and t < self.phases[i].end:
+            return self.tallies[self.phases[i].name]
+        return None
+
+    def summaries(self) -> dict:
+        return {phase.name: self.tallies[phase.name].summary(phase.end - phase.start) for phase in self.phases}
+
+
 @dataclass
 class SessionResult:
     messages_sent: int = 0
@@ -108,9 +156,16 @@ class SessionResult:
 
 
 async def run_session(config: LoadConfig, payloads: FramePayloads, t0: float, latency: HdrHistogram,
-                      server_latency: HdrHistogram) -> SessionResult:
-    """One session: start, send on schedule, receive concurrently, drain, close."""
+                      server_latency: HdrHistogram, timeline: Timeline | None = None) -> SessionResult:
+    """One session: start, send on schedule, receive concurrently, drain, close; with a timeline,
+    each forecast, expected forecast and error is also tallied in its phase."""
     result = SessionResult()
+
+    def error(code: str) -> None:
+        result.errors[code] += 1
+        if timeline and (tally := timeline.at(time.perf_counter())):
+            tally.errors[code] += 1
+
     period = config.period_s
     n_messages = config.messages_per_session
     client = StreamClient(config.url, token=config.token)
@@ -118,8 +173,8 @@ async def run_session(config: LoadConfig, payloads: FramePayloads, t0: float, la
         await client.connect()
         ready = await client.start(stride=config.stride, encoding=config.encoding,
                                    horizons_ms=list(config.horizons_ms) if config.horizons_ms else None)
-    except KneecastError as error:
-        result.errors[error.code] += 1
+    except KneecastError as failure:
+        error(failure.code)
         return result
     seq_len = ready.seq_len
     last_seq = n_messages * config.chunk - 1
@@ -128,7 +183,12 @@ async def run_session(config: LoadConfig, payloads: FramePayloads, t0: float, la
 
     # When message k's latency clock starts: the earlier of its scheduled time (a late send counts
     # against the latency) and its actual send (should the event loop's ~1 ms timers wake it early).
-    starts = t0 + np.arange(n_messages) * period
+    scheduled = t0 + np.arange(n_messages) * period
+    starts = scheduled.copy()
+    if timeline:
+        for window_end in range(seq_len - 1, n_frames, config.stride):
+            if tally := timeline.at(scheduled[window_end // config.chunk]):
+                tally.expected_forecasts += 1
 
     async def sender() -> None:
         try:
@@ -142,8 +202,8 @@ async def run_session(config: LoadConfig, payloads: FramePayloads, t0: float, la
                 await client.send_raw(payloads.message(k))
                 result.messages_sent += 1
                 result.frames_sent += config.chunk
-        except KneecastError as error:
-            result.errors[error.code] += 1
+        except KneecastError as failure:
+            error(failure.code)
 
     async def receiver() -> None:
         while True:
@@ -151,19 +211,24 @@ async def run_session(config: LoadConfig, payloads: FramePayloads, t0: float, la
                 message = await client.recv()
             except StopAsyncIteration:
                 return
-            except KneecastError as error:
-                result.errors[error.code] += 1
-                if error.code == "connection_closed":
+            except KneecastError as failure:
+                error(failure.code)
+                if failure.code == "connection_closed":
                     return
                 continue
             if isinstance(message, Prediction):
-                start = starts[message.seq // config.chunk]
-                latency.record_value(max(HIST_MIN_US, int((message.received_at - start) * 1e6)))
+                k = message.seq // config.chunk
+                value = max(HIST_MIN_US, int((message.received_at - starts[k]) * 1e6))
+                latency.record_value(value)
                 total = message.latency_ms.get("total")
                 if total is not None:
                     server_latency.record_value(max(HIST_MIN_US, int(total * 1000.0)))
                 result.forecasts += 1
                 result.stale_replaced += message.stale_replaced
+                if timeline and (tally := timeline.at(scheduled[k])):
+                    tally.histogram.record_value(value)
+                    tally.forecasts += 1
+                    tally.stale_replaced += message.stale_replaced
                 if message.seq + config.stride > last_seq:
                     return  # the last forecast this session can produce
 
@@ -178,17 +243,20 @@ async def run_session(config: LoadConfig, payloads: FramePayloads, t0: float, la
     return result
 
 
-async def run_load(config: LoadConfig, frames: np.ndarray) -> dict:
-    """Run all sessions at once; returns the client-side figures (no server metrics here)."""
+async def run_load(config: LoadConfig, frames: np.ndarray, start_at: float | None = None, phases: list[Phase] = ()) -> dict:
+    """Run all sessions at once; returns the client-side figures (no server metrics here). The clock
+    starts at `start_at` (perf_counter; default: in 0.5 s, time for every session to connect); with
+    `phases`, the result's "phases" tallies each apart, and "_phase_histograms" holds their histograms."""
     payloads = FramePayloads(frames, config.chunk, config.encoding)
     latency, server_latency = new_histogram(), new_histogram()
-    start_at = time.perf_counter() + 0.5  # time for every session to connect before the clock starts
+    timeline = Timeline(list(phases)) if phases else None
+    start_at = time.perf_counter() + 0.5 if start_at is None else start_at
     stagger = 0.0 if config.aligned else config.period_s / config.sessions
     offsets = [start_at + i * stagger for i in range(config.sessions)]
-    deadline = config.duration_s + config.drain_s + 30.0
+    deadline = start_at - time.perf_counter() + config.duration_s + config.drain_s + 30.0
     wall0 = time.perf_counter()
     results = await asyncio.wait_for(
-        asyncio.gather(*(run_session(config, payloads, t0, latency, server_latency) for t0 in offsets)), deadline)
+        asyncio.gather(*(run_session(config, payloads, t0, latency, server_latency, timeline) for t0 in offsets)), deadline)
     wall = time.perf_counter() - wall0
     errors: Counter = Counter()
     for r in results:
@@ -210,6 +278,8 @@ async def run_load(config: LoadConfig, frames: np.ndarray) -> dict:
         "max_send_lag_ms": max((r.max_send_lag_ms for r in results), default=0.0),
         "wall_s": wall,
         "_histogram": latency,
+        **({"phases": timeline.summaries(), "_phase_histograms": {name: t.histogram for name, t in timeline.tallies.items()}}
+           if timeline else {}),
     }
 
 

@@ -15,7 +15,7 @@ from pathlib import Path
 
 from kneecast.clients.http import http_base, models
 from kneecast.loadtest import report, server_metrics
-from kneecast.loadtest.load_generator import LoadConfig, frame_data, run_load
+from kneecast.loadtest.load_generator import LoadConfig, Phase, frame_data, run_load
 from kneecast.loadtest.server_process import CLOCK_TICKS, CpuMeter, ServerProcess
 
 # A sweep level "holds" only if it also delivers nearly every forecast: a server that drops most
@@ -49,10 +49,10 @@ def cpu_per_forecast(cpu: dict, event_loop_s: float, forecasts: int) -> dict:
             "other_threads": (cpu["cpu_seconds"] - event_loop_s) * per}
 
 
-def measure(config: LoadConfig, frames, server_pid: int | None) -> dict:
+def measure(config: LoadConfig, frames, server_pid: int | None, start_at: float | None = None, phases: list[Phase] = ()) -> dict:
     """One run against `config.url`; `server_pid` (when local) adds its CPU use, in cores and per
     forecast. The load generator's own CPU use is reported too, since on one machine it competes
-    with the server."""
+    with the server. `start_at` and `phases`: as `load_generator.run_load`."""
     base = http_base(config.url)
     before = server_metrics.scrape(base, config.token)
     meter = CpuMeter(server_pid) if server_pid else None
@@ -61,7 +61,7 @@ def measure(config: LoadConfig, frames, server_pid: int | None) -> dict:
         loop0 = main_thread_cpu_seconds(server_pid)
         meter.start()
     own.start()
-    result = event_loop_runner()(run_load(config, frames))
+    result = event_loop_runner()(run_load(config, frames, start_at, phases))
     client_cpu = own.stop()
     cpu = meter.stop() if meter else None
     after = server_metrics.scrape(base, config.token)

@@ -1,18 +1,20 @@
-"""`kneecast loadtest --chaos`: a short run (2 healthy sessions, 8 s of the hostile mix, after a 2 s
-baseline) against its own server; the report holds what the issue asks, and the hostile actors
-really reached the server (each one's error or close code is there). No speed is asserted: the
-goals' values are figures, only `internal_errors` and readiness are pass/fail here."""
+"""`kneecast loadtest --chaos`: a short run (2 healthy sessions, 8 s of the hostile mix alternating
+with 2 s of baseline in two cycles) against its own server; the report holds what the issue asks, and
+the hostile actors really reached the server (each one's error or close code is there). No speed is
+asserted: the goals' values are figures, only `internal_errors` and readiness are pass/fail here."""
 
 from __future__ import annotations
 
 import json
 import os
+import time
 from pathlib import Path
 
 import pytest
 
 from kneecast.cli import main as kneecast
-from kneecast.loadtest.chaos import DEFAULT_MIX, parse_mix
+from kneecast.loadtest.chaos import DEFAULT_MIX, Hostile, parse_mix, plan
+from kneecast.loadtest.load_generator import Phase, Timeline
 
 REPO = Path(__file__).resolve().parent.parent
 MODELS = Path(os.environ.get("KNEECAST_TEST_MODELS", REPO / "models"))
@@ -21,15 +23,21 @@ MODELS = Path(os.environ.get("KNEECAST_TEST_MODELS", REPO / "models"))
 def test_short_chaos_run_reports_healthy_sessions_errors_memory_and_readiness(tmp_path, capsys):
     if not (MODELS / "focalgatednet").is_dir():
         pytest.skip(f"no model repository at {MODELS} (set KNEECAST_TEST_MODELS)")
-    assert kneecast(["loadtest", "--chaos", "--sessions", "2", "--duration", "8", "--baseline-duration", "2",
+    assert kneecast(["loadtest", "--chaos", "--sessions", "2", "--duration", "8", "--baseline-duration", "2", "--cycles", "2",
                      "--sample-interval", "0.5", "--out", str(tmp_path),
                      "--server-args", f"--model-repository {MODELS} --warmup-runs 2 --idle-timeout-s 3"]) == 0
     assert "| with the hostile mix |" in capsys.readouterr().out
     result = json.loads((tmp_path / "chaos.json").read_text())
-    assert result["mix"] == DEFAULT_MIX and result["baseline"]["config"]["duration_s"] == 2
-    # healthy sessions: measured as `loadtest` measures them, untouched by the mix
+    # two cycles of 1 s alone (the second counted from 0.25 s on, as the mix's connections close) and 4 s with the mix
+    assert result["mix"] == DEFAULT_MIX and result["baseline"]["config"]["duration_s"] == 1.75
+    assert result["config"]["duration_s"] == 8 and result["mix_windows_s"] == [[1.0, 5.0], [6.0, 10.0]]
+    assert [row["cycle"] for row in result["cycles"]] == [1, 2] and all(row["ratio"] > 0 for row in result["cycles"])
+    # healthy sessions: measured as `loadtest` measures them, throughout; the phases' forecasts add up
     assert result["errors"] == {} and 0 < result["forecasts"] <= result["expected_forecasts"]
-    assert result["frames_sent"] == 2 * 8000
+    assert result["frames_sent"] == 2 * 10_000
+    assert result["expected_forecasts"] == sum(result["phases"][f"mix-{i}"]["expected_forecasts"] for i in (1, 2)) > 0
+    assert result["baseline"]["forecasts"] == sum(result["phases"][f"quiet-{i}"]["forecasts"] for i in (1, 2)) > 0
+    assert result["server_cpu"]["cores_used"] > 0 and result["baseline"]["server_cpu"]["sampled_seconds"] > 0  # CPU per phase
     # every actor reached the server: its own code, as the server counted it and as the actor saw it
     server_codes = result["errors_by_code"]["server"]
     for code in ("invalid_json", "unknown_message_type", "invalid_message", "wrong_channel_count", "non_finite"):
@@ -48,7 +56,33 @@ def test_short_chaos_run_reports_healthy_sessions_errors_memory_and_readiness(tm
         "internal_errors", "rss_growth_after_warmup", "healthy_p99_over_baseline", "healthy_delivered", "ready_throughout"}
     markdown = (tmp_path / "chaos.md").read_text()
     assert "| baseline (healthy alone) |" in markdown and "| goal | value | limit | met |" in markdown
+    for table in markdown.split("\n\n"):  # every row of a table has as many cells as its header
+        rows = [line for line in table.splitlines() if line.startswith("|")]
+        assert len({row.count("|") for row in rows}) <= 1, table
     assert (tmp_path / "chaos.png").stat().st_size > 10_000 and (tmp_path / "chaos-server.png").stat().st_size > 10_000
+
+
+def test_the_plan_alternates_quiet_and_mix_phases_and_lets_the_mix_settle():
+    phases = plan(100.0, baseline_s=30.0, mix_s=120.0, cycles=2)
+    assert [(p.name, p.start, p.end) for p in phases] == [
+        ("quiet-1", 100.0, 115.0), ("mix-1", 115.0, 175.0), ("quiet-2", 178.0, 190.0), ("mix-2", 190.0, 250.0)]
+    assert [p.name for p in plan(0.0, baseline_s=0.0, mix_s=10.0, cycles=1)] == ["mix-1"]  # no baseline
+    assert plan(0.0, baseline_s=2.0, mix_s=2.0, cycles=2)[2].start == 2.25  # a short quiet phase loses a quarter at most
+
+
+def test_the_mix_runs_only_inside_its_windows():
+    now = time.monotonic()
+    hostile = Hostile("ws://127.0.0.1:1/v1/stream", None, 40, 1024, [(now - 1.0, now + 1.0), (now + 5.0, now + 6.0)])
+    assert hostile.running() and now + 0.9 < hostile.until <= now + 1.0
+    hostile.windows = [(now - 2.0, now - 1.0), (now + 5.0, now + 6.0)]  # between two windows
+    assert not hostile.running() and hostile.until == 0.0
+
+
+def test_a_timeline_tallies_each_instant_in_its_phase():
+    timeline = Timeline([Phase("mix-1", 10.0, 20.0), Phase("quiet-1", 0.0, 10.0), Phase("quiet-2", 23.0, 25.0)])
+    assert timeline.at(0.0) is timeline.tallies["quiet-1"] and timeline.at(9.999) is timeline.tallies["quiet-1"]
+    assert timeline.at(10.0) is timeline.tallies["mix-1"]
+    assert timeline.at(-0.1) is None and timeline.at(21.0) is None and timeline.at(25.0) is None  # outside, settling
 
 
 def test_mix_parses_and_refuses_unknown_actors():
