@@ -40,7 +40,12 @@ def test_onnxruntime_refuses_bf16_naming_the_runtime_that_serves_it():
 def test_openvino_matches_onnxruntime_and_ignores_batch_neighbours(windows, reference, variant, bound_deg):
     """fp32 within the export's 1e-3 deg; bf16 and int8 within a loose bound of the fp32 graph (their
     accuracy bound is the export's MAE check); every window's forecast the same alone or in a batch."""
-    pytest.importorskip("openvino")
+    ov = pytest.importorskip("openvino")
+    if variant == "bf16" and "BF16" not in ov.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES"):
+        # e.g. AMD EPYC Zen 2 (no AVX512-BF16, no AMX): the start is refused, naming what the CPU lacks
+        with pytest.raises(BackendUnavailable, match="variant bf16 needs a CPU with bfloat16 support"):
+            load_model(Settings(runtime="openvino", variant=variant), "focalgatednet")
+        return
     model = load_model(Settings(runtime="openvino", variant=variant), "focalgatednet")
     assert (model.runtime, model.variant) == ("openvino", variant)
     batch = model.run(windows)
