@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import socket
 import time
 
@@ -57,17 +58,26 @@ class BoundedHttpProtocol(HttpToolsProtocol):
     ws_send_buffer_bytes = 0
     admission: ConnectionRate | None = None
     metrics: Metrics | None = None
-    refused, linger_timer = False, None
+    refused_by_rate = None  # the metrics' kneecast_connections_refused_total{reason="rate"}
+    refusal: bytes | None = None  # the 429 of a refused connection, until its request's first bytes arrive
+
+    def __init__(self, **protocol_args) -> None:
+        # uvicorn's own state (a parser, loggers, its connection set, the socket's addresses) is built in
+        # connection_made, for admitted connections only: a flood's refusals arrive in bursts, and each
+        # one's cost is a wait for every healthy message read in the same turn of the event loop.
+        self.protocol_args = protocol_args
 
     def connection_made(self, transport) -> None:
-        super().connection_made(transport)
-        self.header_bytes, self.header_timer = 0, None
         if self.admission is not None and not self.admitted(transport):
             return
+        super().__init__(**self.protocol_args)
+        super().connection_made(transport)
+        self.header_bytes, self.header_timer = 0, None
         self.expect_headers()
 
     def admitted(self, transport) -> bool:
-        """False after refusing (429, closed) a connection from an address over its budget."""
+        """False after refusing a connection from an address over its budget: its 429 goes out when the
+        request starts to arrive, unparsed, and the socket closes at the client's EOF."""
         peer = transport.get_extra_info("peername")
         if not isinstance(peer, tuple):  # a Unix socket: no address to budget
             return True
@@ -77,23 +87,28 @@ class BoundedHttpProtocol(HttpToolsProtocol):
         body = (f"more than {self.admission.rate_per_s:g} new connections per second (bursts of {self.admission.burst}) "
                 f"from {address}; retry later").encode()  # fmt: skip
         head = b"retry-after: %d\r\ncontent-type: text/plain; charset=utf-8\r\ncontent-length: %d\r\nconnection: close\r\n\r\n"
-        transport.write(STATUS_LINE[429] + head % (self.admission.retry_after_s(address), len(body)) + body)
-        # Linger: closing now, with the client's request unread, would send a reset that can destroy the
-        # 429 before it is read. Instead half-close, drop what arrives, and close at the client's EOF.
-        self.refused = True
-        self.connections.discard(self)  # a lingering refused socket does not count against max_connections
-        transport.write_eof()
-        self.linger_timer = self.loop.call_later(REFUSED_LINGER_S, transport.close)
-        self.metrics.connections_refused.labels("rate").inc()
+        # Never in uvicorn's connection set, a refused socket does not count against max_connections.
+        self.transport, self.refusal = transport, STATUS_LINE[429] + head % (self.admission.retry_after_s(address), len(body)) + body
+        self.linger_timer = asyncio.get_running_loop().call_later(REFUSED_LINGER_S, transport.close)
+        self.refused_by_rate.inc()
         return False
 
     def data_received(self, data: bytes) -> None:
-        if not self.refused:
-            super().data_received(data)
+        if self.refusal is None:
+            return super().data_received(data)
+        # Answered after the request is sent, not before: a 429 and EOF that reach a client still
+        # sending its handshake break websockets' client on uvloop (an AssertionError, not InvalidStatus).
+        # Half-close and drop the rest: closing with the request unread would send a reset that can
+        # destroy the 429 before it is read.
+        if self.refusal:
+            self.transport.write(self.refusal)
+            self.transport.write_eof()
+            self.refusal = b""  # answered; later bytes are dropped
 
     def eof_received(self) -> bool | None:
-        if self.refused:
+        if self.refusal is not None:
             self.transport.close()
+            return None
         return super().eof_received()
 
     def expect_headers(self) -> None:
@@ -147,9 +162,10 @@ class BoundedHttpProtocol(HttpToolsProtocol):
         self.transport.close()
 
     def connection_lost(self, exc) -> None:
-        self.headers_done()
-        if self.linger_timer is not None:
+        if self.refusal is not None:
             self.linger_timer.cancel()
+            return
+        self.headers_done()
         super().connection_lost(exc)
 
 
@@ -183,6 +199,7 @@ def bounded_protocol(settings: Settings, metrics: Metrics) -> type[BoundedHttpPr
         "header_timeout_s": settings.header_timeout_s, "max_header_bytes": settings.max_header_bytes,
         "ws_send_buffer_bytes": settings.ws_send_buffer_bytes, "metrics": metrics,
         "admission": ConnectionRate(settings.max_connection_rate, settings.connection_burst) if settings.max_connection_rate else None,
+        "refused_by_rate": metrics.connections_refused.labels("rate"),
     }  # fmt: skip
     return type("BoundedHttpProtocol", (BoundedHttpProtocol,), limits)
 

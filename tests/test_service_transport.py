@@ -10,12 +10,15 @@ import json
 import socket
 import threading
 import time
+from collections import Counter
 from pathlib import Path
 
 import httpx
 import numpy as np
 import pytest
+from websockets.asyncio.client import connect as connect_async
 from websockets.client import ClientProtocol
+from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 from websockets.uri import parse_uri
 
@@ -199,7 +202,7 @@ def refused_by_budget(server) -> float:
 
 def test_an_address_over_its_connection_budget_gets_429_before_parsing(server, healthy):
     """One address opening connections in a loop: the burst is served, then 429 with Retry-After and a
-    body naming the address and the budget, written before its request is read; the other address's
+    body naming the address and the budget, written unparsed as its request arrives; the other address's
     session and requests are untouched, and a token later the address is served again."""
     try:
         raw_socket(server, "127.0.0.3").close()
@@ -225,3 +228,31 @@ def test_an_address_over_its_connection_budget_gets_429_before_parsing(server, h
     sock.sendall(b"GET /v2/health/live HTTP/1.1\r\nHost: kneecast\r\nConnection: close\r\n\r\n")
     assert seconds_until_dropped(sock)[1].startswith(b"HTTP/1.1 200")
     sock.close()
+
+
+def test_a_refused_websocket_client_on_uvloop_sees_429_not_a_broken_handshake(server, healthy):
+    """websockets' client on uvloop raises AssertionError, not InvalidStatus, when a 429 and EOF reach it
+    before it has sent its handshake (seen in 31 % of refusals when the 429 went out at accept). A
+    reconnecting client backs off on a 429; it crashes on the AssertionError."""
+    uvloop = pytest.importorskip("uvloop")
+    uri = f"ws://{server.settings.host}:{server.settings.port}/v1/stream"
+
+    async def outcomes() -> Counter:
+        seen = Counter()
+        for _ in range(CONNECTION_BURST + 200):
+            try:
+                async with connect_async(uri, open_timeout=10, local_addr=("127.0.0.4", 0)):
+                    seen["open"] += 1
+            except InvalidStatus as error:
+                seen[error.response.status_code] += 1
+            except Exception as error:  # noqa: BLE001 - what the assertion below reports
+                seen[type(error).__name__] += 1
+        return seen
+
+    try:
+        raw_socket(server, "127.0.0.4").close()
+    except OSError as error:
+        pytest.skip(f"no second loopback address to connect from: {error}")
+    seen = uvloop.run(outcomes())
+    assert set(seen) == {"open", 429} and seen[429] >= 100, seen
+    assert healthy.is_alive() and not healthy.errors
