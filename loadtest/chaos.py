@@ -533,10 +533,10 @@ def chaos_markdown(result: dict) -> str:
     fds = [s["open_fds"] for s in result["samples"] if "open_fds" in s]
     lines += ["", f"Hostile side: {report.fmt(hostile['cpu']['cores_used'])} cores of CPU, server {report.fmt(result['server_cpu'] and result['server_cpu']['cores_used'])} "
                   f"cores; {hostile['connections']} connections ({hostile['refused']} refused or timed out; "
-                  f"{report.fmt(errors['connections_refused_by_server'])} refused by the server's per-address budget); "
+                  f"{int(errors['connections_refused_by_server'])} refused by the server's per-address budget); "
                   "close codes " + (", ".join(f"{k}: {v}" for k, v in sorted(errors["hostile_close_codes"].items())) or "none") + ".",
               "", "Errors by code, as the server counted them: " +
-              (", ".join(f"`{k}` {v:g}" for k, v in sorted(errors["server"].items())) or "none") +
+              (", ".join(f"`{k}` {int(v)}" for k, v in sorted(errors["server"].items())) or "none") +
               f"; healthy sessions' errors: {errors['healthy'] or 'none'}.",
               "", f"Internal errors: {result['internal_errors']}.",
               f"Readiness: {result['ready_fraction']:.1%} of {len(result['samples'])} samples ready."]
