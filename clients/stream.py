@@ -171,6 +171,8 @@ class StreamClient:
                                      max_size=self.max_size, compression=None)
         except (OSError, InvalidHandshake) as error:
             raise KneecastError("connection_failed", f"cannot connect to {self.url}: {error}") from error
+        except AssertionError as error:  # websockets on uvloop, when the peer answers and closes before the handshake is sent
+            raise KneecastError("connection_failed", f"cannot connect to {self.url}: closed during the opening handshake") from error
 
     @property
     def ws(self) -> ClientConnection:

@@ -122,6 +122,37 @@ def test_frames_before_start_and_a_dead_port(server, frames):
     assert asyncio.run(run()) == ("not_started", "connection_failed")
 
 
+def test_a_peer_answering_before_the_handshake_is_a_connection_failure_on_uvloop():
+    """A server or balancer that writes its refusal and EOF at accept (a 429, a 503), before the client
+    has sent its handshake: websockets' client on uvloop then raises AssertionError in some of the
+    tries, which would escape a reconnect loop that backs off on connection_failed."""
+    uvloop = pytest.importorskip("uvloop")
+    refusal = b"HTTP/1.1 429 Too Many Requests\r\ncontent-length: 0\r\nconnection: close\r\n\r\n"
+
+    class AnswersAtAccept(asyncio.Protocol):
+        def connection_made(self, transport):
+            transport.write(refusal)
+            transport.write_eof()
+
+        def eof_received(self):
+            return False  # close
+
+    async def codes() -> set[str]:
+        peer = await asyncio.get_running_loop().create_server(AnswersAtAccept, "127.0.0.1", 0)
+        url = f"ws://127.0.0.1:{peer.sockets[0].getsockname()[1]}/v1/stream"
+        seen = set()
+        for _ in range(200):
+            try:
+                await StreamClient(url, open_timeout=5).connect()
+                seen.add("connected")
+            except KneecastError as error:
+                seen.add(error.code)
+        peer.close()
+        return seen
+
+    assert uvloop.run(codes()) == {"connection_failed"}
+
+
 def test_closing_errors_surface_their_code_with_a_token_server(server, frames):
     """A server with a bearer token: without it the WebSocket gets `unauthorized` then close 1008,
     /predict a 401; with it both work."""
