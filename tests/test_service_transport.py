@@ -233,7 +233,8 @@ def test_an_address_over_its_connection_budget_gets_429_before_parsing(server, h
 def test_a_refused_websocket_client_on_uvloop_sees_429_not_a_broken_handshake(server, healthy):
     """websockets' client on uvloop raises AssertionError, not InvalidStatus, when a 429 and EOF reach it
     before it has sent its handshake (seen in 31 % of refusals when the 429 went out at accept). A
-    reconnecting client backs off on a 429; it crashes on the AssertionError."""
+    reconnecting client backs off on a 429; other clients than kneecast.clients (which maps the
+    AssertionError to connection_failed) may crash on the AssertionError."""
     uvloop = pytest.importorskip("uvloop")
     uri = f"ws://{server.settings.host}:{server.settings.port}/v1/stream"
 
