@@ -3,7 +3,9 @@ while a hostile mix attacks the same server; the server's RSS, open fds and read
 throughout (docs/deploy.md, "Soak and chaos").
 
 The hostile mix runs in its own process, so its work never delays the healthy sessions' sender
-and skews their latency; the sampler is a thread. Each hostile actor loops until the run ends:
+and skews their latency; the sampler is a thread. That process runs at nice 19 (`--hostile-nice`):
+the attackers it stands for run on other machines, and on this one, at the server's priority, its own
+bursts (20 connections at once) took a core from the server it attacks, which no remote attacker can. Each hostile actor loops until the run ends:
 
 - `slow_reader`: a started session streaming at 1 kHz that reads one message a second;
 - `disconnect`: start, stream 200 frames, drop the TCP connection without a close frame;
@@ -54,6 +56,7 @@ MAX_P99_RATIO = 1.5
 MIN_HEALTHY_DELIVERED = 0.995
 KEEPALIVE_TIMEOUT = "keepalive ping timeout"  # the reason uvicorn closes a peer that left a ping unanswered with
 HOSTILE_ADDRESS = "127.0.0.2"  # Linux routes all of 127.0.0.0/8 to loopback
+HOSTILE_NICE = 19  # the mix's process: lowest priority, as attackers on other machines would have here
 MIX_LEAD_S = 3.0  # from the chaos run's set-up to its clock's start: the mix's process starts, the healthy sessions connect
 SETTLE_S = 3.0  # the start of a quiet phase after a mix phase not tallied: the mix's last connections are closing
 # Codes that mean the server itself failed, whoever saw them.
@@ -244,12 +247,14 @@ async def hostile_mix(url: str, token: str | None, mix: dict[str, int], windows:
     return {"codes": dict(tally.codes), "closes": dict(tally.closes), "connections": tally.connections, "refused": tally.refused}
 
 
-def run_hostile_mix(*args) -> dict:
-    """Entry point of the mix's process; its own CPU use is reported, since it shares the machine with the server."""
+def run_hostile_mix(nice: int, *args) -> dict:
+    """Entry point of the mix's process, its priority lowered by `nice`; its own CPU use is reported,
+    since it shares the machine with the server."""
+    niceness = os.nice(nice)
     meter = CpuMeter(os.getpid())
     meter.start()
     result = asyncio.run(hostile_mix(*args))
-    return {**result, "cpu": meter.stop()}
+    return {**result, "cpu": meter.stop(), "niceness": niceness}
 
 
 def actor_costs(mix: dict[str, int], seconds: float, server_args: list[str], out_dir: Path) -> dict:
@@ -429,14 +434,16 @@ def cycle_rows(run: dict, cycles: int) -> list[dict]:
 
 
 def chaos(config: LoadConfig, out_dir: Path, url: str | None, server_args: list[str], mix: dict[str, int],
-          baseline_s: float = 30.0, sample_interval_s: float = 1.0, cycles: int = 1, warmup_fraction: float = 0.2) -> dict:
+          baseline_s: float = 30.0, sample_interval_s: float = 1.0, cycles: int = 1, warmup_fraction: float = 0.2,
+          hostile_nice: int = HOSTILE_NICE) -> dict:
     """The healthy load, continuously, for `baseline_s` + `config.duration_s`, on one server; the
     hostile mix runs for `config.duration_s` of it. `cycles` alternates: the load alone for
     baseline_s / cycles, then with the mix for duration_s / cycles, so that on a machine whose speed
     drifts the two are measured side by side (cycles 1: all the baseline first). The result's
     latency, delivery and server CPU are the mix phases'; "baseline" holds the same for the phases
     without it (0 s: none). Writes chaos.json, chaos.md, chaos.png (healthy latency, with and without
-    the mix) and chaos-server.png (RSS, fds, readiness, the mix's phases shaded)."""
+    the mix) and chaos-server.png (RSS, fds, readiness, the mix's phases shaded). The mix's process
+    runs `hostile_nice` below this one's priority."""
     out_dir.mkdir(parents=True, exist_ok=True)
     with target(url, out_dir, server_args) as (ws_url, pid):
         frames = stream_frames(ws_url, config.token)
@@ -450,7 +457,7 @@ def chaos(config: LoadConfig, out_dir: Path, url: str | None, server_args: list[
         sampler = Sampler(base, pid, sample_interval_s, start_at)
         sampler.start()
         with ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn")) as pool:
-            hostile = pool.submit(run_hostile_mix, ws_url, config.token, mix, windows, frames.shape[1], max_bytes)
+            hostile = pool.submit(run_hostile_mix, hostile_nice, ws_url, config.token, mix, windows, frames.shape[1], max_bytes)
             run = measure(run_config, frames, pid, start_at, phases)
             run["hostile"] = hostile.result()
         samples = sampler.stop()
@@ -464,7 +471,7 @@ def chaos(config: LoadConfig, out_dir: Path, url: str | None, server_args: list[
     result = {**run, **with_mix, "errors": run["errors"]}  # healthy errors: the whole run's, settling included
     server_log = None if url else out_dir / "server.log"
     warmup_s = warmup_fraction * run_config.duration_s
-    result.update(mix=mix, cycles=cycle_rows(run, cycles), samples=samples,
+    result.update(mix=mix, hostile_nice=hostile_nice, cycles=cycle_rows(run, cycles), samples=samples,
                   phase_seconds={"quiet": baseline_s / cycles, "mix": config.duration_s / cycles, "settle": settle_seconds(baseline_s / cycles)},
                   mix_windows_s=[(round(p.start - start_at, 3), round(p.end - start_at, 3)) for p in phases if p.name.startswith("mix")],
                   warmup_s=warmup_s, rss_growth=rss_growth(samples, warmup_s),
@@ -514,7 +521,8 @@ def chaos_markdown(result: dict) -> str:
               f"a mix phase is counted from {seconds['settle']:g} s after the mix stopped" if baseline and len(cycles) > 1 else
               f"{seconds['quiet']:g} s alone, then with the mix" if baseline else "no baseline")
     lines += [f"Chaos run: {c['sessions']} healthy session(s) x {c['rate_hz']:g} Hz, stride {c['stride']}, {c['encoding']}, "
-              f"{c['duration_s']:g} s of hostile mix: {mix}; on {result['machine']['cpu_model']} ({result['machine']['cores']} cores)",
+              f"{c['duration_s']:g} s of hostile mix: {mix} (its process at nice {result['hostile_nice']}); on "
+              f"{result['machine']['cpu_model']} ({result['machine']['cores']} cores)",
               "", f"The healthy sessions ran throughout: {layout}.",
               "", "| run | p50 ms | p90 ms | p99 ms | p99.9 ms | max ms | forecasts/s | stale replaced | missing | errors | server CPU (cores) "
               "| server CPU ms / forecast (loop + other) |", "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]

@@ -60,6 +60,9 @@ def register(subparsers) -> None:
                       help="--chaos: alternate this many times between --baseline-duration/N s alone and --duration/N s "
                            "with the mix, so the p99 ratio compares neighbours on a machine whose speed drifts (default 1)")
     load.add_argument("--sample-interval", type=float, default=1.0, help="--chaos: seconds between server samples (default 1)")
+    load.add_argument("--hostile-nice", type=int, default=19, choices=range(20), metavar="N",
+                      help="--chaos: the mix's process runs N below the healthy side's priority, as attackers on other "
+                           "machines take no CPU from the server (0: the same priority; default 19)")
     load.add_argument("--actor-cost", action="store_true",
                       help="--chaos: no healthy load; each actor of --mix alone for --duration s against a fresh server, "
                            "its server CPU (actor-cost.*)")
@@ -145,7 +148,8 @@ def run_loadtest(args: argparse.Namespace) -> int:
             return 0
         if args.cycles < 1 or args.baseline_duration < 0:
             raise SystemExit(f"kneecast loadtest: --cycles must be >= 1 and --baseline-duration >= 0, got {args.cycles}, {args.baseline_duration}")
-        print(chaos_markdown(chaos(config, args.out, args.url, server_args, mix, args.baseline_duration, args.sample_interval, args.cycles)))
+        print(chaos_markdown(chaos(config, args.out, args.url, server_args, mix, args.baseline_duration, args.sample_interval, args.cycles,
+                                         hostile_nice=args.hostile_nice)))
     elif args.replicas:
         from kneecast.loadtest.replicas import replicas, replicas_markdown
 

@@ -46,6 +46,9 @@ def test_short_chaos_run_reports_healthy_sessions_errors_memory_and_readiness(tm
     # oversize messages: refused unread, counted by the server, seen by the actor as the 1009 close
     assert server_codes.get("message_too_large", 0) > 0 and result["hostile"]["closes"].get("1009", 0) > 0
     assert result["hostile"]["connections"] > 50  # the session floods
+    # the mix stands for attackers on other machines: its process ran at the lowest priority
+    assert result["hostile_nice"] == 19 and result["hostile"]["niceness"] == min(19, os.nice(0) + 19)
+    assert "(its process at nice 19)" in (tmp_path / "chaos.md").read_text()
     assert server_codes.get("idle_timeout", 0) > 0  # the half-open WebSockets were reclaimed
     # no internal error, ready throughout, memory and fds sampled
     assert result["internal_errors"] == {"server_counters": 0, "seen_by_clients": 0, "server_log_tracebacks": 0, "total": 0}
