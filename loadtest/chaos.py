@@ -5,7 +5,8 @@ throughout (docs/deploy.md, "Soak and chaos").
 The hostile mix runs in its own process, so its work never delays the healthy sessions' sender
 and skews their latency; the sampler is a thread. That process runs at nice 19 (`--hostile-nice`):
 the attackers it stands for run on other machines, and on this one, at the server's priority, its own
-bursts (20 connections at once) took a core from the server it attacks, which no remote attacker can. Each hostile actor loops until the run ends:
+bursts (20 connections at once) took a core from the server it attacks, which no remote attacker can.
+Each hostile actor loops until the run ends:
 
 - `slow_reader`: a started session streaming at 1 kHz that reads one message a second;
 - `disconnect`: start, stream 200 frames, drop the TCP connection without a close frame;

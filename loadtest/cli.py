@@ -148,8 +148,9 @@ def run_loadtest(args: argparse.Namespace) -> int:
             return 0
         if args.cycles < 1 or args.baseline_duration < 0:
             raise SystemExit(f"kneecast loadtest: --cycles must be >= 1 and --baseline-duration >= 0, got {args.cycles}, {args.baseline_duration}")
-        print(chaos_markdown(chaos(config, args.out, args.url, server_args, mix, args.baseline_duration, args.sample_interval, args.cycles,
-                                         hostile_nice=args.hostile_nice)))
+        result = chaos(config, args.out, args.url, server_args, mix, args.baseline_duration, args.sample_interval, args.cycles,
+                       hostile_nice=args.hostile_nice)
+        print(chaos_markdown(result))
     elif args.replicas:
         from kneecast.loadtest.replicas import replicas, replicas_markdown
 
