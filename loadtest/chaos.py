@@ -556,7 +556,8 @@ def chaos_markdown(result: dict) -> str:
 
 
 def server_plot(samples: list[dict], mix_windows_s: list[tuple[float, float]], path: Path) -> None:
-    """RSS and open fds of the server over the run, the mix's phases shaded, not-ready samples marked in red."""
+    """RSS and open fds of the server over the run (without its pid, with --url: its readiness instead),
+    the mix's phases shaded, not-ready samples marked in red."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -570,13 +571,17 @@ def server_plot(samples: list[dict], mix_windows_s: list[tuple[float, float]], p
         fds.plot(t, [s.get("open_fds") for s in samples], label="open fds", color="tab:orange")
         fds.set_ylabel("open file descriptors")
         fds.legend(loc="upper right", fontsize=8)
+        rss.set_ylabel("MiB")
+    else:
+        rss.step(t, [int(s["ready"]) for s in samples], where="post", label="/v2/health/ready answered 200", color="tab:green")
+        rss.set_ylim(-0.1, 1.1)
+        rss.set_ylabel("ready (1) or not (0)")
     for start, end in mix_windows_s:
         rss.axvspan(start, end, color="grey", alpha=0.15, lw=0)
     not_ready = [s["t_s"] for s in samples if not s["ready"]]
     for x in not_ready:
         rss.axvline(x, color="red", alpha=0.4)
     rss.set_xlabel(f"seconds into the run (grey: the hostile mix; red: not ready, {len(not_ready)} of {len(samples)} samples)")
-    rss.set_ylabel("MiB")
     rss.grid(True, alpha=0.3)
     rss.legend(loc="upper left", fontsize=8)
     rss.set_title("kneecast chaos: the server over time")

@@ -8,12 +8,13 @@ from __future__ import annotations
 import json
 import os
 import time
+import warnings
 from pathlib import Path
 
 import pytest
 
 from kneecast.cli import main as kneecast
-from kneecast.loadtest.chaos import DEFAULT_MIX, Hostile, parse_mix, plan
+from kneecast.loadtest.chaos import DEFAULT_MIX, Hostile, parse_mix, plan, server_plot
 from kneecast.loadtest.load_generator import Phase, Timeline
 
 REPO = Path(__file__).resolve().parent.parent
@@ -107,3 +108,13 @@ def test_actor_cost_measures_each_actor_alone_on_a_fresh_server(tmp_path, capsys
     assert set(rows) == {"garbage", "oversize"}  # an actor at count 0 is not run
     assert all(row["server_cores"] > 0 and row["connections"] > 0 for row in rows.values())
     assert rows["oversize"]["closes"].get("1009", 0) > 0 and rows["garbage"]["codes"].get("invalid_json", 0) > 0
+
+
+def test_the_server_plot_without_a_pid_shows_readiness(tmp_path):
+    """With --url the server's pid is unknown, so there is no RSS to draw: the plot draws readiness, and
+    matplotlib has a labelled line for its legend (it warned of an empty one before)."""
+    samples = [{"t_s": 0.5 * k, "ready": k != 3} for k in range(10)]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        server_plot(samples, [(1.0, 3.0)], tmp_path / "chaos-server.png")
+    assert (tmp_path / "chaos-server.png").stat().st_size > 10_000
