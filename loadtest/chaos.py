@@ -57,7 +57,6 @@ MAX_P99_RATIO = 1.5
 MIN_HEALTHY_DELIVERED = 0.995
 KEEPALIVE_TIMEOUT = "keepalive ping timeout"  # the reason uvicorn closes a peer that left a ping unanswered with
 HOSTILE_ADDRESS = "127.0.0.2"  # Linux routes all of 127.0.0.0/8 to loopback
-HOSTILE_NICE = 19  # the mix's process: lowest priority, as attackers on other machines would have here
 MIX_LEAD_S = 3.0  # from the chaos run's set-up to its clock's start: the mix's process starts, the healthy sessions connect
 SETTLE_S = 3.0  # the start of a quiet phase after a mix phase not tallied: the mix's last connections are closing
 # Codes that mean the server itself failed, whoever saw them.
@@ -436,7 +435,7 @@ def cycle_rows(run: dict, cycles: int) -> list[dict]:
 
 def chaos(config: LoadConfig, out_dir: Path, url: str | None, server_args: list[str], mix: dict[str, int],
           baseline_s: float = 30.0, sample_interval_s: float = 1.0, cycles: int = 1, warmup_fraction: float = 0.2,
-          hostile_nice: int = HOSTILE_NICE) -> dict:
+          *, hostile_nice: int) -> dict:
     """The healthy load, continuously, for `baseline_s` + `config.duration_s`, on one server; the
     hostile mix runs for `config.duration_s` of it. `cycles` alternates: the load alone for
     baseline_s / cycles, then with the mix for duration_s / cycles, so that on a machine whose speed

@@ -61,8 +61,8 @@ def register(subparsers) -> None:
                            "with the mix, so the p99 ratio compares neighbours on a machine whose speed drifts (default 1)")
     load.add_argument("--sample-interval", type=float, default=1.0, help="--chaos: seconds between server samples (default 1)")
     load.add_argument("--hostile-nice", type=int, default=19, choices=range(20), metavar="N",
-                      help="--chaos: the mix's process runs N below the healthy side's priority, as attackers on other "
-                           "machines take no CPU from the server (0: the same priority; default 19)")
+                      help="--chaos: the mix's process runs N below the healthy side's priority, the lowest by default, "
+                           "as attackers on other machines take no CPU from the server (0: the same priority; default 19)")
     load.add_argument("--actor-cost", action="store_true",
                       help="--chaos: no healthy load; each actor of --mix alone for --duration s against a fresh server, "
                            "its server CPU (actor-cost.*)")
