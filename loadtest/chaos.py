@@ -282,7 +282,7 @@ def actor_costs(mix: dict[str, int], seconds: float, server_args: list[str], out
     result = {"seconds": seconds, "server_args": server_args, "machine": report.machine(), "actors": rows}
     report.write_json(result, out_dir / "actor-cost.json")
     lines = [f"Server CPU per hostile actor, each alone for {seconds:g} s against a fresh server"
-             f" (`{' '.join(server_args) or 'defaults'}`); on {result['machine']['cpu_model']}", "",
+             f" (`{' '.join(server_args) or 'defaults'}`); on {report.cpu_label(result['machine'])}", "",
              "| actor | count | server CPU (cores) | connections | server CPU ms / connection |", "|---|---:|---:|---:|---:|"]
     lines += [f"| {r['actor']} | {r['count']} | {r['server_cores']:.3f} | {r['connections']} | {r['server_ms_per_connection']:.2f} |" for r in rows]
     (out_dir / "actor-cost.md").write_text("\n".join(lines) + "\n")
@@ -522,7 +522,7 @@ def chaos_markdown(result: dict) -> str:
               f"{seconds['quiet']:g} s alone, then with the mix" if baseline else "no baseline")
     lines += [f"Chaos run: {c['sessions']} healthy session(s) x {c['rate_hz']:g} Hz, stride {c['stride']}, {c['encoding']}, "
               f"{c['duration_s']:g} s of hostile mix: {mix} (its process at nice {result['hostile_nice']}); on "
-              f"{result['machine']['cpu_model']} ({result['machine']['cores']} cores)",
+              f"{report.cpu_label(result['machine'])}",
               "", f"The healthy sessions ran throughout: {layout}.",
               "", "| run | p50 ms | p90 ms | p99 ms | p99.9 ms | max ms | forecasts/s | stale replaced | missing | errors | server CPU (cores) "
               "| server CPU ms / forecast (loop + other) |", "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]

@@ -16,7 +16,7 @@ from pathlib import Path
 from kneecast.clients.http import models
 from kneecast.clients.stream import KneecastError, Prediction, StreamClient
 from kneecast.loadtest.load_generator import FramePayloads, frame_data
-from kneecast.loadtest.report import machine, write_json
+from kneecast.loadtest.report import cpu_label, machine, write_json
 from kneecast.loadtest.server_process import CpuMeter, ServerProcess
 
 STRIDES = (10_000, 10)  # frame path only; frame path + windows + inference
@@ -88,7 +88,7 @@ def frame_cost(n_frames: int, chunk: int, out_dir: Path, server_args: list[str])
 def markdown(result: dict) -> str:
     m = result["machine"]
     lines = [f"Per-frame path: {result['n_channels']} channels, {result['chunk']} frames per message, streamed flat "
-             f"out; server CPU from /proc. CPU: {m['cpu_model']} ({m['cores']} cores).", "",
+             f"out; server CPU from /proc. CPU: {cpu_label(m)}.", "",
              "| encoding | stride | frames | server CPU ms / 1000 frames | frames/s | predictions |",
              "|---|---:|---:|---:|---:|---:|"]
     for r in result["results"]:

@@ -30,7 +30,7 @@ from typing import Callable
 
 import numpy as np
 
-from kneecast.loadtest.report import fmt, machine, write_json
+from kneecast.loadtest.report import cpu_label, fmt, machine, write_json
 
 PAPER_CLAIM_MS = 2.98  # FocalGatedNet's average inference time in the paper (a desktop GPU)
 BLOCK = 50  # timed runs per variant per round
@@ -379,8 +379,7 @@ def markdown(report: dict) -> str:
     peaks = ", ".join(f"{p} {v / 1e9:.0f} GFLOP/s" for p, v in report["gemm_peaks_flops"].items())
     lines = [f"Batch-1 inference, {report['threads']} threads, {report['runs']} timed runs per variant after "
              f"{report['warmup']} warm-up; ms per window at batch {', '.join(map(str, batches))} is the median of "
-             f"{report['batch_runs']} interleaved rounds. CPU: {m['cpu_model']} ({m['cores']} cores; "
-             f"{' '.join(report['cpu_flags']) or 'no AVX-512'}). Measured GEMM peaks ({report['threads']} threads): {peaks}; "
+             f"{report['batch_runs']} interleaved rounds. CPU: {cpu_label(m)}. Measured GEMM peaks ({report['threads']} threads): {peaks}; "
              "floor = FLOPs per window / the row's precision's peak.", "",
              "| model | runtime | served | p50 ms | p99 ms | mean ms | min ms | p50 / eager | p99 / eager | floor ms | "
              "p50 / floor | batch-8 windows/s |" + "".join(f" ms/window @{b} |" for b in batches),
@@ -413,7 +412,7 @@ def parse_archs(text: str | None) -> tuple[str, ...]:
 def bench(runs: int, warmup: int, batch_runs: int, threads: int, models_root: Path, out_dir: Path,
           batches: tuple[int, ...] = DEFAULT_BATCHES, archs: tuple[str, ...] = (), preset: str = "compact",
           graph_level: str | None = None, int8_sweep: bool = False) -> dict:
-    from kneecast.loadtest.roofline import cpu_flags, gemm_peaks
+    from kneecast.loadtest.roofline import gemm_peaks
 
     if runs < 1 or warmup < 0 or batch_runs < 1 or threads < 1 or not batches or min(batches) < 1:
         raise SystemExit("kneecast bench: --runs, --batch-runs, --threads and every --batches size must be >= 1, "
@@ -440,7 +439,7 @@ def bench(runs: int, warmup: int, batch_runs: int, threads: int, models_root: Pa
     rows = results(variants, peaks)
     report = {"paper_claim_ms": PAPER_CLAIM_MS, "threads": threads, "runs": runs, "warmup": warmup,
               "batch_runs": batch_runs, "batches": list(batches), "graph_level": graph_level or "as kneecast serve",
-              "machine": m, "cpu_flags": cpu_flags(), "gemm_peaks_flops": peaks, "bundled_model": str(folder) if folder else None,
+              "machine": m, "gemm_peaks_flops": peaks, "bundled_model": str(folder) if folder else None,
               "results": rows, "verdict": verdict(rows, m["cpu_model"], threads, peaks)}
     write_json(report, out_dir / "bench.json")
     (out_dir / "bench.md").write_text(markdown(report))

@@ -302,8 +302,7 @@ def replicas_markdown(result: dict) -> str:
     c = result["config"]
     lines = [f"Replicas: {c['sessions']} real-time session(s) x {c['rate_hz']:g} Hz, stride {c['stride']}, {c['encoding']}, "
              f"{c['duration_s']:g} s through HAProxy (leastconn) to {result['replicas']} replicas; replica "
-             f"{result['killed_replica']} killed (SIGKILL) at {result['kill_at_s']:g} s; on {result['machine']['cpu_model']} "
-             f"({result['machine']['cores']} cores)", "",
+             f"{result['killed_replica']} killed (SIGKILL) at {result['kill_at_s']:g} s; on {report.cpu_label(result['machine'])}", "",
              f"Sessions per replica before the kill: {result['sessions_per_replica_before']}; 1.5 s after it: "
              f"{result['sessions_per_replica_after']}.", "",
              "| sessions | count | windows due | forecast | stale replaced | lost | errors | p50 ms | p99 ms | max ms |",

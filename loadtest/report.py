@@ -10,16 +10,40 @@ from pathlib import Path
 PERCENTILE_KEYS = ("p50", "p90", "p99", "p99.9", "max")
 
 
-def machine() -> dict:
-    """Where the figures were measured: CPU model, cores visible, OS."""
-    model = platform.processor() or "unknown"
+ISA_FLAGS = ("avx2", "avx512f", "avx512_vnni", "avx_vnni", "avx512_bf16", "amx_bf16", "amx_int8", "amx_tile")
+
+
+def cpuinfo() -> dict[str, str]:
+    """The first processor's fields in /proc/cpuinfo (none off Linux)."""
+    fields: dict[str, str] = {}
     try:
         with open("/proc/cpuinfo") as f:
-            model = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), model)
+            for line in f:
+                if not line.strip():
+                    break
+                key, _, value = line.partition(":")
+                fields[key.strip()] = value.strip()
     except OSError:
         pass
-    return {"cpu_model": model, "cores": os.cpu_count(), "platform": platform.platform(),
-            "python": platform.python_version()}
+    return fields
+
+
+def machine() -> dict:
+    """Where the figures were measured: CPU model, family and model numbers, the instruction sets the
+    runtimes' kernels use, cores visible, OS. The numbers because a VM's model name can hide the
+    generation: a Zen 2 and a Zen 5 both call themselves "AMD EPYC"."""
+    info = cpuinfo()
+    numbers = f"family {info['cpu family']} model {info['model']}" if "cpu family" in info and "model" in info else None
+    return {"cpu_model": info.get("model name") or platform.processor() or "unknown", "cpu_family_model": numbers,
+            "cpu_flags": [flag for flag in ISA_FLAGS if flag in info.get("flags", "").split()],
+            "cores": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version()}
+
+
+def cpu_label(m: dict) -> str:
+    """The CPU as every report names it, e.g. "AMD EPYC (family 26 model 2; avx2 avx512f avx512_vnni
+    avx512_bf16; 2 cores)"."""
+    details = [m.get("cpu_family_model"), " ".join(m.get("cpu_flags", [])), f"{m['cores']} cores"]
+    return f"{m['cpu_model']} ({'; '.join(d for d in details if d)})"
 
 
 def fmt(value, digits: int = 2) -> str:
@@ -30,8 +54,7 @@ def run_markdown(report: dict) -> str:
     c = report["config"]
     lines = [
         f"Load test: {c['sessions']} session(s) x {c['rate_hz']:g} Hz, {c['chunk']} frames/message, "
-        f"stride {c['stride']}, {c['encoding']}, {c['duration_s']:g} s, on {report['machine']['cpu_model']} "
-        f"({report['machine']['cores']} cores)",
+        f"stride {c['stride']}, {c['encoding']}, {c['duration_s']:g} s, on {cpu_label(report['machine'])}",
         "",
         "| sessions | p50 ms | p90 ms | p99 ms | p99.9 ms | max ms | forecasts/s | stale replaced | missing | errors | server CPU (cores) | server CPU ms / forecast (loop + other) |",
         "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
@@ -77,8 +100,7 @@ def sweep_markdown(sweep: dict) -> str:
     lines = [
         f"Sweep: sessions increasing until p99 > {sweep['budget_ms']:g} ms (a level holds when p99 <= budget, "
         f">= {sweep['min_delivered']:.0%} of forecasts delivered and no errors; a failing level is rerun "
-        f"{sweep['retries']} time(s), its best run shown); on "
-        f"{sweep['machine']['cpu_model']} ({sweep['machine']['cores']} cores)",
+        f"{sweep['retries']} time(s), its best run shown); on {cpu_label(sweep['machine'])}",
         "",
         "| sessions | p50 ms | p90 ms | p99 ms | p99.9 ms | max ms | forecasts/s | stale replaced | missing | errors | server CPU (cores) | server CPU ms / forecast (loop + other) | holds |",
         "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|:---:|",

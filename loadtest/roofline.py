@@ -16,7 +16,6 @@ from pathlib import Path
 import numpy as np
 
 GEMM_SHAPE = (512, 1024, 1024)  # M, K, N: 1.07 GFLOP, large enough to reach the kernels' steady state
-CPU_FLAGS = ("avx512f", "avx512_vnni", "avx_vnni", "avx512_bf16", "amx_bf16", "amx_int8", "amx_tile")
 
 
 def flops_per_window(path: str | Path) -> float:
@@ -48,16 +47,6 @@ def flops_per_window(path: str | Path) -> float:
                 raise ValueError(f"{path}: no static shape for Conv {node.name!r}")
             total += 2.0 * float(np.prod(out)) * float(np.prod(w[1:]))
     return total
-
-
-def cpu_flags() -> list[str]:
-    """The matrix-relevant instruction-set flags this CPU reports (Linux /proc/cpuinfo)."""
-    try:
-        with open("/proc/cpuinfo") as f:
-            flags = next((line.split(":", 1)[1].split() for line in f if line.startswith("flags")), [])
-    except OSError:
-        return []
-    return [f for f in CPU_FLAGS if f in flags]
 
 
 def _gemm_graph(tmp: Path, precision: str) -> Path:

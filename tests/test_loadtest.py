@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import struct
 from pathlib import Path
 
@@ -49,6 +50,11 @@ def test_short_loadtest_reports(server_args, tmp_path, capsys):
     assert per["total"] == pytest.approx(1e3 * report["server_cpu"]["cpu_seconds"] / report["forecasts"])
     markdown = (tmp_path / "loadtest.md").read_text()
     assert "| sessions | p50 ms |" in markdown and "kneecast_inference_seconds" in markdown
+    machine = report["machine"]  # named beyond its model name, which a VM can reduce to "AMD EPYC"
+    if Path("/proc/cpuinfo").exists():
+        assert re.fullmatch(r"family \d+ model \d+", machine["cpu_family_model"]), machine
+        assert f"on {machine['cpu_model']} ({machine['cpu_family_model']}; " in markdown.splitlines()[0]
+        assert set(machine["cpu_flags"]) <= set(open("/proc/cpuinfo").read().split())
     assert "server CPU ms / forecast (loop + other)" in markdown
     assert (tmp_path / "loadtest.png").stat().st_size > 10_000
 
