@@ -1,5 +1,6 @@
-"""Admission of new connections, per client address: a token bucket each, checked when a TCP connection
-is accepted and before any HTTP parsing (service.uvicorn_server).
+"""Admission of new connections: per client address, a token bucket each, checked when a TCP connection
+is accepted and before any HTTP parsing; then, for all of them, their first requests parsed one per
+turn of the event loop (service.uvicorn_server).
 
 Why: a WebSocket handshake and session start cost the event loop about 2 ms of CPU, so one client that
 opens connections in a loop (a reconnect bug, a flood) takes a core from everybody's forecasts. A
@@ -8,7 +9,8 @@ refused connection costs a 429 written to a fresh socket. Sessions already open 
 
 from __future__ import annotations
 
-from collections import OrderedDict
+import asyncio
+from collections import OrderedDict, deque
 
 
 class ConnectionRate:
@@ -35,3 +37,39 @@ class ConnectionRate:
         """Whole seconds until `address` has a token again (the 429's Retry-After)."""
         tokens, _ = self.buckets.get(address, (float(self.burst), 0.0))
         return max(1, int(-(-(1.0 - tokens) // self.rate_per_s)))
+
+
+class OnePerTurn:
+    """New connections' first requests are parsed one per turn of the event loop; the others wait,
+    reading paused, for a later turn, in the order they came.
+
+    Why: an admitted WebSocket handshake and session start cost the event loop 0.8-1.5 ms, and a burst
+    the budget lets through (`burst` at once: a lab starting together, or a flood) ran back to back,
+    holding every open session's frames for 30-90 ms. One per turn, the open sessions' messages are
+    read and answered between them. Waiting costs a connection about one turn per connection ahead
+    of it."""
+
+    def __init__(self):
+        self.taken = False  # a first request was parsed in this turn
+        self.waiting: deque = deque()  # connections with a first request read but not parsed: .closed, .resume()
+
+    def take(self, connection) -> bool:
+        """True: parse now. False: `connection.resume()` is called on a later turn, unless it has closed by then."""
+        if self.taken:
+            self.waiting.append(connection)
+            return False
+        self.take_turn()
+        return True
+
+    def take_turn(self) -> None:
+        self.taken = True
+        asyncio.get_running_loop().call_soon(self.next_turn)
+
+    def next_turn(self) -> None:
+        self.taken = False
+        while self.waiting:
+            connection = self.waiting.popleft()
+            if not connection.closed:
+                self.take_turn()
+                connection.resume()
+                return

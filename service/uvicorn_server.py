@@ -11,7 +11,7 @@ from uvicorn.protocols.http.httptools_impl import STATUS_LINE, HttpToolsProtocol
 from uvicorn.protocols.websockets.websockets_sansio_impl import WebSocketsSansIOProtocol
 from websockets.exceptions import PayloadTooBig
 
-from .admission import ConnectionRate
+from .admission import ConnectionRate, OnePerTurn
 from .app import create_app
 from .metrics import Metrics
 from .runtime import Runtime
@@ -49,6 +49,8 @@ class BoundedHttpProtocol(HttpToolsProtocol):
       `max_header_bytes`, else the connection is dropped (431);
     - any client may open connections as fast as it likes: here one address over its `admission`
       budget gets a 429 before a byte of its request is parsed (service.admission);
+    - a burst of new connections is parsed back to back: here their first requests are parsed one per
+      turn of the event loop (`pace`), so the open sessions' messages are read between them;
     - a WebSocket's kernel send buffer autotunes to megabytes, so a client that stops reading keeps its
       windows forecast for minutes: here it is `ws_send_buffer_bytes`, and the slot's in-flight limit
       drops that client's windows before inference once it is full (docs/PROTOCOL.md §1.6)."""
@@ -57,6 +59,7 @@ class BoundedHttpProtocol(HttpToolsProtocol):
     max_header_bytes = 16384
     ws_send_buffer_bytes = 0
     admission: ConnectionRate | None = None
+    pace: OnePerTurn | None = None  # the server's one: first requests parsed one per turn of the event loop
     metrics: Metrics | None = None
     refused_by_rate = None  # the metrics' kneecast_connections_refused_total{reason="rate"}
     refusal: bytes | None = None  # the 429 of a refused connection, until its request's first bytes arrive
@@ -73,6 +76,7 @@ class BoundedHttpProtocol(HttpToolsProtocol):
         super().__init__(**self.protocol_args)
         super().connection_made(transport)
         self.header_bytes, self.header_timer = 0, None
+        self.waits_for_turn, self.unparsed = self.pace is not None, b""
         self.expect_headers()
 
     def admitted(self, transport) -> bool:
@@ -95,6 +99,12 @@ class BoundedHttpProtocol(HttpToolsProtocol):
 
     def data_received(self, data: bytes) -> None:
         if self.refusal is None:
+            if self.waits_for_turn:
+                self.waits_for_turn = False
+                if not self.pace.take(self):
+                    self.unparsed = data
+                    self.transport.pause_reading()
+                    return
             return super().data_received(data)
         # Answered after the request is sent, not before: a 429 and EOF that reach a client still
         # sending its handshake break websockets' client on uvloop (an AssertionError, not InvalidStatus).
@@ -104,6 +114,16 @@ class BoundedHttpProtocol(HttpToolsProtocol):
             self.transport.write(self.refusal)
             self.transport.write_eof()
             self.refusal = b""  # answered; later bytes are dropped
+
+    @property
+    def closed(self) -> bool:
+        return self.transport.is_closing()
+
+    def resume(self) -> None:
+        """Its turn (OnePerTurn): parse the first bytes it was paused with, and read on."""
+        data, self.unparsed = self.unparsed, b""
+        self.transport.resume_reading()
+        super().data_received(data)
 
     def eof_received(self) -> bool | None:
         if self.refusal is not None:
@@ -199,6 +219,7 @@ def bounded_protocol(settings: Settings, metrics: Metrics) -> type[BoundedHttpPr
         "header_timeout_s": settings.header_timeout_s, "max_header_bytes": settings.max_header_bytes,
         "ws_send_buffer_bytes": settings.ws_send_buffer_bytes, "metrics": metrics,
         "admission": ConnectionRate(settings.max_connection_rate, settings.connection_burst) if settings.max_connection_rate else None,
+        "pace": OnePerTurn(),
         "refused_by_rate": metrics.connections_refused.labels("rate"),
     }  # fmt: skip
     return type("BoundedHttpProtocol", (BoundedHttpProtocol,), limits)

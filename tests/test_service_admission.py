@@ -1,8 +1,11 @@
-"""The per-address connection budget (service.admission): a token bucket per client address."""
+"""Admission of new connections (service.admission): a token bucket per client address, and first
+requests parsed one per turn of the event loop."""
 
 from __future__ import annotations
 
-from kneecast.service.admission import ConnectionRate
+import asyncio
+
+from kneecast.service.admission import ConnectionRate, OnePerTurn
 
 
 def test_a_burst_is_admitted_then_the_rate_applies():
@@ -43,3 +46,29 @@ def test_memory_is_bounded_by_forgetting_the_least_recently_seen():
     budget.allow("d", 0.0)  # evicts b
     assert list(budget.buckets) == ["c", "a", "d"]
     assert budget.allow("b", 0.0)  # forgotten: a full bucket again, like an address quiet long enough
+
+
+def test_first_requests_are_parsed_one_per_turn_in_order():
+    """A burst arriving in one turn: the first is parsed at once, each of the others on a turn of its
+    own, in arrival order; one that closed while it waited gives its turn to the next."""
+
+    class Arrival:  # a new connection, as OnePerTurn sees one
+        def __init__(self, name: str, closed: bool = False):
+            self.name, self.closed = name, closed
+
+        def resume(self) -> None:
+            resumed.append(self.name)
+
+    async def turns() -> list[list[str]]:
+        pace = OnePerTurn()
+        arrivals = [Arrival("a"), Arrival("b"), Arrival("c", closed=True), Arrival("d")]
+        assert [pace.take(arrival) for arrival in arrivals] == [True, False, False, False]
+        seen = []
+        for _ in range(3):
+            await asyncio.sleep(0)  # one turn of the event loop
+            seen.append(list(resumed))
+        assert pace.take(Arrival("e"))  # nobody waiting, the turn free: at once
+        return seen
+
+    resumed: list[str] = []
+    assert asyncio.run(turns()) == [["b"], ["b", "d"], ["b", "d"]]

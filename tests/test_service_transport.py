@@ -6,6 +6,7 @@ loses nothing."""
 
 from __future__ import annotations
 
+import asyncio
 import json
 import socket
 import threading
@@ -256,4 +257,26 @@ def test_a_refused_websocket_client_on_uvloop_sees_429_not_a_broken_handshake(se
         pytest.skip(f"no second loopback address to connect from: {error}")
     seen = uvloop.run(outcomes())
     assert set(seen) == {"open", 429} and seen[429] >= 100, seen
+    assert healthy.is_alive() and not healthy.errors
+
+
+def test_a_burst_of_new_sessions_within_the_budget_all_start(server, healthy):
+    """Connections opened together are parsed one per turn of the event loop (service.admission.OnePerTurn),
+    the others paused meanwhile: every one of them still gets its `ready`, and the streaming session
+    beside them loses nothing."""
+    uri = f"ws://{server.settings.host}:{server.settings.port}/v1/stream"
+
+    async def start() -> str:
+        async with connect_async(uri, open_timeout=20, local_addr=("127.0.0.5", 0)) as ws:
+            await ws.send('{"type": "start", "encoding": "binary"}')
+            return ServerMessage.validate_json(await asyncio.wait_for(ws.recv(), 20)).type
+
+    async def burst() -> list[str]:
+        return await asyncio.gather(*(start() for _ in range(MAX_CONNECTIONS - 4)))
+
+    try:
+        raw_socket(server, "127.0.0.5").close()
+    except OSError as error:
+        pytest.skip(f"no second loopback address to connect from: {error}")
+    assert asyncio.run(burst()) == ["ready"] * (MAX_CONNECTIONS - 4)
     assert healthy.is_alive() and not healthy.errors
