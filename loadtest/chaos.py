@@ -46,7 +46,7 @@ from websockets.exceptions import ConnectionClosed, InvalidHandshake
 from kneecast.clients.http import http_base, models
 from kneecast.loadtest import report
 from kneecast.loadtest.load_generator import LoadConfig, Phase, new_histogram, summarise
-from kneecast.loadtest.server_process import CpuMeter, cpu_seconds
+from kneecast.loadtest.server_process import CpuMeter, cpu_seconds, machine_cpu_ticks, steal_fraction
 from kneecast.loadtest.stream_load import cpu_per_forecast, delivered, main_thread_cpu_seconds, measure, stream_frames, target
 
 # The issue's mix: how many of each actor run at once.
@@ -300,8 +300,9 @@ def process_memory(pid: int) -> tuple[float, int]:
 
 
 class Sampler(threading.Thread):
-    """Every `interval_s`: readiness (GET /v2/health/ready) and, for a local server, RSS, fds and CPU
-    time (all of it, and its event loop's); `t_s` counts from `t0` (perf_counter), the run's start."""
+    """Every `interval_s`: readiness (GET /v2/health/ready), the machine's CPU ticks (the hypervisor's
+    steal among them) and, for a local server, RSS, fds and CPU time (all of it, and its event loop's);
+    `t_s` counts from `t0` (perf_counter), the run's start."""
 
     def __init__(self, http_url: str, pid: int | None, interval_s: float, t0: float):
         super().__init__(name="kneecast-chaos-sampler", daemon=True)
@@ -312,7 +313,7 @@ class Sampler(threading.Thread):
     def run(self) -> None:
         with httpx.Client(timeout=2.0) as http:
             while not self.stopping.is_set():
-                sample = {"t_s": round(time.perf_counter() - self.t0, 3)}
+                sample = {"t_s": round(time.perf_counter() - self.t0, 3), "machine_ticks": machine_cpu_ticks()}
                 if self.pid:
                     sample["server_cpu_s"], sample["loop_cpu_s"] = cpu_seconds(self.pid), main_thread_cpu_seconds(self.pid)
                 try:
@@ -393,6 +394,19 @@ def plan(start_at: float, baseline_s: float, mix_s: float, cycles: int) -> list[
     return phases
 
 
+def sampled_within(samples: list[dict], windows: list[tuple[float, float]]):
+    """The pairs of consecutive samples whose interval lies inside one of `windows` (run seconds)."""
+    return [(a, b) for a, b in zip(samples, samples[1:]) if any(lo <= a["t_s"] and b["t_s"] <= hi for lo, hi in windows)]
+
+
+def steal_within(samples: list[dict], windows: list[tuple[float, float]]) -> float | None:
+    """The share of the machine's CPU time the hypervisor stole over the sampled intervals inside `windows`."""
+    pairs = [(a["machine_ticks"], b["machine_ticks"]) for a, b in sampled_within(samples, windows)
+             if a["machine_ticks"] and b["machine_ticks"]]
+    stolen, ticks = sum(b[0] - a[0] for a, b in pairs), sum(b[1] - a[1] for a, b in pairs)
+    return steal_fraction((0, 0), (stolen, ticks))
+
+
 def phase_figures(run: dict, histograms: dict, phases: list[Phase], samples: list[dict], start_at: float) -> tuple[dict, object]:
     """The healthy load's figures over `phases` (one kind, quiet or mix), shaped like a `measure` result,
     and their latency histogram. Server CPU: over the samples' intervals lying inside those phases."""
@@ -411,9 +425,10 @@ def phase_figures(run: dict, histograms: dict, phases: list[Phase], samples: lis
                "errors": dict(errors), "server_cpu": None, "server_cpu_ms_per_forecast": None}
     inside = [(p.start - start_at, p.end - start_at) for p in phases]
     cpu = loop = wall = 0.0
-    for a, b in zip(samples, samples[1:]):
-        if "server_cpu_s" in a and any(lo <= a["t_s"] and b["t_s"] <= hi for lo, hi in inside):
+    for a, b in sampled_within(samples, inside):
+        if "server_cpu_s" in a:
             cpu, loop, wall = cpu + b["server_cpu_s"] - a["server_cpu_s"], loop + b["loop_cpu_s"] - a["loop_cpu_s"], wall + b["t_s"] - a["t_s"]
+    figures["host_steal"] = steal_within(samples, inside)
     if wall > 0:
         cores = cpu / wall
         figures["server_cpu"] = {"cpu_seconds": round(cores * seconds, 3), "wall_seconds": seconds, "cores_used": round(cores, 3),
@@ -422,14 +437,17 @@ def phase_figures(run: dict, histograms: dict, phases: list[Phase], samples: lis
     return figures, histogram
 
 
-def cycle_rows(run: dict, cycles: int) -> list[dict]:
-    """Each cycle's healthy p99 alone and with the mix: how far the ratio moves with the machine."""
+def cycle_rows(run: dict, phases: list[Phase], samples: list[dict], start_at: float) -> list[dict]:
+    """Each cycle's healthy p99 alone and with the mix, and the host's steal in each: how far the ratio
+    moves with the machine."""
+    steal = {p.name: steal_within(samples, [(p.start - start_at, p.end - start_at)]) for p in phases}
     rows = []
-    for i in range(1, cycles + 1):
+    for i in range(1, sum(p.name.startswith("mix") for p in phases) + 1):
         quiet, mix = run["phases"].get(f"quiet-{i}"), run["phases"][f"mix-{i}"]
         quiet_p99, mix_p99 = quiet and quiet["latency_ms"]["p99"], mix["latency_ms"]["p99"]
         rows.append({"cycle": i, "quiet_p99_ms": quiet_p99, "mix_p99_ms": mix_p99,
-                     "ratio": mix_p99 / quiet_p99 if quiet_p99 and mix_p99 else None})
+                     "ratio": mix_p99 / quiet_p99 if quiet_p99 and mix_p99 else None,
+                     "quiet_host_steal": steal.get(f"quiet-{i}"), "mix_host_steal": steal[f"mix-{i}"]})
     return rows
 
 
@@ -471,7 +489,7 @@ def chaos(config: LoadConfig, out_dir: Path, url: str | None, server_args: list[
     result = {**run, **with_mix, "errors": run["errors"]}  # healthy errors: the whole run's, settling included
     server_log = None if url else out_dir / "server.log"
     warmup_s = warmup_fraction * run_config.duration_s
-    result.update(mix=mix, hostile_nice=hostile_nice, cycles=cycle_rows(run, cycles), samples=samples,
+    result.update(mix=mix, hostile_nice=hostile_nice, cycles=cycle_rows(run, phases, samples, start_at), samples=samples,
                   phase_seconds={"quiet": baseline_s / cycles, "mix": config.duration_s / cycles, "settle": settle_seconds(baseline_s / cycles)},
                   mix_windows_s=[(round(p.start - start_at, 3), round(p.end - start_at, 3)) for p in phases if p.name.startswith("mix")],
                   warmup_s=warmup_s, rss_growth=rss_growth(samples, warmup_s),
@@ -524,8 +542,7 @@ def chaos_markdown(result: dict) -> str:
               f"{c['duration_s']:g} s of hostile mix: {mix} (its process at nice {result['hostile_nice']}); on "
               f"{report.cpu_label(result['machine'])}",
               "", f"The healthy sessions ran throughout: {layout}.",
-              "", "| run | p50 ms | p90 ms | p99 ms | p99.9 ms | max ms | forecasts/s | stale replaced | missing | errors | server CPU (cores) "
-              "| server CPU ms / forecast (loop + other) |", "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+              "", *report.figure_header("run")]
     runs = [("baseline (healthy alone)", result["baseline"])] if result["baseline"] else []
     for name, run in runs + [("with the hostile mix", result)]:
         lines.append(f"| {name} |" + report.row_markdown(run).split("|", 2)[2].rstrip())
@@ -533,8 +550,10 @@ def chaos_markdown(result: dict) -> str:
     for name, goal in result["goals"].items():
         lines.append(f"| {name} | {report.fmt(goal['value'], 4)} | {goal['limit']:g} | {'yes' if goal['met'] else 'NO'} |")
     if baseline and len(cycles) > 1:
-        lines += ["", "| cycle | p99 alone ms | p99 with the mix ms | ratio |", "|---:|---:|---:|---:|"]
-        lines += [f"| {r['cycle']} | {report.fmt(r['quiet_p99_ms'])} | {report.fmt(r['mix_p99_ms'])} | {report.fmt(r['ratio'])} |" for r in cycles]
+        lines += ["", "| cycle | p99 alone ms | p99 with the mix ms | ratio | host steal alone | host steal with the mix |",
+                  "|---:|---:|---:|---:|---:|---:|"]
+        lines += [f"| {r['cycle']} | {report.fmt(r['quiet_p99_ms'])} | {report.fmt(r['mix_p99_ms'])} | {report.fmt(r['ratio'])} | "
+                  f"{report.percent(r['quiet_host_steal'])} | {report.percent(r['mix_host_steal'])} |" for r in cycles]
     errors = result["errors_by_code"]
     hostile = result["hostile"]
     rss = [s["rss_mib"] for s in result["samples"] if "rss_mib" in s]

@@ -8,6 +8,15 @@ import platform
 from pathlib import Path
 
 PERCENTILE_KEYS = ("p50", "p90", "p99", "p99.9", "max")
+FIGURE_COLUMNS = ("p50 ms | p90 ms | p99 ms | p99.9 ms | max ms | forecasts/s | stale replaced | missing | errors | "
+                  "server CPU (cores) | server CPU ms / forecast (loop + other) | host steal")
+
+
+def figure_header(first: str, *last: str) -> list[str]:
+    """A table's header and alignment rows: `first`, the columns of row_markdown, then `last`."""
+    names = [first, FIGURE_COLUMNS, *last]
+    aligns = ["---:" if first == "sessions" else "---"] + ["---:"] * (FIGURE_COLUMNS.count("|") + 1) + [":---:"] * len(last)
+    return [f"| {' | '.join(names)} |", f"|{'|'.join(aligns)}|"]
 
 
 ISA_FLAGS = ("avx2", "avx512f", "avx512_vnni", "avx_vnni", "avx512_bf16", "amx_bf16", "amx_int8", "amx_tile")
@@ -56,8 +65,7 @@ def run_markdown(report: dict) -> str:
         f"Load test: {c['sessions']} session(s) x {c['rate_hz']:g} Hz, {c['chunk']} frames/message, "
         f"stride {c['stride']}, {c['encoding']}, {c['duration_s']:g} s, on {cpu_label(report['machine'])}",
         "",
-        "| sessions | p50 ms | p90 ms | p99 ms | p99.9 ms | max ms | forecasts/s | stale replaced | missing | errors | server CPU (cores) | server CPU ms / forecast (loop + other) |",
-        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        *figure_header("sessions"),
         row_markdown(report),
         "",
         "Server's own histograms over the run (from /metrics, histogram_quantile-style):",
@@ -86,7 +94,12 @@ def row_markdown(report: dict) -> str:
     return (f"| {report['config']['sessions']} | " + " | ".join(fmt(lat[k]) for k in PERCENTILE_KEYS) +
             f" | {report['forecasts_per_s']:.0f} | {report['stale_replaced']} | {report['missing_forecasts']} "
             f"({report['missing_forecasts'] / max(1, report['expected_forecasts']):.1%}) | {errors} | {fmt(cpu)} | "
-            f"{per_forecast_markdown(report.get('server_cpu_ms_per_forecast'))} |")
+            f"{per_forecast_markdown(report.get('server_cpu_ms_per_forecast'))} | "
+            f"{percent(report.get('host_steal'))} |")
+
+
+def percent(value: float | None) -> str:
+    return "n/a" if value is None else f"{value:.1%}"
 
 
 def per_forecast_markdown(per: dict | None) -> str:
@@ -102,8 +115,7 @@ def sweep_markdown(sweep: dict) -> str:
         f">= {sweep['min_delivered']:.0%} of forecasts delivered and no errors; a failing level is rerun "
         f"{sweep['retries']} time(s), its best run shown); on {cpu_label(sweep['machine'])}",
         "",
-        "| sessions | p50 ms | p90 ms | p99 ms | p99.9 ms | max ms | forecasts/s | stale replaced | missing | errors | server CPU (cores) | server CPU ms / forecast (loop + other) | holds |",
-        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|:---:|",
+        *figure_header("sessions", "holds"),
     ]
     for level in sweep["levels"]:
         lines.append(row_markdown(level) + (" yes |" if level["holds"] else " no |"))

@@ -32,6 +32,26 @@ def cpu_seconds(pid: int) -> float:
     return sum(int(v) for v in fields[11:15]) / CLOCK_TICKS
 
 
+def machine_cpu_ticks() -> tuple[int, int] | None:
+    """(ticks the hypervisor stole, all ticks) of every CPU so far, from /proc/stat; None off Linux.
+
+    Steal is time a virtual CPU wanted to run and the host ran something else: on a shared VM it is
+    how much of a run's latency the machine, not the code, is to blame for."""
+    try:
+        with open("/proc/stat") as f:
+            fields = [int(v) for v in f.readline().split()[1:9]]  # user nice system idle iowait irq softirq steal
+    except (OSError, ValueError):
+        return None
+    return fields[7], sum(fields)
+
+
+def steal_fraction(before: tuple[int, int] | None, after: tuple[int, int] | None) -> float | None:
+    """The share of all CPU time between two machine_cpu_ticks() readings that the hypervisor stole."""
+    if before is None or after is None or after[1] <= before[1]:
+        return None
+    return (after[0] - before[0]) / (after[1] - before[1])
+
+
 @dataclass
 class CpuMeter:
     """CPU use of one process between `start()` and `stop()`, in cores (1.0 = one core busy)."""

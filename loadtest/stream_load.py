@@ -16,7 +16,7 @@ from pathlib import Path
 from kneecast.clients.http import http_base, models
 from kneecast.loadtest import report, server_metrics
 from kneecast.loadtest.load_generator import LoadConfig, Phase, frame_data, run_load
-from kneecast.loadtest.server_process import CLOCK_TICKS, CpuMeter, ServerProcess
+from kneecast.loadtest.server_process import CLOCK_TICKS, CpuMeter, ServerProcess, machine_cpu_ticks, steal_fraction
 
 # A sweep level "holds" only if it also delivers nearly every forecast: a server that drops most
 # windows as stale would otherwise look fast.
@@ -61,7 +61,9 @@ def measure(config: LoadConfig, frames, server_pid: int | None, start_at: float 
         loop0 = main_thread_cpu_seconds(server_pid)
         meter.start()
     own.start()
+    ticks = machine_cpu_ticks()
     result = event_loop_runner()(run_load(config, frames, start_at, phases))
+    result["host_steal"] = steal_fraction(ticks, machine_cpu_ticks())
     client_cpu = own.stop()
     cpu = meter.stop() if meter else None
     after = server_metrics.scrape(base, config.token)

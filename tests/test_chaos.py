@@ -39,6 +39,11 @@ def test_short_chaos_run_reports_healthy_sessions_errors_memory_and_readiness(tm
     assert result["expected_forecasts"] == sum(result["phases"][f"mix-{i}"]["expected_forecasts"] for i in (1, 2)) > 0
     assert result["baseline"]["forecasts"] == sum(result["phases"][f"quiet-{i}"]["forecasts"] for i in (1, 2)) > 0
     assert result["server_cpu"]["cores_used"] > 0 and result["baseline"]["server_cpu"]["sampled_seconds"] > 0  # CPU per phase
+    if Path("/proc/stat").exists():  # what the hypervisor took, over the mix phases and in each cycle's
+        mix_steals = [result["host_steal"]] + [row["mix_host_steal"] for row in result["cycles"]]
+        assert all(0.0 <= steal <= 1.0 for steal in mix_steals), mix_steals
+        quiet_steals = [result["baseline"]["host_steal"]] + [row["quiet_host_steal"] for row in result["cycles"]]
+        assert all(steal is None or 0.0 <= steal <= 1.0 for steal in quiet_steals), quiet_steals  # None: no 0.5 s sample fit
     # every actor reached the server: its own code, as the server counted it and as the actor saw it
     server_codes = result["errors_by_code"]["server"]
     for code in ("invalid_json", "unknown_message_type", "invalid_message", "wrong_channel_count", "non_finite"):

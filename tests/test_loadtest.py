@@ -44,6 +44,8 @@ def test_short_loadtest_reports(server_args, tmp_path, capsys):
     assert server["counters"]["kneecast_frames_received_total"] == 6000
     assert server["histograms"]["kneecast_end_to_end_seconds"]["count"] == report["forecasts"]
     assert report["server_cpu"]["cores_used"] > 0 and report["machine"]["cores"] >= 1
+    if Path("/proc/stat").exists():  # the share of the machine's CPU time the hypervisor took during the run
+        assert 0.0 <= report["host_steal"] <= 1.0
     per = report["server_cpu_ms_per_forecast"]  # the event loop's share is measured apart from the engine's threads
     assert per["event_loop"] > 0 and per["other_threads"] > 0
     assert per["total"] == pytest.approx(per["event_loop"] + per["other_threads"])
