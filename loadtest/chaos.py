@@ -46,7 +46,7 @@ from websockets.exceptions import ConnectionClosed, InvalidHandshake
 from kneecast.clients.http import http_base, models
 from kneecast.loadtest import report
 from kneecast.loadtest.load_generator import LoadConfig, Phase, new_histogram, summarise
-from kneecast.loadtest.server_process import CpuMeter, cpu_seconds, machine_cpu_ticks, steal_fraction
+from kneecast.loadtest.server_process import CpuMeter, cpu_seconds, machine_cpu_ticks
 from kneecast.loadtest.stream_load import cpu_per_forecast, delivered, main_thread_cpu_seconds, measure, stream_frames, target
 
 # The mix: how many of each actor run at once.
@@ -404,7 +404,7 @@ def steal_within(samples: list[dict], windows: list[tuple[float, float]]) -> flo
     pairs = [(a["machine_ticks"], b["machine_ticks"]) for a, b in sampled_within(samples, windows)
              if a["machine_ticks"] and b["machine_ticks"]]
     stolen, ticks = sum(b[0] - a[0] for a, b in pairs), sum(b[1] - a[1] for a, b in pairs)
-    return steal_fraction((0, 0), (stolen, ticks))
+    return stolen / ticks if ticks > 0 else None
 
 
 def phase_figures(run: dict, histograms: dict, phases: list[Phase], samples: list[dict], start_at: float) -> tuple[dict, object]:

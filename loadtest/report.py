@@ -8,6 +8,7 @@ import platform
 from pathlib import Path
 
 PERCENTILE_KEYS = ("p50", "p90", "p99", "p99.9", "max")
+ISA_FLAGS = ("avx2", "avx512f", "avx512_vnni", "avx_vnni", "avx512_bf16", "amx_bf16", "amx_int8", "amx_tile")
 FIGURE_COLUMNS = ("p50 ms | p90 ms | p99 ms | p99.9 ms | max ms | forecasts/s | stale replaced | missing | errors | "
                   "server CPU (cores) | server CPU ms / forecast (loop + other) | host steal")
 
@@ -17,9 +18,6 @@ def figure_header(first: str, *last: str) -> list[str]:
     names = [first, FIGURE_COLUMNS, *last]
     aligns = ["---:" if first == "sessions" else "---"] + ["---:"] * (FIGURE_COLUMNS.count("|") + 1) + [":---:"] * len(last)
     return [f"| {' | '.join(names)} |", f"|{'|'.join(aligns)}|"]
-
-
-ISA_FLAGS = ("avx2", "avx512f", "avx512_vnni", "avx_vnni", "avx512_bf16", "amx_bf16", "amx_int8", "amx_tile")
 
 
 def cpuinfo() -> dict[str, str]:

@@ -43,7 +43,7 @@ class OnePerTurn:
     """New connections' first requests are parsed one per turn of the event loop; the others wait,
     reading paused, for a later turn, in the order they came.
 
-    Why: an admitted WebSocket handshake and session start cost the event loop 0.8-1.5 ms, and a burst
+    Why: an admitted WebSocket handshake and session start cost the event loop 0.7-1.5 ms, and a burst
     the budget lets through (`burst` at once: a lab starting together, or a flood) ran back to back,
     holding every open session's frames for 30-90 ms. One per turn, the open sessions' messages are
     read and answered between them. Waiting costs a connection about one turn per connection ahead

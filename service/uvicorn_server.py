@@ -59,7 +59,7 @@ class BoundedHttpProtocol(HttpToolsProtocol):
     max_header_bytes = 16384
     ws_send_buffer_bytes = 0
     admission: ConnectionRate | None = None
-    pace: OnePerTurn | None = None  # the server's one: first requests parsed one per turn of the event loop
+    pace: OnePerTurn  # the server's one (bounded_protocol): first requests parsed one per turn of the event loop
     metrics: Metrics | None = None
     refused_by_rate = None  # the metrics' kneecast_connections_refused_total{reason="rate"}
     refusal: bytes | None = None  # the 429 of a refused connection, until its request's first bytes arrive
@@ -76,7 +76,7 @@ class BoundedHttpProtocol(HttpToolsProtocol):
         super().__init__(**self.protocol_args)
         super().connection_made(transport)
         self.header_bytes, self.header_timer = 0, None
-        self.waits_for_turn, self.unparsed = self.pace is not None, b""
+        self.waits_for_turn, self.unparsed = True, b""
         self.expect_headers()
 
     def admitted(self, transport) -> bool:
