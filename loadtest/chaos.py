@@ -45,7 +45,7 @@ from websockets.exceptions import ConnectionClosed, InvalidHandshake
 
 from kneecast.clients.http import http_base, models
 from kneecast.loadtest import report
-from kneecast.loadtest.load_generator import LoadConfig, Phase, new_histogram, summarise
+from kneecast.loadtest.load_generator import LoadConfig, Phase, latency_split, new_histogram, summarise
 from kneecast.loadtest.server_process import CpuMeter, cpu_seconds, machine_cpu_ticks
 from kneecast.loadtest.stream_load import cpu_per_forecast, delivered, main_thread_cpu_seconds, measure, stream_frames, target
 
@@ -407,12 +407,15 @@ def steal_within(samples: list[dict], windows: list[tuple[float, float]]) -> flo
     return stolen / ticks if ticks > 0 else None
 
 
-def phase_figures(run: dict, histograms: dict, phases: list[Phase], samples: list[dict], start_at: float) -> tuple[dict, object]:
+def phase_figures(run: dict, phase_tallies: dict, phases: list[Phase], samples: list[dict], start_at: float) -> tuple[dict, object]:
     """The healthy load's figures over `phases` (one kind, quiet or mix), shaped like a `measure` result,
     and their latency histogram. Server CPU: over the samples' intervals lying inside those phases."""
-    histogram = new_histogram()
+    histogram, in_server, outside_server = new_histogram(), new_histogram(), new_histogram()
     for phase in phases:
-        histogram.add(histograms[phase.name])
+        tally = phase_tallies[phase.name]
+        histogram.add(tally.histogram)
+        in_server.add(tally.in_server)
+        outside_server.add(tally.outside_server)
     tallies = [run["phases"][phase.name] for phase in phases]
     seconds = sum(t["seconds"] for t in tallies)
     forecasts, expected = sum(t["forecasts"] for t in tallies), sum(t["expected_forecasts"] for t in tallies)
@@ -422,7 +425,7 @@ def phase_figures(run: dict, histograms: dict, phases: list[Phase], samples: lis
     figures = {"config": {**run["config"], "duration_s": seconds}, "latency_ms": summarise(histogram),
                "forecasts": forecasts, "expected_forecasts": expected, "missing_forecasts": expected - forecasts,
                "stale_replaced": sum(t["stale_replaced"] for t in tallies), "forecasts_per_s": forecasts / seconds,
-               "errors": dict(errors), "server_cpu": None, "server_cpu_ms_per_forecast": None}
+               "errors": dict(errors), **latency_split(in_server, outside_server), "server_cpu": None, "server_cpu_ms_per_forecast": None}
     inside = [(p.start - start_at, p.end - start_at) for p in phases]
     cpu = loop = wall = 0.0
     for a, b in sampled_within(samples, inside):
@@ -480,11 +483,11 @@ def chaos(config: LoadConfig, out_dir: Path, url: str | None, server_args: list[
             run["hostile"] = hostile.result()
         samples = sampler.stop()
     run.pop("_histogram")
-    phase_histograms = run.pop("_phase_histograms")
-    with_mix, histogram = phase_figures(run, phase_histograms, [p for p in phases if p.name.startswith("mix")], samples, start_at)
+    phase_tallies = run.pop("_phase_tallies")
+    with_mix, histogram = phase_figures(run, phase_tallies, [p for p in phases if p.name.startswith("mix")], samples, start_at)
     baseline = baseline_histogram = None
     if baseline_s > 0:
-        baseline, baseline_histogram = phase_figures(run, phase_histograms, [p for p in phases if p.name.startswith("quiet")],
+        baseline, baseline_histogram = phase_figures(run, phase_tallies, [p for p in phases if p.name.startswith("quiet")],
                                                      samples, start_at)
     result = {**run, **with_mix, "errors": run["errors"]}  # healthy errors: the whole run's, settling included
     server_log = None if url else out_dir / "server.log"
@@ -546,6 +549,14 @@ def chaos_markdown(result: dict) -> str:
     runs = [("baseline (healthy alone)", result["baseline"])] if result["baseline"] else []
     for name, run in runs + [("with the hostile mix", result)]:
         lines.append(f"| {name} |" + report.row_markdown(run).split("|", 2)[2].rstrip())
+    if baseline:
+        lines += ["", "Where the healthy latency is: in the server (the message completing the window read -> the forecast "
+                      "written, as the server reports it) and outside it (the message in transit and waiting to be read, the "
+                      "forecast in transit); each part's percentile on its own.", "",
+                  "| part | p50 alone ms | p99 alone ms | p50 with the mix ms | p99 with the mix ms |", "|---|---:|---:|---:|---:|"]
+        for part, key in (("end to end", "latency_ms"), ("in the server", "in_server_ms"), ("outside the server", "outside_server_ms")):
+            lines.append(f"| {part} | {report.fmt(baseline[key]['p50'])} | {report.fmt(baseline[key]['p99'])} | "
+                         f"{report.fmt(result[key]['p50'])} | {report.fmt(result[key]['p99'])} |")
     lines += ["", "| goal | value | limit | met |", "|---|---:|---:|:---:|"]
     for name, goal in result["goals"].items():
         lines.append(f"| {name} | {report.fmt(goal['value'], 4)} | {goal['limit']:g} | {'yes' if goal['met'] else 'NO'} |")

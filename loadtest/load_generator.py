@@ -113,17 +113,37 @@ class Phase:
 
 @dataclass
 class PhaseTally:
+    """One phase's forecasts. Each latency is split in two: `in_server`, the server's own figure (from the
+    message completing the window read to the forecast written, PROTOCOL `latency_ms.total`), and
+    `outside_server`, the rest (the message in transit and waiting to be read, the forecast in transit)."""
+
     histogram: HdrHistogram = field(default_factory=new_histogram)
+    in_server: HdrHistogram = field(default_factory=new_histogram)
+    outside_server: HdrHistogram = field(default_factory=new_histogram)
     forecasts: int = 0
     expected_forecasts: int = 0
     stale_replaced: int = 0
     errors: Counter = field(default_factory=Counter)
 
+    def record(self, latency_us: int, server_total_ms: float | None, stale_replaced: int) -> None:
+        self.histogram.record_value(latency_us)
+        if server_total_ms is not None:
+            in_server = int(server_total_ms * 1000.0)
+            self.in_server.record_value(max(HIST_MIN_US, in_server))
+            self.outside_server.record_value(max(HIST_MIN_US, latency_us - in_server))
+        self.forecasts += 1
+        self.stale_replaced += stale_replaced
+
     def summary(self, seconds: float) -> dict:
         return {"seconds": seconds, "latency_ms": summarise(self.histogram), "forecasts": self.forecasts,
                 "expected_forecasts": self.expected_forecasts, "missing_forecasts": self.expected_forecasts - self.forecasts,
                 "stale_replaced": self.stale_replaced, "forecasts_per_s": self.forecasts / seconds if seconds > 0 else 0.0,
-                "errors": dict(self.errors)}
+                "errors": dict(self.errors), **latency_split(self.in_server, self.outside_server)}
+
+
+def latency_split(in_server: HdrHistogram, outside_server: HdrHistogram) -> dict:
+    """PhaseTally's two parts of the latency, summarised."""
+    return {"in_server_ms": summarise(in_server), "outside_server_ms": summarise(outside_server)}
 
 
 class Timeline:
@@ -226,9 +246,7 @@ async def run_session(config: LoadConfig, payloads: FramePayloads, t0: float, la
                 result.forecasts += 1
                 result.stale_replaced += message.stale_replaced
                 if timeline and (tally := timeline.at(scheduled[k])):
-                    tally.histogram.record_value(value)
-                    tally.forecasts += 1
-                    tally.stale_replaced += message.stale_replaced
+                    tally.record(value, total, message.stale_replaced)
                 if message.seq + config.stride > last_seq:
                     return  # the last forecast this session can produce
 
@@ -246,7 +264,7 @@ async def run_session(config: LoadConfig, payloads: FramePayloads, t0: float, la
 async def run_load(config: LoadConfig, frames: np.ndarray, start_at: float | None = None, phases: list[Phase] = ()) -> dict:
     """Run all sessions at once; returns the client-side figures (no server metrics here). The clock
     starts at `start_at` (perf_counter; default: in 0.5 s, time for every session to connect); with
-    `phases`, the result's "phases" tallies each apart, and "_phase_histograms" holds their histograms."""
+    `phases`, the result's "phases" tallies each apart, and "_phase_tallies" holds their PhaseTally."""
     payloads = FramePayloads(frames, config.chunk, config.encoding)
     latency, server_latency = new_histogram(), new_histogram()
     timeline = Timeline(list(phases)) if phases else None
@@ -278,7 +296,7 @@ async def run_load(config: LoadConfig, frames: np.ndarray, start_at: float | Non
         "max_send_lag_ms": max((r.max_send_lag_ms for r in results), default=0.0),
         "wall_s": wall,
         "_histogram": latency,
-        **({"phases": timeline.summaries(), "_phase_histograms": {name: t.histogram for name, t in timeline.tallies.items()}}
+        **({"phases": timeline.summaries(), "_phase_tallies": timeline.tallies}
            if timeline else {}),
     }
 

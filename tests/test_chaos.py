@@ -15,7 +15,7 @@ import pytest
 
 from kneecast.cli import main as kneecast
 from kneecast.loadtest.chaos import DEFAULT_MIX, Hostile, parse_mix, plan, server_plot
-from kneecast.loadtest.load_generator import Phase, Timeline
+from kneecast.loadtest.load_generator import Phase, PhaseTally, Timeline
 
 REPO = Path(__file__).resolve().parent.parent
 MODELS = Path(os.environ.get("KNEECAST_TEST_MODELS", REPO / "models"))
@@ -39,6 +39,8 @@ def test_short_chaos_run_reports_healthy_sessions_errors_memory_and_readiness(tm
     assert result["expected_forecasts"] == sum(result["phases"][f"mix-{i}"]["expected_forecasts"] for i in (1, 2)) > 0
     assert result["baseline"]["forecasts"] == sum(result["phases"][f"quiet-{i}"]["forecasts"] for i in (1, 2)) > 0
     assert result["server_cpu"]["cores_used"] > 0 and result["baseline"]["server_cpu"]["sampled_seconds"] > 0  # CPU per phase
+    for figures in (result, result["baseline"]):  # each forecast's latency split: in the server and outside it
+        assert figures["in_server_ms"]["count"] == figures["outside_server_ms"]["count"] == figures["latency_ms"]["count"] > 0
     if Path("/proc/stat").exists():  # what the hypervisor took, over the mix phases and in each cycle's
         mix_steals = [result["host_steal"]] + [row["mix_host_steal"] for row in result["cycles"]]
         assert all(0.0 <= steal <= 1.0 for steal in mix_steals), mix_steals
@@ -65,6 +67,7 @@ def test_short_chaos_run_reports_healthy_sessions_errors_memory_and_readiness(tm
         "internal_errors", "rss_growth_after_warmup", "healthy_p99_over_baseline", "healthy_delivered", "ready_throughout"}
     markdown = (tmp_path / "chaos.md").read_text()
     assert "| baseline (healthy alone) |" in markdown and "| goal | value | limit | met |" in markdown
+    assert "| in the server |" in markdown and "| outside the server |" in markdown
     for table in markdown.split("\n\n"):  # every row of a table has as many cells as its header
         rows = [line for line in table.splitlines() if line.startswith("|")]
         assert len({row.count("|") for row in rows}) <= 1, table
@@ -92,6 +95,17 @@ def test_a_timeline_tallies_each_instant_in_its_phase():
     assert timeline.at(0.0) is timeline.tallies["quiet-1"] and timeline.at(9.999) is timeline.tallies["quiet-1"]
     assert timeline.at(10.0) is timeline.tallies["mix-1"]
     assert timeline.at(-0.1) is None and timeline.at(21.0) is None and timeline.at(25.0) is None  # outside, settling
+
+
+def test_a_phase_splits_each_latency_into_the_servers_part_and_the_rest():
+    tally = PhaseTally()
+    tally.record(5000, 3.0, stale_replaced=1)  # 5 ms end to end, 3 of them in the server
+    tally.record(800, None, stale_replaced=0)  # a server that reports no latency: end to end only
+    summary = tally.summary(1.0)
+    assert summary["latency_ms"]["count"] == tally.forecasts == 2 and tally.stale_replaced == 1
+    assert summary["in_server_ms"]["count"] == summary["outside_server_ms"]["count"] == 1
+    assert summary["in_server_ms"]["max"] == pytest.approx(3.0, rel=0.01)
+    assert summary["outside_server_ms"]["max"] == pytest.approx(2.0, rel=0.01)
 
 
 def test_mix_parses_and_refuses_unknown_actors():
