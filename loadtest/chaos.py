@@ -3,9 +3,11 @@ while a hostile mix attacks the same server; the server's RSS, open fds and read
 throughout (docs/deploy.md, "Soak and chaos").
 
 The hostile mix runs in its own process, so its work never delays the healthy sessions' sender
-and skews their latency; the sampler is a thread. That process runs at nice 19 (`--hostile-nice`):
-the attackers it stands for run on other machines, and on this one, at the server's priority, its own
-bursts (20 connections at once) took a core from the server it attacks, which no remote attacker can.
+and skews their latency; the sampler is a thread. That process runs under Linux's SCHED_IDLE policy
+(`--hostile-priority`, default idle): the attackers it stands for run on other machines and take no CPU
+from the server. On this one, at the server's priority, its own bursts (20 connections at once) took a
+core from the server it attacks; at nice 19 a server thread that woke could still wait for the mix's
+running slice to end; under SCHED_IDLE any other thread's wake-up preempts it at once.
 Each hostile actor loops until the run ends:
 
 - `slow_reader`: a started session streaming at 1 kHz that reads one message a second;
@@ -57,6 +59,7 @@ MAX_P99_RATIO = 1.5
 MIN_HEALTHY_DELIVERED = 0.995
 KEEPALIVE_TIMEOUT = "keepalive ping timeout"  # the reason uvicorn closes a peer that left a ping unanswered with
 HOSTILE_ADDRESS = "127.0.0.2"  # Linux routes all of 127.0.0.0/8 to loopback
+IDLE_PRIORITY = "idle"  # the mix's process under SCHED_IDLE: CPU time no other thread wants
 MIX_LEAD_S = 3.0  # from the chaos run's set-up to its clock's start: the mix's process starts, the healthy sessions connect
 SETTLE_S = 3.0  # the start of a quiet phase after a mix phase not tallied: the mix's last connections are closing
 # Codes that mean the server itself failed, whoever saw them.
@@ -247,14 +250,34 @@ async def hostile_mix(url: str, token: str | None, mix: dict[str, int], windows:
     return {"codes": dict(tally.codes), "closes": dict(tally.closes), "connections": tally.connections, "refused": tally.refused}
 
 
-def run_hostile_mix(nice: int, *args) -> dict:
-    """Entry point of the mix's process, its priority lowered by `nice`; its own CPU use is reported,
+def parse_hostile_priority(text: str) -> str | int:
+    """`--hostile-priority`: "idle" (SCHED_IDLE) or N, a nice increment of 0-19 under the normal policy."""
+    if text == IDLE_PRIORITY:
+        return text
+    if text.isdigit() and int(text) <= 19:
+        return int(text)
+    raise ValueError(f"--hostile-priority: {text!r} is neither {IDLE_PRIORITY!r} nor a nice increment 0-19")
+
+
+def lower_this_process(priority: str | int) -> dict:
+    """Lower the calling process (its main thread, and the threads it starts later) to `priority`, and
+    say what it got: SCHED_IDLE where the OS has it (elsewhere nice 19 stands in), or nice N."""
+    if priority == IDLE_PRIORITY and hasattr(os, "SCHED_IDLE"):
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+    else:
+        os.nice(19 if priority == IDLE_PRIORITY else priority)
+    policy = os.sched_getscheduler(0) if hasattr(os, "sched_getscheduler") else None
+    return {"policy": IDLE_PRIORITY if policy == getattr(os, "SCHED_IDLE", None) else "normal", "niceness": os.nice(0)}
+
+
+def run_hostile_mix(priority: str | int, *args) -> dict:
+    """Entry point of the mix's process, lowered to `priority` first; its own CPU use is reported,
     since it shares the machine with the server."""
-    niceness = os.nice(nice)
+    scheduled = lower_this_process(priority)
     meter = CpuMeter(os.getpid())
     meter.start()
     result = asyncio.run(hostile_mix(*args))
-    return {**result, "cpu": meter.stop(), "niceness": niceness}
+    return {**result, "cpu": meter.stop(), **scheduled}
 
 
 def actor_costs(mix: dict[str, int], seconds: float, server_args: list[str], out_dir: Path) -> dict:
@@ -456,7 +479,7 @@ def cycle_rows(run: dict, phases: list[Phase], samples: list[dict], start_at: fl
 
 def chaos(config: LoadConfig, out_dir: Path, url: str | None, server_args: list[str], mix: dict[str, int],
           baseline_s: float = 30.0, sample_interval_s: float = 1.0, cycles: int = 1, warmup_fraction: float = 0.2,
-          *, hostile_nice: int) -> dict:
+          *, hostile_priority: str | int) -> dict:
     """The healthy load, continuously, for `baseline_s` + `config.duration_s`, on one server; the
     hostile mix runs for `config.duration_s` of it. `cycles` alternates: the load alone for
     baseline_s / cycles, then with the mix for duration_s / cycles, so that on a machine whose speed
@@ -464,7 +487,7 @@ def chaos(config: LoadConfig, out_dir: Path, url: str | None, server_args: list[
     latency, delivery and server CPU are the mix phases'; "baseline" holds the same for the phases
     without it (0 s: none). Writes chaos.json, chaos.md, chaos.png (healthy latency, with and without
     the mix) and chaos-server.png (RSS, fds, readiness, the mix's phases shaded). The mix's process
-    runs `hostile_nice` below this one's priority."""
+    runs at `hostile_priority` (IDLE_PRIORITY, or a nice increment)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     with target(url, out_dir, server_args) as (ws_url, pid):
         frames = stream_frames(ws_url, config.token)
@@ -478,7 +501,7 @@ def chaos(config: LoadConfig, out_dir: Path, url: str | None, server_args: list[
         sampler = Sampler(base, pid, sample_interval_s, start_at)
         sampler.start()
         with ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn")) as pool:
-            hostile = pool.submit(run_hostile_mix, hostile_nice, ws_url, config.token, mix, windows, frames.shape[1], max_bytes)
+            hostile = pool.submit(run_hostile_mix, hostile_priority, ws_url, config.token, mix, windows, frames.shape[1], max_bytes)
             run = measure(run_config, frames, pid, start_at, phases)
             run["hostile"] = hostile.result()
         samples = sampler.stop()
@@ -492,7 +515,7 @@ def chaos(config: LoadConfig, out_dir: Path, url: str | None, server_args: list[
     result = {**run, **with_mix, "errors": run["errors"]}  # healthy errors: the whole run's, settling included
     server_log = None if url else out_dir / "server.log"
     warmup_s = warmup_fraction * run_config.duration_s
-    result.update(mix=mix, hostile_nice=hostile_nice, cycles=cycle_rows(run, phases, samples, start_at), samples=samples,
+    result.update(mix=mix, hostile_priority=hostile_priority, cycles=cycle_rows(run, phases, samples, start_at), samples=samples,
                   phase_seconds={"quiet": baseline_s / cycles, "mix": config.duration_s / cycles, "settle": settle_seconds(baseline_s / cycles)},
                   mix_windows_s=[(round(p.start - start_at, 3), round(p.end - start_at, 3)) for p in phases if p.name.startswith("mix")],
                   warmup_s=warmup_s, rss_growth=rss_growth(samples, warmup_s),
@@ -533,6 +556,11 @@ def errors_by_code(result: dict) -> dict:
             "hostile_close_codes": result["hostile"]["closes"], "connections_refused_by_server": refused}
 
 
+def hostile_scheduling(hostile: dict) -> str:
+    """How the mix's process was scheduled, as it reported it."""
+    return "under SCHED_IDLE" if hostile["policy"] == IDLE_PRIORITY else f"at nice {hostile['niceness']}"
+
+
 def chaos_markdown(result: dict) -> str:
     c, lines = result["config"], []
     mix = ", ".join(f"{name} x{count}" for name, count in result["mix"].items() if count)
@@ -542,7 +570,7 @@ def chaos_markdown(result: dict) -> str:
               f"a mix phase is counted from {seconds['settle']:g} s after the mix stopped" if baseline and len(cycles) > 1 else
               f"{seconds['quiet']:g} s alone, then with the mix" if baseline else "no baseline")
     lines += [f"Chaos run: {c['sessions']} healthy session(s) x {c['rate_hz']:g} Hz, stride {c['stride']}, {c['encoding']}, "
-              f"{c['duration_s']:g} s of hostile mix: {mix} (its process at nice {result['hostile_nice']}); on "
+              f"{c['duration_s']:g} s of hostile mix: {mix} (its process {hostile_scheduling(result['hostile'])}); on "
               f"{report.cpu_label(result['machine'])}",
               "", f"The healthy sessions ran throughout: {layout}.",
               "", *report.figure_header("run")]

@@ -60,9 +60,10 @@ def register(subparsers) -> None:
                       help="--chaos: alternate this many times between --baseline-duration/N s alone and --duration/N s "
                            "with the mix, so the p99 ratio compares neighbours on a machine whose speed drifts (default 1)")
     load.add_argument("--sample-interval", type=float, default=1.0, help="--chaos: seconds between server samples (default 1)")
-    load.add_argument("--hostile-nice", type=int, default=19, choices=range(20), metavar="N",
-                      help="--chaos: the mix's process runs N below the healthy side's priority, the lowest by default, "
-                           "as attackers on other machines take no CPU from the server (0: the same priority; default 19)")
+    load.add_argument("--hostile-priority", default="idle", metavar="idle|N",
+                      help="--chaos: how the mix's process is scheduled: idle (SCHED_IDLE: only CPU time no other thread "
+                           "wants, as attackers on other machines take none from the server) or N, a nice increment 0-19 "
+                           "(0: the server's priority; default idle)")
     load.add_argument("--actor-cost", action="store_true",
                       help="--chaos: no healthy load; each actor of --mix alone for --duration s against a fresh server, "
                            "its server CPU (actor-cost.*)")
@@ -132,10 +133,10 @@ def run_loadtest(args: argparse.Namespace) -> int:
     if args.levels and not args.sweep:
         raise SystemExit("kneecast loadtest: --levels is for --sweep")
     if args.chaos:
-        from kneecast.loadtest.chaos import chaos, chaos_markdown, parse_mix
+        from kneecast.loadtest.chaos import chaos, chaos_markdown, parse_hostile_priority, parse_mix
 
         try:
-            mix = parse_mix(args.mix)
+            mix, priority = parse_mix(args.mix), parse_hostile_priority(args.hostile_priority)
         except ValueError as error:
             raise SystemExit(f"kneecast loadtest: {error}") from None
         if args.actor_cost:
@@ -149,7 +150,7 @@ def run_loadtest(args: argparse.Namespace) -> int:
         if args.cycles < 1 or args.baseline_duration < 0:
             raise SystemExit(f"kneecast loadtest: --cycles must be >= 1 and --baseline-duration >= 0, got {args.cycles}, {args.baseline_duration}")
         result = chaos(config, args.out, args.url, server_args, mix, args.baseline_duration, args.sample_interval, args.cycles,
-                       hostile_nice=args.hostile_nice)
+                       hostile_priority=priority)
         print(chaos_markdown(result))
     elif args.replicas:
         from kneecast.loadtest.replicas import replicas, replicas_markdown

@@ -6,15 +6,17 @@ asserted: the goals' values are figures, only `internal_errors` and readiness ar
 from __future__ import annotations
 
 import json
+import multiprocessing
 import os
 import time
 import warnings
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import pytest
 
 from kneecast.cli import main as kneecast
-from kneecast.loadtest.chaos import DEFAULT_MIX, Hostile, parse_mix, plan, server_plot
+from kneecast.loadtest.chaos import DEFAULT_MIX, Hostile, lower_this_process, parse_hostile_priority, parse_mix, plan, server_plot
 from kneecast.loadtest.load_generator import Phase, PhaseTally, Timeline
 
 REPO = Path(__file__).resolve().parent.parent
@@ -54,9 +56,9 @@ def test_short_chaos_run_reports_healthy_sessions_errors_memory_and_readiness(tm
     # oversize messages: refused unread, counted by the server, seen by the actor as the 1009 close
     assert server_codes.get("message_too_large", 0) > 0 and result["hostile"]["closes"].get("1009", 0) > 0
     assert result["hostile"]["connections"] > 50  # the session floods
-    # the mix stands for attackers on other machines: its process ran at the lowest priority
-    assert result["hostile_nice"] == 19 and result["hostile"]["niceness"] == min(19, os.nice(0) + 19)
-    assert "(its process at nice 19)" in (tmp_path / "chaos.md").read_text()
+    # the mix stands for attackers on other machines: its process ran under SCHED_IDLE (as it saw itself)
+    assert result["hostile_priority"] == "idle" and result["hostile"]["policy"] == "idle"
+    assert "(its process under SCHED_IDLE)" in (tmp_path / "chaos.md").read_text()
     assert server_codes.get("idle_timeout", 0) > 0  # the half-open WebSockets were reclaimed
     # no internal error, ready throughout, memory and fds sampled
     assert result["internal_errors"] == {"server_counters": 0, "seen_by_clients": 0, "server_log_tracebacks": 0, "total": 0}
@@ -106,6 +108,19 @@ def test_a_phase_splits_each_latency_into_the_servers_part_and_the_rest():
     assert summary["in_server_ms"]["count"] == summary["outside_server_ms"]["count"] == 1
     assert summary["in_server_ms"]["max"] == pytest.approx(3.0, rel=0.01)
     assert summary["outside_server_ms"]["max"] == pytest.approx(2.0, rel=0.01)
+
+
+def test_the_hostile_priority_is_idle_or_a_nice_increment():
+    assert [parse_hostile_priority(text) for text in ("idle", "0", "19")] == ["idle", 0, 19]
+    for bad in ("20", "-1", "low", ""):
+        with pytest.raises(ValueError, match="--hostile-priority"):
+            parse_hostile_priority(bad)
+
+
+def test_a_process_lowered_to_a_nice_increment_reports_it():
+    """The nice path of the mix's process, run in a child so the test's own priority is untouched."""
+    with ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn")) as pool:
+        assert pool.submit(lower_this_process, 5).result() == {"policy": "normal", "niceness": min(19, os.nice(0) + 5)}
 
 
 def test_mix_parses_and_refuses_unknown_actors():
