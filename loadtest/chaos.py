@@ -266,8 +266,8 @@ def lower_this_process(priority: str | int) -> dict:
         os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
     else:
         os.nice(19 if priority == IDLE_PRIORITY else priority)
-    policy = os.sched_getscheduler(0) if hasattr(os, "sched_getscheduler") else None
-    return {"policy": IDLE_PRIORITY if policy == getattr(os, "SCHED_IDLE", None) else "normal", "niceness": os.nice(0)}
+    idle = hasattr(os, "SCHED_IDLE") and os.sched_getscheduler(0) == os.SCHED_IDLE
+    return {"policy": IDLE_PRIORITY if idle else "normal", "niceness": os.nice(0)}
 
 
 def run_hostile_mix(priority: str | int, *args) -> dict:
