@@ -23,11 +23,14 @@ import onnxruntime as ort
 from kneecast.manifest import ServingPolicy
 
 from .backends import VARIANT_FILES, ServedModel, open_backend
-from .batching import next_batch, wait_s
+from .batching import next_batch, probation_allowed, wait_s
 from .metrics import ModelMetrics
 from .repository import LoadedModel, ModelRepository
 from .settings import ModelServing, Settings, resolve_serving
 
+# A window from an established session this recent keeps one worker of several free of windows on
+# probation (service.batching.probation_allowed): a controller streams every few milliseconds.
+ESTABLISHED_STREAMING_S = 1.0
 GRAPH_LEVELS = {
     "disable": ort.GraphOptimizationLevel.ORT_DISABLE_ALL,
     "basic": ort.GraphOptimizationLevel.ORT_ENABLE_BASIC,
@@ -132,6 +135,8 @@ class InferenceEngine:
         self._queue: deque[WorkItem] = deque()
         self._cond = threading.Condition()
         self._stopping = False
+        self._probation_batches = 0  # batches with windows on probation that workers are running now
+        self._established_until = 0.0  # perf_counter until which established sessions count as streaming
         self._threads = [
             threading.Thread(target=self._work, name=f"kneecast-engine-{model.name}-{i}", daemon=True) for i in range(workers)
         ]
@@ -167,6 +172,8 @@ class InferenceEngine:
     def submit(self, windows: np.ndarray, context: WindowContext | None = None, probation: bool = False) -> WorkItem:
         item = WorkItem(windows, asyncio.get_running_loop(), context, probation)
         with self._cond:
+            if not probation:
+                self._established_until = item.t_enqueued + ESTABLISHED_STREAMING_S
             self._queue.append(item)
             self._cond.notify()
         return item
@@ -210,8 +217,12 @@ class InferenceEngine:
             while True:
                 if self._stopping and not self._queue:
                     return None
-                delay = 0.0 if self._stopping else wait_s(self._queue, self.max_batch, self.max_queue_delay_s, time.perf_counter())
-                if delay == 0.0 and (batch := next_batch(self._queue, self.max_batch)):
+                now = time.perf_counter()
+                probation = self._stopping or probation_allowed(
+                    self._probation_batches, len(self._threads), now, self._established_until)
+                delay = 0.0 if self._stopping else wait_s(self._queue, self.max_batch, self.max_queue_delay_s, now, probation)
+                if delay == 0.0 and (batch := next_batch(self._queue, self.max_batch, probation)):
+                    self._probation_batches += any(item.probation for item in batch)
                     return batch
                 if delay > 0.0:
                     self._cond.wait(None if math.isinf(delay) else delay)
@@ -227,6 +238,10 @@ class InferenceEngine:
         except Exception as exc:  # onnxruntime's error types vary; the callers get it as inference_failed
             error, outputs = exc, None
         inference_s = time.perf_counter() - start
+        if any(item.probation for item in batch):
+            with self._cond:  # a worker kept from probation windows may take them now
+                self._probation_batches -= 1
+                self._cond.notify()
         self.metrics.inference.observe(inference_s)
         self.metrics.batch_size.observe(total)
         offset = 0

@@ -7,6 +7,7 @@ so every interleaving of PROTOCOL §1.6 is reproduced exactly rather than hoped 
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import math
 import time
 from collections import deque
@@ -15,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from kneecast.service.batching import next_batch, wait_s
+from kneecast.service.batching import next_batch, probation_allowed, wait_s
 from kneecast.service.engine import InferenceEngine, WindowContext, WorkItem
 from kneecast.service.metrics import Metrics
 from kneecast.service.repository import ModelRepository
@@ -86,6 +87,26 @@ def test_probation_fills_what_the_established_leave_and_never_jumps_one(loop):
     cancelled, alone = queue
     cancelled.probation = cancelled.cancelled = True
     assert next_batch(queue, 2) == [alone] and not queue  # a cancelled probation item is dropped too
+
+
+def test_while_established_sessions_stream_one_worker_is_kept_from_probation():
+    streaming, idle = dict(now=1.0, established_until=2.0), dict(now=3.0, established_until=2.0)
+    assert probation_allowed(0, 2, **streaming) and not probation_allowed(1, 2, **streaming)
+    assert probation_allowed(1, 3, **streaming) and not probation_allowed(2, 3, **streaming)
+    assert probation_allowed(0, 1, **streaming)  # a single worker is never kept: newcomers would starve
+    assert probation_allowed(1, 2, **idle) and probation_allowed(2, 2, **idle)  # nobody established: every worker
+
+
+def test_a_worker_kept_from_probation_takes_only_the_established_and_waits_for_them(loop):
+    queue = items(loop, 1, 1, 1, t=1.0)
+    newcomer, established, later = queue
+    newcomer.probation = later.probation = True
+    assert wait_s(queue, 1, 0.0, now=1.0, probation=False) == 0.0
+    assert next_batch(queue, 1, probation=False) == [established]
+    assert list(queue) == [newcomer, later] and not newcomer.taken  # still queued: their sessions may replace them
+    assert wait_s(queue, 1, 0.0, now=1.0, probation=False) == math.inf  # nothing it may take: sleep until notified
+    assert next_batch(queue, 1, probation=False) == [] and len(queue) == 2
+    assert next_batch(queue, 1) == [newcomer]
 
 
 def test_wait_s_waits_for_a_full_batch_until_the_oldest_item_is_due(loop):
@@ -172,6 +193,46 @@ def test_a_new_sessions_windows_yield_to_an_established_sessions_until_probation
         assert not later.offer(zeros, WindowContext(127, now + 61.0)).probation  # its probation is over
 
     asyncio.run(main())
+
+
+def test_a_second_worker_waits_for_the_established_while_a_newcomers_window_computes(model):
+    """Two workers, a newcomer's window computing on one: the other does not start the next newcomer's
+    window while an established session streams, and takes it once the first is done; on a cold start
+    (nobody established) both workers take newcomers' windows."""
+    metrics = Metrics()
+    engine = InferenceEngine(model, metrics.for_model(model.name, model.version, model.variant), max_batch=1, max_queue_delay_s=0,
+                             workers=2)  # fmt: skip
+    zeros = np.zeros((1, model.seq_len, model.n_channels), np.float32)
+
+    async def cold_start():
+        first, second = engine.submit(zeros, probation=True), engine.submit(zeros, probation=True)
+        assert engine.take_batch() == [first] and engine.take_batch() == [second]  # one on each worker
+        engine.run_batch([first])
+        engine.run_batch([second])
+
+    async def streaming(worker: concurrent.futures.Executor):
+        established = engine.submit(zeros)
+        assert engine.take_batch() == [established]
+        engine.run_batch([established])
+        first, second = engine.submit(zeros, probation=True), engine.submit(zeros, probation=True)
+        assert engine.take_batch() == [first]
+        kept = worker.submit(engine.take_batch)  # the second worker
+        await asyncio.sleep(0.3)
+        assert not kept.done()  # kept for the established session
+        again = engine.submit(zeros)
+        assert await asyncio.wait_for(asyncio.wrap_future(kept), 5) == [again]
+        kept = worker.submit(engine.take_batch)
+        await asyncio.sleep(0.3)
+        assert not kept.done()
+        engine.run_batch([first])  # the newcomer's window is done: the waiting worker may take the next
+        assert await asyncio.wait_for(asyncio.wrap_future(kept), 5) == [second]
+
+    asyncio.run(cold_start())
+    with concurrent.futures.ThreadPoolExecutor(1) as worker:
+        try:
+            asyncio.run(streaming(worker))
+        finally:
+            engine.stop()  # wakes a worker still blocked, had the test failed
 
 
 def test_one_batch_resolves_every_item_with_its_own_rows_or_the_batchs_error(model):
