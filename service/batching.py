@@ -25,7 +25,7 @@ def wait_s(queue: deque[Queued], max_batch: int, max_queue_delay_s: float, now: 
     """Seconds the worker should still wait before forming a batch: inf when nothing it may take is
     queued, 0 when a batch should start now (a full batch is queued, or the oldest item has waited
     max_queue_delay_s). `probation` False: items on probation are not the worker's to take."""
-    eligible = [item for item in queue if probation or not item.probation]
+    eligible = queue if probation else [item for item in queue if not item.probation]  # no copy on the common path
     if not eligible:
         return math.inf
     if max_queue_delay_s <= 0 or sum(item.n for item in eligible) >= max_batch:
