@@ -19,6 +19,11 @@ Each hostile actor loops until the run ends:
 - `half_open`: a WebSocket that never sends, never reads, never closes, or a TCP connection that
   sends half a handshake and stalls.
 
+With `newcomers`, a legitimate controller also connects a quarter into each mix phase and streams for
+up to NEWCOMER_S, from a process of its own at the healthy sessions' priority: its first
+NEWCOMER_FIRST_S are tallied apart, as the server's probation (a new session's windows yield to the
+established ones') must not starve a controller that connects or reconnects during an attack.
+
 Against a server on loopback the mix connects from its own address (HOSTILE_ADDRESS), as an attacker
 is another host than the controllers: the server's per-address connection budget
 (`--max-connection-rate`) then applies to it and not to the healthy sessions.
@@ -47,7 +52,9 @@ from websockets.exceptions import ConnectionClosed, InvalidHandshake
 
 from kneecast.clients.http import http_base, models
 from kneecast.loadtest import report
-from kneecast.loadtest.load_generator import LoadConfig, Phase, latency_split, new_histogram, summarise
+from kneecast.loadtest.load_generator import (
+    FramePayloads, LoadConfig, Phase, Timeline, latency_split, new_histogram, run_session, summarise,
+)
 from kneecast.loadtest.server_process import CpuMeter, cpu_seconds, machine_cpu_ticks
 from kneecast.loadtest.stream_load import cpu_per_forecast, delivered, main_thread_cpu_seconds, measure, stream_frames, target
 
@@ -62,6 +69,9 @@ HOSTILE_ADDRESS = "127.0.0.2"  # Linux routes all of 127.0.0.0/8 to loopback
 IDLE_PRIORITY = "idle"  # the mix's process under SCHED_IDLE: CPU time no other thread wants
 MIX_LEAD_S = 3.0  # from the chaos run's set-up to its clock's start: the mix's process starts, the healthy sessions connect
 SETTLE_S = 3.0  # the start of a quiet phase after a mix phase not tallied: the mix's last connections are closing
+NEWCOMER_S = 8.0  # how long each newcomer streams, at most
+NEWCOMER_FIRST_S = 5.0  # a newcomer's first seconds, tallied apart: the server's default probation_s
+NEWCOMER_CONNECT_S = 0.3  # a newcomer connects and starts this long before its first frame is due
 # Codes that mean the server itself failed, whoever saw them.
 INTERNAL_CODES = ("internal_error", "inference_failed")
 
@@ -312,6 +322,57 @@ def actor_costs(mix: dict[str, int], seconds: float, server_args: list[str], out
     return result
 
 
+# --- legitimate newcomers (run in a process of their own) ------------------------------------------------
+
+
+def newcomer_slots(phases: list[Phase]) -> list[tuple[float, float]]:
+    """(first frame due, seconds) of each mix phase's newcomer: a quarter into the phase, once the
+    mix runs, for NEWCOMER_S or what is left of the phase."""
+    slots = []
+    for phase in phases:
+        if phase.name.startswith("mix"):
+            start = phase.start + (phase.end - phase.start) / 4
+            slots.append((start, min(NEWCOMER_S, phase.end - start)))
+    return slots
+
+
+def run_newcomers(config: LoadConfig, frames: np.ndarray, slots: list[tuple[float, float]]) -> list[dict]:
+    """Entry point of the newcomers' process: one session per slot (time.monotonic() seconds), timed
+    as the healthy sessions are, its first NEWCOMER_FIRST_S tallied apart ("first") from the rest ("after")."""
+    return asyncio.run(newcomers(config, frames, slots))
+
+
+async def newcomers(config: LoadConfig, frames: np.ndarray, slots: list[tuple[float, float]]) -> list[dict]:
+    payloads = FramePayloads(frames, config.chunk, config.encoding)
+    to_perf = time.perf_counter() - time.monotonic()
+    rows = []
+    for start, seconds in slots:
+        t0 = start + to_perf
+        await asyncio.sleep(max(0.0, t0 - NEWCOMER_CONNECT_S - time.perf_counter()))
+        first = min(NEWCOMER_FIRST_S, seconds)
+        parts = [Phase("first", t0, t0 + first)] + ([Phase("after", t0 + first, t0 + seconds)] if seconds > first else [])
+        timeline = Timeline(parts)
+        session = dataclasses.replace(config, sessions=1, duration_s=seconds)
+        result = await run_session(session, payloads, t0, new_histogram(), new_histogram(), timeline)
+        rows.append({"errors": dict(result.errors), **timeline.summaries()})
+    return rows
+
+
+def newcomer_figures(rows: list[dict]) -> dict:
+    """The newcomers' delivery in their first seconds and after, summed over them, and each one's p99."""
+    errors = Counter()
+    for row in rows:
+        errors.update(row["errors"])
+    figures = {"sessions": len(rows), "first_s": NEWCOMER_FIRST_S, "errors": dict(errors)}
+    for part in ("first", "after"):
+        parts = [row[part] for row in rows if part in row]
+        expected = sum(p["expected_forecasts"] for p in parts)
+        figures[part] = {"forecasts": sum(p["forecasts"] for p in parts), "expected_forecasts": expected,
+                         "delivered": sum(p["forecasts"] for p in parts) / expected if expected else None,
+                         "p99_ms": [p["latency_ms"]["p99"] for p in parts]}
+    return figures
+
+
 # --- sampling the server ----------------------------------------------------------------------------------
 
 
@@ -479,7 +540,7 @@ def cycle_rows(run: dict, phases: list[Phase], samples: list[dict], start_at: fl
 
 def chaos(config: LoadConfig, out_dir: Path, url: str | None, server_args: list[str], mix: dict[str, int],
           baseline_s: float = 30.0, sample_interval_s: float = 1.0, cycles: int = 1, warmup_fraction: float = 0.2,
-          *, hostile_priority: str | int) -> dict:
+          *, hostile_priority: str | int, with_newcomers: bool = False) -> dict:
     """The healthy load, continuously, for `baseline_s` + `config.duration_s`, on one server; the
     hostile mix runs for `config.duration_s` of it. `cycles` alternates: the load alone for
     baseline_s / cycles, then with the mix for duration_s / cycles, so that on a machine whose speed
@@ -487,7 +548,8 @@ def chaos(config: LoadConfig, out_dir: Path, url: str | None, server_args: list[
     latency, delivery and server CPU are the mix phases'; "baseline" holds the same for the phases
     without it (0 s: none). Writes chaos.json, chaos.md, chaos.png (healthy latency, with and without
     the mix) and chaos-server.png (RSS, fds, readiness, the mix's phases shaded). The mix's process
-    runs at `hostile_priority` (IDLE_PRIORITY, or a nice increment)."""
+    runs at `hostile_priority` (IDLE_PRIORITY, or a nice increment). `with_newcomers`: a legitimate
+    newcomer in each mix phase as well (newcomer_slots), its figures in "newcomers"."""
     out_dir.mkdir(parents=True, exist_ok=True)
     with target(url, out_dir, server_args) as (ws_url, pid):
         frames = stream_frames(ws_url, config.token)
@@ -500,10 +562,15 @@ def chaos(config: LoadConfig, out_dir: Path, url: str | None, server_args: list[
         run_config = dataclasses.replace(config, url=ws_url, duration_s=baseline_s + config.duration_s)
         sampler = Sampler(base, pid, sample_interval_s, start_at)
         sampler.start()
-        with ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn")) as pool:
+        spawn = multiprocessing.get_context("spawn")  # a pool each: the mix's process lowers its own priority
+        with ProcessPoolExecutor(1, spawn) as pool, ProcessPoolExecutor(1, spawn) as newcomer_pool:
             hostile = pool.submit(run_hostile_mix, hostile_priority, ws_url, config.token, mix, windows, frames.shape[1], max_bytes)
+            if with_newcomers:
+                slots = [(start + to_monotonic, seconds) for start, seconds in newcomer_slots(phases)]
+                newcomer_rows = newcomer_pool.submit(run_newcomers, dataclasses.replace(config, url=ws_url), frames, slots)
             run = measure(run_config, frames, pid, start_at, phases)
             run["hostile"] = hostile.result()
+            run["newcomers"] = newcomer_figures(newcomer_rows.result()) if with_newcomers else None
         samples = sampler.stop()
     run.pop("_histogram")
     phase_tallies = run.pop("_phase_tallies")
@@ -604,12 +671,27 @@ def chaos_markdown(result: dict) -> str:
               "", "Errors by code, as the server counted them: " +
               (", ".join(f"`{k}` {int(v)}" for k, v in sorted(errors["server"].items())) or "none") +
               f"; healthy sessions' errors: {errors['healthy'] or 'none'}.",
+              *newcomer_lines(result["newcomers"]),
               "", f"Internal errors: {result['internal_errors']}.",
               f"Readiness: {result['ready_fraction']:.1%} of {len(result['samples'])} samples ready."]
     if rss:
         lines.append(f"Server RSS {min(rss):.1f}-{max(rss):.1f} MiB (growth after the {result['warmup_s']:g} s warm-up: "
                      f"{report.fmt(result['rss_growth'] and 100 * result['rss_growth'])} %); open fds {min(fds)}-{max(fds)}.")
     return "\n".join(lines) + "\n"
+
+
+def newcomer_lines(figures: dict | None) -> list[str]:
+    if not figures:
+        return []
+    first, after = figures["first"], figures["after"]
+
+    def part(p: dict) -> str:
+        return (f"{report.percent(p['delivered'])} of their windows forecast ({p['forecasts']} of {p['expected_forecasts']}), "
+                f"p99 {', '.join(report.fmt(x) for x in p['p99_ms'])} ms")
+
+    return ["", f"Newcomers: {figures['sessions']} legitimate sessions, one connecting a quarter into each mix phase: in their "
+                f"first {figures['first_s']:g} s {part(first)}" + (f"; after that {part(after)}" if after["p99_ms"] else "") +
+                f"; errors {figures['errors'] or 'none'}."]
 
 
 def server_plot(samples: list[dict], mix_windows_s: list[tuple[float, float]], path: Path) -> None:

@@ -64,6 +64,10 @@ def register(subparsers) -> None:
                       help="--chaos: how the mix's process is scheduled: idle (SCHED_IDLE: only CPU time no other thread "
                            "wants, as attackers on other machines take none from the server) or N, a nice increment 0-19 "
                            "(0: the server's priority; default idle)")
+    load.add_argument("--newcomers", action="store_true",
+                      help="--chaos: a legitimate session also connects a quarter into each mix phase; its delivery and "
+                           "latency in its first 5 s (the server's probation) and after, reported apart (chaos.json "
+                           "`newcomers`)")
     load.add_argument("--actor-cost", action="store_true",
                       help="--chaos: no healthy load; each actor of --mix alone for --duration s against a fresh server, "
                            "its server CPU (actor-cost.*)")
@@ -150,7 +154,7 @@ def run_loadtest(args: argparse.Namespace) -> int:
         if args.cycles < 1 or args.baseline_duration < 0:
             raise SystemExit(f"kneecast loadtest: --cycles must be >= 1 and --baseline-duration >= 0, got {args.cycles}, {args.baseline_duration}")
         result = chaos(config, args.out, args.url, server_args, mix, args.baseline_duration, args.sample_interval, args.cycles,
-                       hostile_priority=priority)
+                       hostile_priority=priority, with_newcomers=args.newcomers)
         print(chaos_markdown(result))
     elif args.replicas:
         from kneecast.loadtest.replicas import replicas, replicas_markdown

@@ -16,7 +16,9 @@ from pathlib import Path
 import pytest
 
 from kneecast.cli import main as kneecast
-from kneecast.loadtest.chaos import DEFAULT_MIX, Hostile, lower_this_process, parse_hostile_priority, parse_mix, plan, server_plot
+from kneecast.loadtest.chaos import (
+    DEFAULT_MIX, Hostile, lower_this_process, newcomer_figures, newcomer_slots, parse_hostile_priority, parse_mix, plan, server_plot,
+)
 from kneecast.loadtest.load_generator import Phase, PhaseTally, Timeline
 
 REPO = Path(__file__).resolve().parent.parent
@@ -27,7 +29,7 @@ def test_short_chaos_run_reports_healthy_sessions_errors_memory_and_readiness(tm
     if not (MODELS / "focalgatednet").is_dir():
         pytest.skip(f"no model repository at {MODELS} (set KNEECAST_TEST_MODELS)")
     assert kneecast(["loadtest", "--chaos", "--sessions", "2", "--duration", "8", "--baseline-duration", "2", "--cycles", "2",
-                     "--sample-interval", "0.5", "--out", str(tmp_path),
+                     "--sample-interval", "0.5", "--newcomers", "--out", str(tmp_path),
                      "--server-args", f"--model-repository {MODELS} --warmup-runs 2 --idle-timeout-s 3"]) == 0
     assert "| with the hostile mix |" in capsys.readouterr().out
     result = json.loads((tmp_path / "chaos.json").read_text())
@@ -60,6 +62,11 @@ def test_short_chaos_run_reports_healthy_sessions_errors_memory_and_readiness(tm
     assert result["hostile_priority"] == "idle" and result["hostile"]["policy"] == "idle"
     assert "(its process under SCHED_IDLE)" in (tmp_path / "chaos.md").read_text()
     assert server_codes.get("idle_timeout", 0) > 0  # the half-open WebSockets were reclaimed
+    # a legitimate newcomer in each mix phase (3 s from 1 s in): forecast on probation beside the mix
+    newcomers = result["newcomers"]
+    assert newcomers["sessions"] == 2 and newcomers["errors"] == {} and newcomers["after"]["p99_ms"] == []
+    assert 0 < newcomers["first"]["forecasts"] <= newcomers["first"]["expected_forecasts"] == 2 * ((3000 - 128) // 10 + 1)
+    assert len(newcomers["first"]["p99_ms"]) == 2 and "Newcomers: 2 legitimate sessions" in (tmp_path / "chaos.md").read_text()
     # no internal error, ready throughout, memory and fds sampled
     assert result["internal_errors"] == {"server_counters": 0, "seen_by_clients": 0, "server_log_tracebacks": 0, "total": 0}
     assert result["ready_fraction"] == 1.0 and result["goals"]["ready_throughout"]["met"]
@@ -82,6 +89,24 @@ def test_the_plan_alternates_quiet_and_mix_phases_and_lets_the_mix_settle():
         ("quiet-1", 100.0, 115.0), ("mix-1", 115.0, 175.0), ("quiet-2", 178.0, 190.0), ("mix-2", 190.0, 250.0)]
     assert [p.name for p in plan(0.0, baseline_s=0.0, mix_s=10.0, cycles=1)] == ["mix-1"]  # no baseline
     assert plan(0.0, baseline_s=2.0, mix_s=2.0, cycles=2)[2].start == 2.25  # a short quiet phase loses a quarter at most
+
+
+def test_a_newcomer_connects_a_quarter_into_each_mix_phase_for_what_is_left_of_it_or_8_s():
+    assert newcomer_slots(plan(0.0, 2.0, 8.0, cycles=2)) == [(2.0, 3.0), (7.0, 3.0)]  # mix phases [1, 5] and [6, 10]
+    soak = newcomer_slots(plan(0.0, 150.0, 600.0, cycles=10))  # mix phases of 60 s, the first from 15 s
+    assert len(soak) == 10 and soak[0] == (30.0, 8.0) and soak[1] == (105.0, 8.0)
+
+
+def test_newcomer_figures_sum_each_part_over_the_newcomers():
+    def part(forecasts: int, expected: int, p99: float) -> dict:
+        return {"forecasts": forecasts, "expected_forecasts": expected, "latency_ms": {"p99": p99}}
+
+    rows = [{"errors": {}, "first": part(480, 488, 9.0), "after": part(300, 300, 7.0)},
+            {"errors": {"too_many_sessions": 1}, "first": part(0, 0, None)}]  # refused: no forecast expected of it
+    figures = newcomer_figures(rows)
+    assert figures["sessions"] == 2 and figures["errors"] == {"too_many_sessions": 1}
+    assert figures["first"] == {"forecasts": 480, "expected_forecasts": 488, "delivered": 480 / 488, "p99_ms": [9.0, None]}
+    assert figures["after"] == {"forecasts": 300, "expected_forecasts": 300, "delivered": 1.0, "p99_ms": [7.0]}
 
 
 def test_the_mix_runs_only_inside_its_windows():
