@@ -366,10 +366,9 @@ def newcomer_figures(rows: list[dict]) -> dict:
     figures = {"sessions": len(rows), "first_s": NEWCOMER_FIRST_S, "errors": dict(errors)}
     for part in ("first", "after"):
         parts = [row[part] for row in rows if part in row]
-        expected = sum(p["expected_forecasts"] for p in parts)
-        figures[part] = {"forecasts": sum(p["forecasts"] for p in parts), "expected_forecasts": expected,
-                         "delivered": sum(p["forecasts"] for p in parts) / expected if expected else None,
-                         "p99_ms": [p["latency_ms"]["p99"] for p in parts]}
+        forecasts, expected = sum(p["forecasts"] for p in parts), sum(p["expected_forecasts"] for p in parts)
+        figures[part] = {"forecasts": forecasts, "expected_forecasts": expected,
+                         "delivered": forecasts / expected if expected else None, "p99_ms": [p["latency_ms"]["p99"] for p in parts]}
     return figures
 
 
