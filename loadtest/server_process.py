@@ -22,14 +22,46 @@ REPO_ROOT = Path(__file__).resolve().parent.parent
 CLOCK_TICKS = os.sysconf("SC_CLK_TCK")
 
 
-def cpu_seconds(pid: int) -> float:
-    """User + system CPU time of a process, all its threads and its reaped children, from /proc/PID/stat.
+def process_tree(pid: int) -> list[int]:
+    """A process and its live descendants (the server's probation processes), from /proc; the pids of
+    those that exit meanwhile are left out."""
+    tree, i = [pid], 0
+    while i < len(tree):
+        try:
+            for task in os.listdir(f"/proc/{tree[i]}/task"):
+                with open(f"/proc/{tree[i]}/task/{task}/children") as f:
+                    tree.extend(int(child) for child in f.read().split())
+        except FileNotFoundError:
+            pass
+        i += 1
+    return tree
 
-    Children count so that a server that forks workers is charged for them too."""
-    with open(f"/proc/{pid}/stat") as f:
-        fields = f.read().rsplit(")", 1)[1].split()
-    # After the ")" that ends the command name: field 14 (utime) is index 11, then stime, cutime, cstime.
-    return sum(int(v) for v in fields[11:15]) / CLOCK_TICKS
+
+def running(pid: int) -> bool:
+    """Has the process not exited? (A zombie, exited and not yet reaped by its parent, has.)"""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a process, all its threads and its children, from /proc/PID/stat: the
+    reaped children's times and the live ones' (process_tree), so that a server is charged for the
+    processes it runs (its probation processes) too."""
+
+    def own_and_reaped(pid: int) -> tuple[int, int]:
+        try:
+            with open(f"/proc/{pid}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+        except FileNotFoundError:  # exited meanwhile: its time is in its parent's reaped children's
+            return 0, 0
+        # After the ")" that ends the command name: field 14 (utime) is index 11, then stime, cutime, cstime.
+        return int(fields[11]) + int(fields[12]), int(fields[13]) + int(fields[14])
+
+    ticks = [own_and_reaped(p) for p in process_tree(pid)]
+    return sum(own + reaped for own, reaped in ticks) / CLOCK_TICKS
 
 
 def machine_cpu_ticks() -> tuple[int, int] | None:
