@@ -17,6 +17,7 @@ from typing import Protocol
 
 import numpy as np
 
+from .onnx_session import OnnxRuntimeBackend
 from .repository import LoadedModel, ModelArtifactError
 
 RUNTIMES = ("onnxruntime", "openvino")
@@ -34,16 +35,6 @@ class Backend(Protocol):
 
 class BackendUnavailable(ModelArtifactError):
     """The runtime asked for is not installed, or cannot run this variant."""
-
-
-class OnnxRuntimeBackend:
-    """The repository's verified onnxruntime session (its `run` is thread-safe)."""
-
-    def __init__(self, model: LoadedModel):
-        self.session, self.input_name, self.output_name = model.session, model.input_name, model.output_name
-
-    def run(self, windows: np.ndarray) -> np.ndarray:
-        return self.session.run([self.output_name], {self.input_name: windows})[0]
 
 
 class OpenVINOBackend:
@@ -79,7 +70,7 @@ def open_backend(runtime: str, model: LoadedModel, variant: str, threads: int = 
         if variant == "bf16":
             raise BackendUnavailable(f"{model.path}: variant bf16 is served by --runtime openvino only (onnxruntime's "
                                      "CPU kernels have no bfloat16 MatMul)")
-        return OnnxRuntimeBackend(model)
+        return OnnxRuntimeBackend(model.session)
     if runtime == "openvino":
         check_export_parity(model, runtime, variant)
         return OpenVINOBackend(model.path, variant, threads, workers)

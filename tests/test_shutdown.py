@@ -23,7 +23,7 @@ import pytest
 from kneecast.clients.stream import Backoff, FrameHistory, KneecastError, Prediction, StreamClient
 from kneecast.loadtest.load_generator import LoadConfig, frame_data
 from kneecast.loadtest.replicas import realtime_sessions
-from kneecast.loadtest.server_process import ServerProcess
+from kneecast.loadtest.server_process import ServerProcess, process_tree, running
 
 REPO = Path(__file__).resolve().parent.parent
 MODELS = Path(os.environ.get("KNEECAST_TEST_MODELS", REPO / "models"))
@@ -109,6 +109,7 @@ class SessionUnderSignal:
 
 
 def test_sigterm_under_load_delivers_in_flight_forecasts_and_closes_1001(server_args, frames):
+    children: list[int] = []
     with ServerProcess(server_args) as server:
         sessions = [SessionUnderSignal(server.ws_url, frames) for _ in range(4)]
 
@@ -116,6 +117,7 @@ def test_sigterm_under_load_delivers_in_flight_forecasts_and_closes_1001(server_
             signalled = asyncio.Event()
             running = [asyncio.create_task(s.run(signalled)) for s in sessions]
             await asyncio.sleep(2.0)
+            children.extend(process_tree(server.pid)[1:])  # its probation processes
             os.kill(server.pid, signal.SIGTERM)  # between two sends of every session: this loop runs them all
             signalled.set()
             signalled_at = time.perf_counter()
@@ -128,6 +130,7 @@ def test_sigterm_under_load_delivers_in_flight_forecasts_and_closes_1001(server_
         # uvicorn re-raises the SIGTERM it handled once the graceful stop is done (shell status 143)
         assert server.process.returncode in (0, -signal.SIGTERM)
     assert exited_after < GRACE_S
+    assert children and not [pid for pid in children if running(pid)]  # the server's drain ended them
     for s in sessions:
         due = s.due_before_signal()
         assert len(due) >= 10  # (about 185 in 2 s when the machine keeps up: no speed is asserted)
