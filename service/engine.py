@@ -186,12 +186,13 @@ class InferenceEngine:
     def submit(self, windows: np.ndarray, context: WindowContext | None = None, probation: bool = False) -> WorkItem:
         item = WorkItem(windows, asyncio.get_running_loop(), context, probation)
         with self._lock:
+            streaming = item.t_enqueued < self._established_until
             if not probation:
                 self._established_until = item.t_enqueued + ESTABLISHED_STREAMING_S
             self._queue.append(item)
-            if probation and self._isolated:
+            if self._isolated and (probation or not streaming):  # a newcomer's window, or newcomers' windows become the lane's
                 self._wake_lane.notify()
-            if not (probation and self._isolated) or item.t_enqueued >= self._established_until:
+            if not (probation and self._isolated and streaming):
                 self._wake.notify()
         return item
 
@@ -230,8 +231,8 @@ class InferenceEngine:
 
     def take_batch(self, lane: bool = False) -> list[WorkItem] | None:
         """Block until a batch is due (service.batching), pop it; None once stopping and drained of what
-        this thread takes. The probation lane (`lane`) takes windows on probation only, and None once its
-        process is gone."""
+        this thread takes. The probation lane (`lane`) takes windows on probation only, while established
+        sessions stream (or while stopping), and None once its process is gone."""
         wake = self._wake_lane if lane else self._wake
         with self._lock:
             while True:
@@ -239,8 +240,11 @@ class InferenceEngine:
                     return None
                 now = time.perf_counter()
                 established = not lane
-                probation = lane or self._stopping or probation_allowed(
-                    self._probation_batches, len(self._threads), now, self._established_until, self._isolated)
+                if lane:  # with nobody established (a cold start) the workers serve newcomers, as any window
+                    probation = self._stopping or now < self._established_until
+                else:
+                    probation = self._stopping or probation_allowed(
+                        self._probation_batches, len(self._threads), now, self._established_until, self._isolated)
                 if self._stopping and not any(takes(item, established, probation) for item in self._queue):
                     return None
                 delay = 0.0 if self._stopping else wait_s(self._queue, self.max_batch, self.max_queue_delay_s, now,

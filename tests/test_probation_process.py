@@ -34,11 +34,11 @@ def model():
     return ModelRepository(MODELS).load("focalgatednet")
 
 
-def engine_of(model) -> tuple[InferenceEngine, Metrics]:
+def engine_of(model, workers: int = 2) -> tuple[InferenceEngine, Metrics]:
     metrics = Metrics()
     serving = resolve_serving(Settings(), model.manifest.serving)
     engine = InferenceEngine(model, metrics.for_model(model.name, model.version, model.variant), max_batch=1, max_queue_delay_s=0,
-                             workers=2, probation_serving=serving)  # fmt: skip
+                             workers=workers, probation_serving=serving)  # fmt: skip
     return engine, metrics
 
 
@@ -141,26 +141,50 @@ def test_a_probation_process_that_cannot_open_its_model_says_why_and_the_workers
         engine.stop()
 
 
-def test_a_newcomer_waits_for_the_lane_only_while_an_established_session_streams(model):
-    """Once no established window came for ESTABLISHED_STREAMING_S, the workers take newcomers' windows
-    too: with the child stopped, of two newcomers' windows the lane may hold one, a worker forecasts the
-    other."""
+def test_with_nobody_established_the_workers_serve_newcomers_and_the_lane_waits(model):
+    """A cold start (no established window for ESTABLISHED_STREAMING_S): newcomers' windows are the
+    workers', as any window, even with the child stopped; once an established session streams again,
+    the next one is the lane's."""
     engine, _ = engine_of(model)
     engine.start()
     child = engine.probation_process
     try:
 
         async def main():
-            await forecast(engine, window(model, 1), probation=False)
             os.kill(child.pid, signal.SIGSTOP)
             try:
+                await forecast(engine, window(model, 1), probation=False)
                 await asyncio.sleep(ESTABLISHED_STREAMING_S + 0.2)
-                newcomers = [engine.submit(window(model, seed), probation=True).future for seed in (2, 3)]
-                done, _ = await asyncio.wait(newcomers, timeout=5, return_when=asyncio.FIRST_COMPLETED)
-                assert done, "no worker took a newcomer's window with nobody established"
+                for seed in (2, 3):
+                    assert (await forecast(engine, window(model, seed), probation=True, timeout_s=5)).shape == (1, model.pred_len)
+                await forecast(engine, window(model, 4), probation=False)
+                waiting = engine.submit(window(model, 5), probation=True)
+                await asyncio.sleep(0.3)
+                assert waiting.taken and not waiting.future.done()  # the lane's, computing in the stopped child
             finally:
                 os.kill(child.pid, signal.SIGCONT)
-            await asyncio.wait_for(asyncio.gather(*newcomers), 10)
+            await asyncio.wait_for(waiting.future, 10)
+
+        asyncio.run(main())
+    finally:
+        engine.stop()
+
+
+def test_newcomers_windows_queued_before_an_established_session_streams_go_to_the_lane(model):
+    """A newcomer's window left queued at a cold start becomes the lane's the moment an established
+    session streams: that session's window wakes the lane (the newcomer's slot may only replace its
+    waiting window, which wakes nobody). No workers here, so only the lane can take it."""
+    engine, _ = engine_of(model, workers=0)
+    engine.start()
+    try:
+
+        async def main():
+            newcomer = engine.submit(window(model, 1), probation=True)
+            await asyncio.sleep(0.3)
+            assert not newcomer.taken  # nobody established: not the lane's
+            established = engine.submit(window(model, 2), probation=False)
+            assert (await asyncio.wait_for(newcomer.future, 10)).outputs.shape == (1, model.pred_len)
+            engine.cancel(established)
 
         asyncio.run(main())
     finally:
