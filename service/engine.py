@@ -6,9 +6,9 @@ thread forms a batch (service.batching: at most `max_batch` windows, waiting at 
 `loop.call_soon_threadsafe`. `workers` such threads share the queue and the one onnxruntime session
 (its `run` is thread-safe), so a batch can start while another is computing. While established
 sessions stream, the windows of new sessions (on probation, service.slots) go to one more thread, the
-probation lane, which runs them in a child process under SCHED_IDLE (service.probation_process): on
-CPU time the running controllers leave. Without that process (`--no-probation-process`, or it could
-not start, or it died) one worker of several is kept from them instead (batching.probation_allowed).
+probation lane, which runs them in a child process under SCHED_IDLE (service.probation_process, with
+`--probation-process`): on CPU time the running controllers leave. Without that process (the default,
+or it could not start, or it died) one worker of several is kept from them (batching.probation_allowed).
 The event loop never waits on onnxruntime (which releases the GIL while it computes).
 """
 
@@ -192,8 +192,7 @@ class InferenceEngine:
             self._queue.append(item)
             if self._isolated and (probation or not streaming):  # a newcomer's window, or newcomers' windows become the lane's
                 self._wake_lane.notify()
-            if not (probation and self._isolated and streaming):
-                self._wake.notify()
+            self._wake.notify()  # a worker kept from a newcomer's window sets its timer for when the established stop
         return item
 
     def replace(self, item: WorkItem, windows: np.ndarray, context: WindowContext) -> bool:
@@ -253,6 +252,10 @@ class InferenceEngine:
                     self._probation_batches += not lane and any(item.probation for item in batch)
                     return batch
                 if delay > 0.0:
+                    if not (lane or probation) and self._isolated and any(item.probation for item in self._queue):
+                        # kept from newcomers' windows only while established sessions stream: when they stop,
+                        # take them (their sessions may only replace them, which wakes nobody)
+                        delay = min(delay, self._established_until - now)
                     wake.wait(None if math.isinf(delay) else delay)
 
     def run_batch(self, batch: list[WorkItem], lane: bool = False) -> None:

@@ -191,6 +191,34 @@ def test_newcomers_windows_queued_before_an_established_session_streams_go_to_th
         engine.stop()
 
 
+def test_newcomers_windows_left_queued_when_established_sessions_stop_go_to_the_workers(model):
+    """The lane busy (its child stopped) while established sessions stream: the newcomers' windows
+    queued meanwhile are the workers' once no established window came for ESTABLISHED_STREAMING_S,
+    with no new window to wake them (a newcomer's slot may only replace its waiting one)."""
+    engine, _ = engine_of(model)
+    engine.start()
+    child = engine.probation_process
+    try:
+
+        async def main():
+            os.kill(child.pid, signal.SIGSTOP)
+            try:
+                await forecast(engine, window(model, 1), probation=False)
+                held = engine.submit(window(model, 2), probation=True)
+                await asyncio.sleep(0.1)
+                assert held.taken  # the lane's, in the stopped child
+                queued = [engine.submit(window(model, seed), probation=True).future for seed in (3, 4)]
+                done, _ = await asyncio.wait(queued, timeout=ESTABLISHED_STREAMING_S + 3)
+                assert len(done) == 2, "newcomers' windows stalled after the established sessions stopped"
+            finally:
+                os.kill(child.pid, signal.SIGCONT)
+            await asyncio.wait_for(held.future, 10)
+
+        asyncio.run(main())
+    finally:
+        engine.stop()
+
+
 @pytest.mark.parametrize("flag", ["--probation-process", "--no-probation-process"])
 def test_a_server_runs_one_probation_process_per_model_unless_told_not_to(flag):
     if not (MODELS / "focalgatednet").is_dir():

@@ -60,7 +60,7 @@ def test_manifest_serving_block_sets_that_models_engine(two_models, server):
     assert small.model.variant == "int8" and small.engine.max_batch == 3 and small.serving.graph_optimization == "extended"
     assert (big.serving.variant, big.serving.max_batch, big.serving.inference_workers) == ("fp32", 1, 2)
     names = sorted(t.name for t in threading.enumerate() if t.name.startswith("kneecast-engine-small-"))
-    assert names == ["kneecast-engine-small-0", "kneecast-engine-small-probation"]  # one worker, and the probation lane
+    assert names == ["kneecast-engine-small-0"]
     # precedence: a setting given explicitly beats the manifest, the manifest beats the default
     policy = ModelRepository(two_models).load("small").serving
     assert resolve_serving(Settings(), policy).max_batch == 3

@@ -417,8 +417,7 @@ def test_several_inference_workers_forecast_what_onnxruntime_does(reference, tri
     before = engine_threads()  # other module servers' workers
     settings = Settings(model_repository=MODELS, model=["focalgatednet"], inference_workers=2, intra_op_threads=1, max_batch=2, warmup_runs=1)
     with BackgroundServer(settings) as running:
-        assert sorted(t.name for t in engine_threads() - before) == [
-            "kneecast-engine-focalgatednet-0", "kneecast-engine-focalgatednet-1", "kneecast-engine-focalgatednet-probation"]  # fmt: skip
+        assert sorted(t.name for t in engine_threads() - before) == ["kneecast-engine-focalgatednet-0", "kneecast-engine-focalgatednet-1"]
 
         async def main():
             jobs = [stream_closed_loop(running.ws_url, trial[40 * i : 40 * i + 400] * (1 + 0.1 * i), reference, "binary")
@@ -452,4 +451,4 @@ def test_several_inference_workers_forecast_what_onnxruntime_does(reference, tri
         for seqs, stale in asyncio.run(floods()):
             assert seqs == sorted(set(seqs)), "predictions must arrive in increasing seq"
             assert len(seqs) + stale == (3010 - 128) // 10 + 1  # every window forecast or counted stale
-    assert engine_threads() - before == set()  # shutdown joined both workers and the lane
+    assert engine_threads() - before == set()  # shutdown joined both workers

@@ -108,9 +108,10 @@ class SessionUnderSignal:
         return set(range(self.seq_len - 1, self.sent_before_signal, 10))
 
 
-def test_sigterm_under_load_delivers_in_flight_forecasts_and_closes_1001(server_args, frames):
+@pytest.mark.parametrize("probation", ["--no-probation-process", "--probation-process"])
+def test_sigterm_under_load_delivers_in_flight_forecasts_and_closes_1001(server_args, frames, probation):
     children: list[int] = []
-    with ServerProcess(server_args) as server:
+    with ServerProcess([*server_args, probation]) as server:
         sessions = [SessionUnderSignal(server.ws_url, frames) for _ in range(4)]
 
         async def main() -> float:
@@ -130,7 +131,8 @@ def test_sigterm_under_load_delivers_in_flight_forecasts_and_closes_1001(server_
         # uvicorn re-raises the SIGTERM it handled once the graceful stop is done (shell status 143)
         assert server.process.returncode in (0, -signal.SIGTERM)
     assert exited_after < GRACE_S
-    assert children and not [pid for pid in children if running(pid)]  # the server's drain ended them
+    assert bool(children) == (probation == "--probation-process")
+    assert not [pid for pid in children if running(pid)]  # the server's drain ended its probation processes
     for s in sessions:
         due = s.due_before_signal()
         assert len(due) >= 10  # (about 185 in 2 s when the machine keeps up: no speed is asserted)
