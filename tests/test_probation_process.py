@@ -6,10 +6,12 @@ engine's workers, and losing it loses no window. On the real bundled model and r
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import dataclasses
 import os
 import signal
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import httpx
@@ -34,12 +36,28 @@ def model():
     return ModelRepository(MODELS).load("focalgatednet")
 
 
-def engine_of(model, workers: int = 2) -> tuple[InferenceEngine, Metrics]:
+@contextlib.contextmanager
+def started(model, workers: int = 2) -> Iterator[tuple[InferenceEngine, Metrics]]:
+    """An engine with a probation process, started, and stopped (which ends the child) on the way out."""
     metrics = Metrics()
     serving = resolve_serving(Settings(), model.manifest.serving)
     engine = InferenceEngine(model, metrics.for_model(model.name, model.version, model.variant), max_batch=1, max_queue_delay_s=0,
                              workers=workers, probation_serving=serving)  # fmt: skip
-    return engine, metrics
+    engine.start()
+    try:
+        yield engine, metrics
+    finally:
+        engine.stop()
+
+
+@contextlib.contextmanager
+def paused(process: ProbationProcess) -> Iterator[None]:
+    """The child stopped (SIGSTOP): what it holds waits, what it would take stays queued."""
+    os.kill(process.pid, signal.SIGSTOP)
+    try:
+        yield
+    finally:
+        os.kill(process.pid, signal.SIGCONT)
 
 
 def process_up(metrics: Metrics) -> float:
@@ -59,10 +77,8 @@ def test_newcomers_windows_run_in_the_probation_process_under_sched_idle_while_e
     """The child computes the newcomers' windows, and only they wait for it: with the child stopped
     (SIGSTOP), an established session's windows are still forecast and a newcomer's waits until the
     child runs again. With nobody established (a cold start) the workers take newcomers' windows too."""
-    engine, metrics = engine_of(model)
-    engine.start()
-    child = engine.probation_process
-    try:
+    with started(model) as (engine, metrics):
+        child = engine.probation_process
         assert child is not None and process_up(metrics) == 1
         if hasattr(os, "SCHED_IDLE"):
             assert os.sched_getscheduler(child.pid) == os.SCHED_IDLE and child.policy == "SCHED_IDLE"
@@ -70,8 +86,7 @@ def test_newcomers_windows_run_in_the_probation_process_under_sched_idle_while_e
 
         async def main():
             cold = await forecast(engine, newcomer_window, probation=True)  # nobody established: any thread
-            os.kill(child.pid, signal.SIGSTOP)
-            try:
+            with paused(child):
                 await forecast(engine, window(model, 2), probation=False)  # an established session streams
                 waiting = engine.submit(newcomer_window, probation=True)
                 await asyncio.sleep(0.1)
@@ -81,25 +96,19 @@ def test_newcomers_windows_run_in_the_probation_process_under_sched_idle_while_e
                     await asyncio.sleep(0.1)
                 assert not waiting.future.done() and waiting.taken  # taken by the lane, computing in the stopped child
                 assert not queued.taken  # no worker takes a newcomer's window meanwhile
-            finally:
-                os.kill(child.pid, signal.SIGCONT)
             isolated = (await asyncio.wait_for(waiting.future, 10)).outputs
             await asyncio.wait_for(queued.future, 10)
             np.testing.assert_allclose(isolated, cold, atol=1e-4)
             np.testing.assert_allclose(isolated, model.session.run(None, {model.input_name: newcomer_window})[0], atol=1e-4)
 
         asyncio.run(main())
-    finally:
-        engine.stop()
     assert child.process.returncode == 0  # it ended when the engine closed its pipe
     assert process_up(metrics) == 0
 
 
 def test_a_probation_process_killed_hands_its_windows_to_the_workers_and_loses_none(model):
-    engine, metrics = engine_of(model)
-    engine.start()
-    child = engine.probation_process
-    try:
+    with started(model) as (engine, metrics):
+        child = engine.probation_process
 
         async def main():
             await forecast(engine, window(model, 1), probation=False)  # an established session streams
@@ -112,8 +121,6 @@ def test_a_probation_process_killed_hands_its_windows_to_the_workers_and_loses_n
                 assert (await forecast(engine, window(model, seed), probation=True)).shape == (1, model.pred_len)
 
         asyncio.run(main())
-    finally:
-        engine.stop()
     assert not engine._lane.is_alive()
 
 
@@ -127,9 +134,7 @@ def test_a_probation_process_that_cannot_open_its_model_says_why_and_the_workers
     process.close()
     assert process.process.returncode == 0
 
-    engine, metrics = engine_of(dataclasses.replace(model, path=broken))  # the file the child opens; the server's session is fine
-    engine.start()
-    try:
+    with started(dataclasses.replace(model, path=broken)) as (engine, metrics):  # the file the child opens; the server's session is fine
         assert engine.probation_process is None and process_up(metrics) == 0
 
         async def main():
@@ -137,22 +142,17 @@ def test_a_probation_process_that_cannot_open_its_model_says_why_and_the_workers
             assert (await forecast(engine, window(model, 2), probation=True)).shape == (1, model.pred_len)
 
         asyncio.run(main())
-    finally:
-        engine.stop()
 
 
 def test_with_nobody_established_the_workers_serve_newcomers_and_the_lane_waits(model):
     """A cold start (no established window for ESTABLISHED_STREAMING_S): newcomers' windows are the
     workers', as any window, even with the child stopped; once an established session streams again,
     the next one is the lane's."""
-    engine, _ = engine_of(model)
-    engine.start()
-    child = engine.probation_process
-    try:
+    with started(model) as (engine, _):
+        child = engine.probation_process
 
         async def main():
-            os.kill(child.pid, signal.SIGSTOP)
-            try:
+            with paused(child):
                 await forecast(engine, window(model, 1), probation=False)
                 await asyncio.sleep(ESTABLISHED_STREAMING_S + 0.2)
                 for seed in (2, 3):
@@ -161,22 +161,16 @@ def test_with_nobody_established_the_workers_serve_newcomers_and_the_lane_waits(
                 waiting = engine.submit(window(model, 5), probation=True)
                 await asyncio.sleep(0.3)
                 assert waiting.taken and not waiting.future.done()  # the lane's, computing in the stopped child
-            finally:
-                os.kill(child.pid, signal.SIGCONT)
             await asyncio.wait_for(waiting.future, 10)
 
         asyncio.run(main())
-    finally:
-        engine.stop()
 
 
 def test_newcomers_windows_queued_before_an_established_session_streams_go_to_the_lane(model):
     """A newcomer's window left queued at a cold start becomes the lane's the moment an established
     session streams: that session's window wakes the lane (the newcomer's slot may only replace its
     waiting window, which wakes nobody). No workers here, so only the lane can take it."""
-    engine, _ = engine_of(model, workers=0)
-    engine.start()
-    try:
+    with started(model, workers=0) as (engine, _):
 
         async def main():
             newcomer = engine.submit(window(model, 1), probation=True)
@@ -187,22 +181,17 @@ def test_newcomers_windows_queued_before_an_established_session_streams_go_to_th
             engine.cancel(established)
 
         asyncio.run(main())
-    finally:
-        engine.stop()
 
 
 def test_newcomers_windows_left_queued_when_established_sessions_stop_go_to_the_workers(model):
     """The lane busy (its child stopped) while established sessions stream: the newcomers' windows
     queued meanwhile are the workers' once no established window came for ESTABLISHED_STREAMING_S,
     with no new window to wake them (a newcomer's slot may only replace its waiting one)."""
-    engine, _ = engine_of(model)
-    engine.start()
-    child = engine.probation_process
-    try:
+    with started(model) as (engine, _):
+        child = engine.probation_process
 
         async def main():
-            os.kill(child.pid, signal.SIGSTOP)
-            try:
+            with paused(child):
                 await forecast(engine, window(model, 1), probation=False)
                 held = engine.submit(window(model, 2), probation=True)
                 await asyncio.sleep(0.1)
@@ -210,13 +199,9 @@ def test_newcomers_windows_left_queued_when_established_sessions_stop_go_to_the_
                 queued = [engine.submit(window(model, seed), probation=True).future for seed in (3, 4)]
                 done, _ = await asyncio.wait(queued, timeout=ESTABLISHED_STREAMING_S + 3)
                 assert len(done) == 2, "newcomers' windows stalled after the established sessions stopped"
-            finally:
-                os.kill(child.pid, signal.SIGCONT)
             await asyncio.wait_for(held.future, 10)
 
         asyncio.run(main())
-    finally:
-        engine.stop()
 
 
 @pytest.mark.parametrize("flag", ["--probation-process", "--no-probation-process"])
