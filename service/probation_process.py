@@ -2,7 +2,7 @@
 
 While established sessions stream, a model's engine hands the windows of sessions on probation
 (service.slots: their first `probation_s`) to a thread of its own, the probation lane, which sends each
-batch over a pipe to this child and waits for its forecasts. The child has its own interpreter and its
+batch over a socket to this child and waits for its forecasts. The child has its own interpreter and its
 own runtime session, so it shares no GIL and no lock with the server, and it runs under Linux's
 SCHED_IDLE policy: the kernel gives it a core only when no other thread wants one, and takes the core
 back the moment one does. A reconnect loop or a flood of sessions then costs the running controllers
@@ -33,11 +33,11 @@ if TYPE_CHECKING:
     from .settings import ModelServing
 
 READY = "ready"
-STOP_S = 5.0  # a child that has not exited this long after its pipe closed is killed
+STOP_S = 5.0  # a child that has not exited this long after its socket closed is killed
 
 
 class ProbationProcessGone(RuntimeError):
-    """The child did not start, exited, or its pipe broke: the engine's own workers take its windows."""
+    """The child did not start, exited, or its socket broke: the engine's own workers take its windows."""
 
 
 def lower_priority() -> str:
@@ -68,7 +68,7 @@ def open_single_thread(runtime: str, variant: str, path: str, graph_optimization
 
 def serve_windows(opening: dict, conn) -> None:
     """The child: open the model (open_single_thread's arguments), say READY (or why not), then answer
-    each batch of windows with (True, forecasts) or (False, the runtime's error) until the pipe closes."""
+    each batch of windows with (True, forecasts) or (False, the runtime's error) until the socket closes."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     try:
@@ -85,7 +85,7 @@ def serve_windows(opening: dict, conn) -> None:
                 conn.send((True, backend.run(windows)))
             except Exception as error:  # the runtime's error types vary; the callers get inference_failed, as in the server
                 conn.send((False, f"{type(error).__name__}: {error}"))
-    except (EOFError, OSError):  # the server closed the pipe, or is gone
+    except (EOFError, OSError):  # the server closed the socket, or is gone
         return
 
 
@@ -144,7 +144,7 @@ class ProbationProcess:
             return None
 
     def close(self) -> None:
-        """Close the pipe, which ends the child; kill it if it has not exited within STOP_S."""
+        """Close the socket, which ends the child; kill it if it has not exited within STOP_S."""
         self.conn.close()
         if self.exit_code() is None:
             self.process.kill()

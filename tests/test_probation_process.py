@@ -102,7 +102,7 @@ def test_newcomers_windows_run_in_the_probation_process_under_sched_idle_while_e
             np.testing.assert_allclose(isolated, model.session.run(None, {model.input_name: newcomer_window})[0], atol=1e-4)
 
         asyncio.run(main())
-    assert child.process.returncode == 0  # it ended when the engine closed its pipe
+    assert child.process.returncode == 0  # it ended when the engine closed its socket
     assert process_up(metrics) == 0
 
 
