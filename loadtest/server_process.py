@@ -37,13 +37,20 @@ def process_tree(pid: int) -> list[int]:
     return tree
 
 
-def running(pid: int) -> bool:
-    """Has the process not exited? (A zombie, exited and not yet reaped by its parent, has.)"""
+def stat_fields(pid: int) -> list[str] | None:
+    """/proc/PID/stat after the ")" that ends the command name (field 3, the state, is index 0); None
+    once the process is gone."""
     try:
         with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+            return f.read().rsplit(")", 1)[1].split()
     except FileNotFoundError:
-        return False
+        return None
+
+
+def running(pid: int) -> bool:
+    """Has the process not exited? (A zombie, exited and not yet reaped by its parent, has.)"""
+    fields = stat_fields(pid)
+    return fields is not None and fields[0] != "Z"
 
 
 def cpu_seconds(pid: int) -> float:
@@ -51,17 +58,12 @@ def cpu_seconds(pid: int) -> float:
     reaped children's times and the live ones' (process_tree), so that a server is charged for the
     processes it runs (its probation processes) too."""
 
-    def own_and_reaped(pid: int) -> tuple[int, int]:
-        try:
-            with open(f"/proc/{pid}/stat") as f:
-                fields = f.read().rsplit(")", 1)[1].split()
-        except FileNotFoundError:  # exited meanwhile: its time is in its parent's reaped children's
-            return 0, 0
-        # After the ")" that ends the command name: field 14 (utime) is index 11, then stime, cutime, cstime.
-        return int(fields[11]) + int(fields[12]), int(fields[13]) + int(fields[14])
-
-    ticks = [own_and_reaped(p) for p in process_tree(pid)]
-    return sum(own + reaped for own, reaped in ticks) / CLOCK_TICKS
+    ticks = 0
+    for member in process_tree(pid):
+        fields = stat_fields(member)
+        if fields is not None:  # one that exited meanwhile is in its parent's reaped children's time
+            ticks += sum(int(v) for v in fields[11:15])  # field 14 (utime) is index 11, then stime, cutime, cstime
+    return ticks / CLOCK_TICKS
 
 
 def machine_cpu_ticks() -> tuple[int, int] | None:
