@@ -3,15 +3,17 @@
 Each stream delivers timestamped samples (seconds on one shared clock: LSL time after
 `time_correction` in the bridge, seq / rate_hz inside the service). The output is one frame per
 tick of the model's clock: tick k is at time k / rate_hz, so a frame's seq is its tick and its time
-is seq / rate_hz. Each stream fills its own columns of a frame:
+is seq / rate_hz. Each stream fills its own columns of a frame: each channel at a tick is its stream's newest sample at or before the tick (sample-and-hold). That
+is the causal rule every part of kneecast follows: no value of a frame depends on a sample later than
+the frame, online or offline (`sample_and_hold` is the one implementation the recording loaders use
+too). Interpolating a slow stream linearly would pull each frame toward the *next* sample: up to one
+period of the future, which a live stream does not have.
 
-- `linear` streams: the value at the tick by linear interpolation between the samples around it
-  (exactly `np.interp` of the whole recording, computed as the samples come in);
-- `hold` streams: the newest sample at or before the tick (sample-and-hold); they never delay a frame.
-
-Lookahead, bounded and stated: a tick is emitted as soon as every linear stream has a sample at or
-after it, and at the latest once the newest data of any stream is `max_wait_s` past it (default: the
-slowest stream's period). A stream that has not caught up by then is held at its newest value.
+Release, with no lookahead: a stream covers the ticks before its newest sample's time plus one period
+(its next sample is not due before then), so a tick is emitted as soon as every stream covers it; an
+on-time stream never delays a frame. A stream that is late is waited for at most `max_wait_s` past the
+newest data of any stream (default: the slowest stream's period), then held at its newest value: that
+wait costs latency, never causality.
 
 Dropouts, late and out-of-order data (each reported as an `AlignmentEvent`):
 - a stream that falls silent is held; when it resumes, one `held` event gives the ticks held;
@@ -35,14 +37,14 @@ import numpy as np
 
 TICK_EPS = 1e-9  # ticks within this many ticks of a sample time count as at it (float rounding of k / rate)
 SAME_INSTANT_S = 1e-12  # a sample this close to a tick is at it (k / rate and a sample's time round differently)
+DUE_EPS = 1e-6  # ticks this close below a stream's next due sample count as at it (rounding of newest + period)
 
 
 @dataclass(frozen=True)
 class StreamSpec:
     name: str
-    rate_hz: float  # nominal rate: sets the default lookahead and, for `hold`, when a stream counts as silent
+    rate_hz: float  # nominal rate: when its next sample is due, and the default wait for a late stream
     n_channels: int
-    method: Literal["linear", "hold"] = "linear"
 
     @property
     def period_s(self) -> float:
@@ -64,26 +66,23 @@ class Aligned:
     events: list[AlignmentEvent] = field(default_factory=list)
 
 
-def interpolate(ticks_s: np.ndarray, times: np.ndarray, values: np.ndarray, method: str) -> np.ndarray:
-    """Values [n, c] of one stream at `ticks_s`: linear interpolation (np.interp's, all channels at once),
-    or the newest sample at or before."""
-    after = times.searchsorted(ticks_s + SAME_INSTANT_S, side="right")  # the first sample later than each tick
-    before = np.maximum(after - 1, 0)
-    if method == "hold":
-        return values[before]
-    after = np.minimum(after, len(times) - 1)
-    start = times[before]
-    span = times[after] - start  # 0 before the first and after the last sample: those ends hold, as in np.interp
-    weight = (ticks_s - start) / np.where(span > 0, span, np.inf)
-    return values[before] + weight[:, None] * (values[after] - values[before])
+def sample_and_hold(ticks_s: np.ndarray, times: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """Values [n, ...] of one stream at `ticks_s`: at each tick the newest sample at or before it.
+
+    A tick before the stream's first sample has no causal value: ValueError (callers start their clock
+    at the latest first sample of all streams)."""
+    ticks_s, times = np.asarray(ticks_s, np.float64), np.asarray(times, np.float64)
+    newest = times.searchsorted(ticks_s + SAME_INSTANT_S, side="right") - 1
+    if len(newest) and newest[0] < 0:
+        raise ValueError(f"tick at {ticks_s[0]:.6f} s precedes the stream's first sample at {times[0]:.6f} s")
+    return np.asarray(values)[newest]
 
 
 def align_offline(streams: list[tuple[np.ndarray, np.ndarray]], specs: list[StreamSpec], rate_hz: float,
                   first_seq: int, n: int) -> np.ndarray:
-    """The offline reference: every stream's whole recording interpolated onto ticks first_seq.. (float32)."""
+    """The offline reference: every stream's whole recording held onto ticks first_seq.. (float32)."""
     ticks_s = np.arange(first_seq, first_seq + n) / rate_hz
-    columns = [interpolate(ticks_s, np.asarray(t, float), np.asarray(v, float).reshape(len(t), -1), spec.method)
-               for (t, v), spec in zip(streams, specs)]
+    columns = [sample_and_hold(ticks_s, t, np.asarray(v, float).reshape(len(t), -1)) for t, v in streams]
     return np.concatenate(columns, axis=1).astype(np.float32)
 
 
@@ -155,9 +154,8 @@ class Aligner:
         if self.next_tick is None:
             start = max(float(b.times[0]) for b in self.buffers)
             self.next_tick = math.ceil(start * self.rate_hz - TICK_EPS)
-        gating = [b.newest for b, s in zip(self.buffers, self.specs) if s.method == "linear"]
-        limit = min(max(newest, now - self.max_wait_s) for newest in gating) if gating else now
-        last_tick = math.floor(limit * self.rate_hz + TICK_EPS)
+        waited = math.floor((now - self.max_wait_s) * self.rate_hz + TICK_EPS)
+        last_tick = min(max(self._covered_until(b, s), waited) for b, s in zip(self.buffers, self.specs))
         if last_tick < self.next_tick:  # nothing new is ready (hold runs are updated when frames go out)
             return empty
         events = self._update_holds(last_tick)
@@ -176,16 +174,15 @@ class Aligner:
         aligned.events = events
         return aligned
 
-    def _stale_from(self, buffer: _Buffer, spec: StreamSpec) -> int:
-        """The first tick the stream's data does not reach (a hold stream reaches one period past its newest)."""
-        reach = buffer.newest + (spec.period_s if spec.method == "hold" else 0.0)
-        return math.floor(reach * self.rate_hz + TICK_EPS) + 1
+    def _covered_until(self, buffer: _Buffer, spec: StreamSpec) -> int:
+        """The last tick before the stream's next sample is due (its newest sample's time plus one period)."""
+        return math.ceil((buffer.newest + spec.period_s) * self.rate_hz - DUE_EPS) - 1
 
     def _update_holds(self, last_tick: int) -> list[AlignmentEvent]:
         """End the hold runs the data has caught up with (one `held` event each); start those that begin by last_tick."""
         events = []
         for buffer, spec in zip(self.buffers, self.specs):
-            stale = max(self._stale_from(buffer, spec), self.next_tick)
+            stale = max(self._covered_until(buffer, spec) + 1, self.next_tick)
             if buffer.hold_start is not None and stale > self.next_tick:  # the stream covers the next tick again
                 events.append(AlignmentEvent(spec.name, "held", buffer.hold_start, self.next_tick - buffer.hold_start))
                 buffer.hold_start = None
@@ -195,7 +192,7 @@ class Aligner:
 
     def _frames(self, first: int, last: int) -> np.ndarray:
         ticks_s = np.arange(first, last + 1) / self.rate_hz
-        columns = [interpolate(ticks_s, b.times, b.values, s.method) for b, s in zip(self.buffers, self.specs)]
+        columns = [sample_and_hold(ticks_s, b.times, b.values) for b in self.buffers]
         return np.concatenate(columns, axis=1).astype(np.float32)
 
     def _prune(self) -> None:

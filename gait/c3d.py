@@ -7,9 +7,11 @@ whose EMG channels are all connected, named `<file stem>_<side>`.
 
 Clock. The model's clock is the EMG clock (the schema's rate, 1 kHz): the service streams one frame
 rate, and EMG is the fast signal. Points (100 Hz) start at the same time as the analogs in these files,
-so point frame i is at i / point_rate and analog sample j at j / analog_rate; the knee is linearly
-interpolated onto the analog times, and the analog samples after the last point frame are dropped
-(no extrapolation).
+so point frame i is at i / point_rate and analog sample j at j / analog_rate. The points are put onto
+the analog clock causally, by sample-and-hold (`gait.alignment.sample_and_hold`): at analog sample j
+the newest point frame at or before it, as a live stream has it. Linear interpolation would pull each
+of the 9 samples between two 100 Hz frames toward the next frame, up to 9 ms of the future. The
+analog samples after the last point frame are dropped.
 
 Disconnected channels are detected from the data: a raw EMG channel whose standard deviation is
 below `CONNECTED_STD_MV` (5 mV; unconnected inputs read ~0.5 mV of noise, connected ones 8-300 mV)
@@ -30,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from kneecast.gait.alignment import sample_and_hold
 from kneecast.gait.recording import Trial
 from kneecast.gait.schema import ChannelSchema
 
@@ -105,7 +108,7 @@ def read_c3d(path: Path, schema: ChannelSchema) -> tuple[list[Trial], list[Skipp
                 raise ValueError(f"{path}: channel {name!r} needs {kind} {label!r}, not in the file's {kind} labels {labels}")
             i = labels.index(label)
             if kind == "point":
-                columns.append(np.interp(frame_times, point_times, points[i]))
+                columns.append(sample_and_hold(frame_times, point_times, points[i]))
                 continue
             unit = analog_units[i]
             if unit not in _ANALOG_SCALE:

@@ -3,7 +3,8 @@
 Each sensor file is one table whose first column `Header` is absolute time in seconds. The published
 `.mat` files hold a MATLAB *table* named `data` (read with the `mat-io` package, which scipy cannot do);
 the `.csv` form is what MATLAB's `writetable` makes of them (and what `kneecast synth` writes). The IMU
-(200 Hz) is linearly interpolated onto the 1 kHz EMG/goniometer Header clock, as the paper does, and
+(200 Hz) is put onto the 1 kHz EMG/goniometer Header clock by sample-and-hold (the newest IMU sample at
+or before each frame; the paper interpolated linearly, which looks up to 5 ms ahead), and
 every trial is cropped to the span all its sensors cover.
 
 The knee sign is stated, never guessed: `knee_flexion="positive"` (default; what `kneecast synth`
@@ -23,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from kneecast.gait.alignment import sample_and_hold
 from kneecast.gait.recording import Trial
 from kneecast.gait.schema import KNEE_FLEXION_POSITIVE, ChannelSchema, paper_schema
 
@@ -90,8 +92,8 @@ def align_streams(streams: dict, schema: ChannelSchema, where: str = "trial", so
     """Put sensor streams on the schema clock: float32 [T, C] in schema order.
 
     `streams` maps sensor group -> (header [n], values [n, c], column names). The clock is the Header
-    of the first group sampled at the schema rate (EMG/GON for Camargo); other streams are linearly
-    interpolated onto it, and the result is cropped to the time span every stream covers. `sources`
+    of the first group sampled at the schema rate (EMG/GON for Camargo); other streams are held onto it
+    (`sample_and_hold`: causal), and the result is cropped to the time span every stream covers. `sources`
     (group -> file name) makes errors name the file.
     """
     sources = sources or {}
@@ -125,7 +127,7 @@ def align_streams(streams: dict, schema: ChannelSchema, where: str = "trial", so
             raise ValueError(f"{sources.get(channel.group, f'{where} [{channel.group}]')}: missing column "
                              f"{channel.name!r} (has {names})")
         column = values[:, lowered.index(channel.name.lower())]
-        out[:, k] = column[first:last] if channel.group == clock_group else np.interp(clock, header, column)
+        out[:, k] = column[first:last] if channel.group == clock_group else sample_and_hold(clock, header, column)
     return out
 
 

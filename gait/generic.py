@@ -5,6 +5,12 @@ where the time comes from (a time column, or a known rate) and states the knee's
 `knee_flexion` has no default, because goniometer conventions differ between sources and a wrong guess
 silently inverts the target. Incomplete rows at the end of a file (loggers often pad with them) are
 dropped and counted; an incomplete row anywhere else is an error.
+
+Causal by construction: every column reaches the schema's clock by sample-and-hold (the newest row at
+or before each frame; `gait.alignment.sample_and_hold`). A channel the logger stored up-sampled (UCI's
+knee: 50 Hz "extrapolated" to 1 kHz, each row between two true samples pulled toward the next one) is
+named in `original_rates_hz`: only its true samples, rows 0, k, 2k, ... with k = file rate / true rate,
+are read, then held, so no frame depends on a later sample.
 """
 
 from __future__ import annotations
@@ -16,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from kneecast.gait.alignment import sample_and_hold
 from kneecast.gait.camargo import check_stream
 from kneecast.gait.recording import Trial
 from kneecast.gait.schema import ChannelSchema
@@ -35,6 +42,7 @@ class TextFormat:
     time_column: str | None = None  # a column of times, or...
     sample_rate_hz: float | None = None  # ...a known constant rate
     time_scale_s: float = 1.0  # seconds per unit of the time column (0.001 for ms)
+    original_rates_hz: dict[str, float] = field(default_factory=dict)  # channel -> its true rate, if stored up-sampled
     description: str = field(default="", compare=False)
 
     def __post_init__(self) -> None:
@@ -42,6 +50,12 @@ class TextFormat:
             raise ValueError(f"knee_flexion must be 'positive' or 'negative', got {self.knee_flexion!r}")
         if (self.time_column is None) == (self.sample_rate_hz is None):
             raise ValueError("give exactly one of time_column or sample_rate_hz")
+        if self.original_rates_hz and self.sample_rate_hz is None:
+            raise ValueError("original_rates_hz needs the file's sample_rate_hz (its true samples are every k-th row)")
+        for name, rate in self.original_rates_hz.items():
+            step = self.sample_rate_hz / rate if rate > 0 else 0
+            if rate <= 0 or abs(step - round(step)) > 1e-9 or round(step) < 1:
+                raise ValueError(f"original_rates_hz[{name!r}] = {rate}: must divide the file's rate {self.sample_rate_hz} Hz")
 
     @classmethod
     def load(cls, name_or_path: str | Path, **overrides) -> "TextFormat":
@@ -65,7 +79,7 @@ class TextFormat:
         if Path(data.get("schema", "")).suffix and not Path(data["schema"]).is_absolute():
             data["schema"] = str(path.parent / data["schema"])
         data |= overrides
-        missing = sorted(f.name for f in fields(cls) if f.name not in data and f.default is MISSING)
+        missing = sorted(f.name for f in fields(cls) if f.name not in data and f.default is MISSING and f.default_factory is MISSING)
         if missing:
             raise ValueError(f"{path}: format lacks the required keys {missing}")
         try:
@@ -122,15 +136,22 @@ def load_text(path: str | Path, fmt: TextFormat | str | Path, subject: str | Non
     missing = [c for c in schema.names if c not in fmt.channels]
     if missing:
         raise ValueError(f"format for {path}: schema {schema.name!r} channels {missing} are not mapped to columns")
+    unknown = sorted(set(fmt.original_rates_hz) - set(schema.names))
+    if unknown:
+        raise ValueError(f"format for {path}: original_rates_hz names {unknown}, not channels of schema {schema.name!r}")
     values = table[:, [column(fmt.channels[c]) for c in schema.names]]
     if fmt.time_column is not None:
         t = table[:, column(fmt.time_column)] * fmt.time_scale_s
     else:
         t = np.arange(len(table)) / fmt.sample_rate_hz
     check_stream(t, values, schema.names, str(path), time_name=repr(fmt.time_column or "time"))
-    if fmt.sample_rate_hz != schema.sample_rate_hz:  # resample onto the schema clock
-        clock = t[0] + np.arange(int((t[-1] - t[0]) * schema.sample_rate_hz) + 1) / schema.sample_rate_hz
-        values = np.stack([np.interp(clock, t, v) for v in values.T], 1)
+    if fmt.sample_rate_hz != schema.sample_rate_hz or fmt.original_rates_hz:  # onto the schema clock, causally
+        clock = t[0] + np.arange(int((t[-1] - t[0]) * schema.sample_rate_hz + 1e-6) + 1) / schema.sample_rate_hz
+        columns = []
+        for k, name in enumerate(schema.names):
+            step = round(fmt.sample_rate_hz / fmt.original_rates_hz[name]) if name in fmt.original_rates_hz else 1
+            columns.append(sample_and_hold(clock, t[::step], values[::step, k]))
+        values = np.stack(columns, 1)
     data = values.astype(np.float32)
     if fmt.knee_flexion != schema.knee_flexion:
         data[:, schema.target_index] *= -1.0

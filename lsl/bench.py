@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from kneecast.gait.alignment import Aligner, AlignmentEvent, StreamSpec, align_offline
+from kneecast.gait.alignment import Aligner, AlignmentEvent, StreamSpec, align_offline, sample_and_hold
 
 from .bridge import FORECAST_TYPE, Bridge, BridgeStats
 from .replay import Publisher, Recording, load_published
@@ -33,7 +33,8 @@ REPO_MODELS = Path(__file__).resolve().parent.parent / "models"
 def simulate_drift(minutes: float = 10.0, drift: float = 100e-6, update_s: float = 2.0, chunk_s: float = 0.02) -> dict:
     """EMG at 1 kHz on the local clock and an IMU at 200 Hz whose clock runs `drift` fast, its timestamps
     mapped back by an LSL-style time_correction re-measured every update_s (so they step back by
-    drift x update_s at each update). Returns the aligner's events, frames and worst error on two sines."""
+    drift x update_s at each update). Returns the aligner's events, frames, and on two sines the worst
+    error against an ideal clock's sample-and-hold and the share of frames that picked another sample."""
     rate, imu_rate = 1000.0, 200.0
     signal = lambda t: np.stack([np.sin(2 * np.pi * 1.1 * t), np.cos(2 * np.pi * 0.7 * t)], axis=1)  # noqa: E731
     emg_true = np.arange(0.0, minutes * 60, 1 / rate) + 0.5
@@ -43,7 +44,7 @@ def simulate_drift(minutes: float = 10.0, drift: float = 100e-6, update_s: float
     edges = np.arange(0.0, minutes * 60 + 1, chunk_s)
     emg_cut, imu_cut = np.searchsorted(emg_true, edges), np.searchsorted(imu_true, edges)
     emg_v, imu_v = signal(emg_true), signal(imu_true)
-    events, frames, worst, contiguous, expected = [], 0, 0.0, True, None
+    events, frames, worst, moved, contiguous, expected = [], 0, 0.0, 0, True, None
     for k in range(len(edges) - 1):
         events += aligner.push(0, emg_true[emg_cut[k] : emg_cut[k + 1]], emg_v[emg_cut[k] : emg_cut[k + 1]])
         events += aligner.push(1, imu_corrected[imu_cut[k] : imu_cut[k + 1]], imu_v[imu_cut[k] : imu_cut[k + 1]])
@@ -53,12 +54,14 @@ def simulate_drift(minutes: float = 10.0, drift: float = 100e-6, update_s: float
             continue
         contiguous &= expected is None or out.first_seq == expected
         expected = out.first_seq + len(out.frames)
-        truth = signal((out.first_seq + np.arange(len(out.frames))) / rate)
-        worst = max(worst, float(np.abs(out.frames[:, 2:] - truth).max()))
+        ticks = (out.first_seq + np.arange(len(out.frames))) / rate
+        ideal = sample_and_hold(ticks, imu_true, imu_v).astype(np.float32)
+        error = np.abs(out.frames[:, 2:] - ideal).max(axis=1)
+        worst, moved = max(worst, float(error.max())), moved + int((error > 0).sum())
         frames += len(out.frames)
     return {"minutes": minutes, "drift_ppm": drift * 1e6, "apart_ms": float((imu_true[-1] * drift) * 1e3),
             "events": events, "frames": frames, "expected_frames": int(minutes * 60 * rate), "contiguous": bool(contiguous),
-            "worst_error": worst}  # fmt: skip
+            "worst_error": worst, "frames_on_another_sample": moved}  # fmt: skip
 
 
 def drift_figures(minutes: float) -> dict:

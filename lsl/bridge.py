@@ -80,7 +80,7 @@ def resolve(mapping: Mapping, where: str, timeout_s: float = 5.0) -> list[Input]
         inlet = pylsl.StreamInlet(info, max_buflen=10, recover=True)
         inlet.open_stream(timeout_s)
         name = info.name() if info.name() not in [entry.spec.name for entry in inputs] else f"{info.name()}#{i}"
-        spec = StreamSpec(name, rate, len(stream.channels), stream.interpolation)
+        spec = StreamSpec(name, rate, len(stream.channels))
         inputs.append(Input(spec, inlet, np.array([c.index for c in stream.channels]), np.array([c.gain for c in stream.channels])))
     return inputs
 

@@ -1,7 +1,7 @@
 """The bridge's mapping file (docs/lsl.md "Mapping file"): which LSL streams feed which model channels.
 
     {"model": "focalgatednet",
-     "streams": [{"name": "Trigno EMG", "type": "EMG", "interpolation": "linear",
+     "streams": [{"name": "Trigno EMG", "type": "EMG",
                   "channels": [{"index": 0, "channel": "gastrocmed", "scale": 1000.0}, ...]},
                  {"type": "Goniometer", "source_id": "gon-42",
                   "channels": [{"index": 2, "channel": "knee_sagittal", "knee_sign": -1}]}]}
@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 
 class MappingError(ValueError):
@@ -48,9 +48,18 @@ class StreamMap(BaseModel):
     name: str | None = None
     type: str | None = None
     source_id: str | None = None
-    interpolation: Literal["linear", "hold"] = "linear"
+    interpolation: Literal["hold"] = Field("hold", description="always sample-and-hold: a frame never depends on a "
+                                           "later sample (docs/lsl.md, Alignment); kept so old files get a clear error")
     rate_hz: float | None = Field(None, gt=0, description="needed only for streams whose nominal rate is 0 (irregular)")
     channels: list[ChannelMap] = Field(min_length=1)
+
+    @field_validator("interpolation", mode="before")
+    @classmethod
+    def _causal(cls, value):
+        if value != "hold":
+            raise ValueError(f"{value!r}: only 'hold' (sample-and-hold) is supported; 'linear' interpolation would make "
+                             "each frame depend on the stream's next sample, a look-ahead a live forecast does not have")
+        return value
 
     @model_validator(mode="after")
     def _selects_a_stream(self) -> "StreamMap":

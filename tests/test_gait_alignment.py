@@ -18,10 +18,9 @@ def raw_streams(seconds: float = 4.0):
     return [(times - origin, values) for times, values in (raw.streams[sensor] for sensor in ("emg", "imu", "gon"))]
 
 
-def specs_of(streams, methods=("linear", "linear", "linear")):
+def specs_of(streams):
     rates = (RATE, IMU_FS, RATE)
-    return [StreamSpec(name, rate, values.shape[1], method)
-            for name, rate, (_, values), method in zip(("emg", "imu", "gon"), rates, streams, methods)]
+    return [StreamSpec(name, rate, values.shape[1]) for name, rate, (_, values) in zip(("emg", "imu", "gon"), rates, streams)]
 
 
 def run_online(aligner: Aligner, streams, chunk_s: float, until_s: float | None = None, order=None):
@@ -46,18 +45,32 @@ def run_online(aligner: Aligner, streams, chunk_s: float, until_s: float | None 
 
 
 @pytest.mark.parametrize("chunk_s", [0.001, 0.013, 0.05])
-def test_online_alignment_of_in_order_streams_matches_offline_interpolation(chunk_s):
+def test_online_alignment_of_in_order_streams_matches_offline_sample_and_hold(chunk_s):
     streams = raw_streams()
     specs = specs_of(streams)
     first, online, events = run_online(Aligner(specs, RATE), streams, chunk_s)
     assert events == []
     assert first == int(np.ceil(max(t[0] for t, _ in streams) * RATE - 1e-9))
     offline = align_offline(streams, specs, RATE, first, len(online))
-    assert np.abs(online - offline).max() <= 1e-3 * np.abs(offline).max(axis=0).clip(1.0).min()
-    assert np.abs(online - offline).max() < 1e-5  # in fact float32 rounding only
-    # every tick the slowest stream covers is out, and no more
-    last_imu = streams[1][0][-1]
-    assert first + len(online) - 1 == int(np.floor(min(last_imu, streams[0][0][-1]) * RATE + 1e-9))
+    assert np.array_equal(online, offline)  # the same samples picked: bit-identical
+    # every tick before a stream's next sample is due is out, and no more
+    due = min(times[-1] + 1 / rate for (times, _), rate in zip(streams, (RATE, IMU_FS, RATE)))
+    assert first + len(online) - 1 == int(np.ceil(due * RATE - 1e-6)) - 1
+
+
+def test_no_frame_depends_on_a_later_sample():
+    """A step injected into every stream from time t on changes no frame before t, online or offline."""
+    streams = raw_streams(1.0)
+    specs = specs_of(streams)
+    step_s = 0.5123
+    stepped = [(times, values + 50.0 * (times >= step_s)[:, None]) for times, values in streams]
+    first, before, _ = run_online(Aligner(specs, RATE), streams, 0.013)
+    _, after, _ = run_online(Aligner(specs, RATE), stepped, 0.013)
+    ticks = (first + np.arange(len(before))) / RATE
+    assert np.array_equal(before[ticks < step_s], after[ticks < step_s])
+    assert not np.array_equal(before[ticks >= step_s], after[ticks >= step_s])
+    offline = align_offline(stepped, specs, RATE, first, len(before))
+    assert np.array_equal(offline[ticks < step_s], before[ticks < step_s])
 
 
 def test_shuffled_chunks_still_ahead_of_the_output_are_sorted_in():
@@ -66,10 +79,10 @@ def test_shuffled_chunks_still_ahead_of_the_output_are_sorted_in():
     rng = np.random.default_rng(0)
     first, online, events = run_online(Aligner(specs, RATE), streams, 0.02, order=rng.permutation)
     assert events == []
-    np.testing.assert_allclose(online, align_offline(streams, specs, RATE, first, len(online)), atol=1e-5)
+    np.testing.assert_array_equal(online, align_offline(streams, specs, RATE, first, len(online)))
 
 
-def test_lookahead_never_exceeds_the_slowest_period():
+def test_a_late_stream_is_waited_for_at_most_the_slowest_period():
     streams = raw_streams(1.0)
     aligner = Aligner(specs_of(streams), RATE)
     assert aligner.max_wait_s == pytest.approx(1 / IMU_FS)
@@ -88,7 +101,7 @@ def test_lookahead_never_exceeds_the_slowest_period():
     aligner.push(2, *(a[800:] for a in gon))
     events = aligner.advance().events
     assert [(e.stream, e.action) for e in events] == [("imu", "held")]
-    assert events[0].seq == int(np.floor(imu[0][99] * RATE)) + 1
+    assert events[0].seq == int(np.ceil((imu[0][99] + 1 / IMU_FS) * RATE - 1e-6))  # the first tick its next sample was due
 
 
 def pause(streams, index: int, from_s: float, seconds: float):
@@ -108,14 +121,15 @@ def test_a_pause_of_50_to_500_ms_is_held_and_reported_once(pause_ms, stream):
     assert [(e.stream, e.action) for e in events] == [(specs[stream].name, "held")]
     held = events[0]
     period_ms, wait_ms = 1000 / specs[stream].rate_hz, 1000 / IMU_FS
-    # the ticks emitted before the stream was back: the pause less the lookahead (the rest is interpolated across it)
-    assert pause_ms - wait_ms - period_ms - 1 <= held.frames <= pause_ms + period_ms
+    # the ticks emitted before the stream was back: the pause less one period (its last sample covers that) and
+    # less the wait for a late stream
+    assert pause_ms - wait_ms - period_ms - 1 <= held.frames <= pause_ms
     columns = slice(sum(s.n_channels for s in specs[:stream]), sum(s.n_channels for s in specs[: stream + 1]))
     rows = online[held.seq - first : held.seq - first + held.frames, columns]
     assert np.all(rows == rows[0])  # sample-and-hold of the last value before the pause
     after = held.seq + held.frames + 10 - first
     reference = align_offline(streams, specs, RATE, first + after, len(online) - after)
-    np.testing.assert_allclose(online[after:], reference, atol=1e-5)  # back to interpolation right after
+    np.testing.assert_array_equal(online[after:], reference)  # back to the offline frames right after
 
 
 def test_a_pause_longer_than_max_hold_resets_and_resumes_at_the_stream_s_next_sample():
@@ -156,23 +170,26 @@ def test_late_samples_are_dropped_and_never_rewrite_emitted_frames():
         aligner.push(index, times[times >= t0 + 0.5], values[times >= t0 + 0.5])
     rest = aligner.advance()
     assert rest.first_seq == emitted + 1 and rest.events == []
-    np.testing.assert_allclose(rest.frames, align_offline(streams, specs, RATE, rest.first_seq, len(rest.frames)), atol=1e-5)
+    np.testing.assert_array_equal(rest.frames, align_offline(streams, specs, RATE, rest.first_seq, len(rest.frames)))
 
 
-def test_hold_streams_never_delay_a_frame_and_hold_their_newest_sample():
+def test_an_on_time_slow_stream_never_delays_a_frame():
+    """Lookahead 0: the 200 Hz IMU's newest sample covers the ticks until its next one is due, so the
+    frames go out as far as the 1 kHz streams reach, with the IMU's newest sample at or before each."""
     streams = raw_streams(1.0)
-    specs = specs_of(streams, methods=("linear", "hold", "linear"))
+    specs = specs_of(streams)
     aligner = Aligner(specs, RATE)
     emg, imu, gon = streams
     aligner.push(0, emg[0][:500], emg[1][:500])
     aligner.push(2, gon[0][:500], gon[1][:500])
-    aligner.push(1, imu[0][:60], imu[1][:60])  # the IMU 0.2 s behind the others
+    on_time = int(np.searchsorted(imu[0], emg[0][499], side="right"))  # every IMU sample at or before the EMG's newest
+    aligner.push(1, imu[0][:on_time], imu[1][:on_time])
     out = aligner.advance()
     assert out.events == []
-    assert out.first_seq + len(out.frames) - 1 == int(np.floor(emg[0][499] * RATE + 1e-9))  # nothing waits for it
+    assert out.first_seq + len(out.frames) - 1 == int(np.floor(emg[0][499] * RATE + 1e-9))  # nothing waits for the IMU
     imu_columns = slice(specs[0].n_channels, specs[0].n_channels + specs[1].n_channels)
     ticks = (out.first_seq + np.arange(len(out.frames))) / RATE
-    newest_before = np.searchsorted(imu[0][:60], ticks + 1e-12, side="right") - 1
+    newest_before = np.searchsorted(imu[0][:on_time], ticks + 1e-12, side="right") - 1
     np.testing.assert_allclose(out.frames[:, imu_columns], imu[1][newest_before].astype(np.float32), atol=1e-6)
 
 
@@ -185,5 +202,7 @@ def test_100_ppm_of_drift_over_10_minutes_causes_no_gap_and_no_reset():
     assert 55 < run["apart_ms"] < 65  # the two clocks are ~60 ms apart after 10 minutes
     assert run["events"] == []  # no hold, no reset, no dropped sample
     assert run["contiguous"] and run["frames"] >= run["expected_frames"] - 10
-    # error = slope x (correction error <= 0.2 ms) + linear interpolation of a 1.1 Hz sine sampled at 200 Hz
-    assert run["worst_error"] < 2e-3
+    # a corrected timestamp up to 0.2 ms off moves a sample across a tick at most where it lies within 0.2 ms of
+    # one: then the frame holds the neighbouring sample, off by one 200 Hz step of a 1.1 Hz sine (<= 0.035)
+    assert run["worst_error"] <= 2 * np.pi * 1.1 / IMU_FS + 1e-6
+    assert run["frames_on_another_sample"] <= 0.25 * run["frames"]

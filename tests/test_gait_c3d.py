@@ -48,7 +48,7 @@ def test_detection_agrees_with_the_channel_summary(scanned):
     assert all(s.side is None and "Static" in s.reason for s in skipped if s.path.name.startswith("Static_"))
 
 
-def test_trials_on_the_emg_clock_with_the_knee_interpolated(scanned):
+def test_trials_on_the_emg_clock_with_the_knee_held(scanned):
     import ezc3d
 
     trials, _ = scanned
@@ -62,7 +62,8 @@ def test_trials_on_the_emg_clock_with_the_knee_interpolated(scanned):
     knee_100hz = raw["data"]["points"][0, labels.index("RKneeAngles")]
     assert len(trial) == (len(knee_100hz) - 1) * 10 + 1  # up to the last knee sample, no extrapolation
     np.testing.assert_allclose(trial.target[::10], knee_100hz, atol=1e-4)  # point frames land on the samples
-    np.testing.assert_allclose(trial.target[5::10], (knee_100hz[:-1] + knee_100hz[1:]) / 2, atol=1e-4)  # linear
+    for k in range(1, 10):  # between two point frames, the newer one at or before: sample-and-hold, causal
+        np.testing.assert_allclose(trial.target[k::10], knee_100hz[:-1], atol=1e-4)
     assert 50 < trial.target.max() < 70 and trial.target.min() < 10  # flexion positive, a walking knee
     analog_labels = [s.strip() for s in raw["parameters"]["ANALOG"]["LABELS"]["value"]]
     rect_volts = raw["data"]["analogs"][0, analog_labels.index("R Rect"), : len(trial)]
@@ -89,3 +90,23 @@ def test_schema_channel_without_a_c3d_source_is_named():
     schema = ChannelSchema.load("uci4emg")
     with pytest.raises(ValueError, match=r"channel\(s\) \['bicepsfemoris', 'vastusmedialis', 'semitendinosus'\] have no C3D source"):
         load_c3d([ZOO / "Turn_HC002D25.c3d"], schema)
+
+
+def test_a_knee_step_from_a_point_frame_on_moves_no_earlier_frame(tmp_path):
+    """Raise the knee by 20 deg from point frame 200 on, write the file, read it again: every model-clock
+    frame before 200 x 10 is unchanged (an interpolated knee moved the 9 frames before it by up to 18 deg)."""
+    import ezc3d
+
+    source = ZOO / "Straight_HC003B08.c3d"
+    c3d = ezc3d.c3d(str(source))
+    labels = [s.strip() for s in c3d["parameters"]["POINT"]["LABELS"]["value"]]
+    points = c3d["data"]["points"]
+    points[0, labels.index("RKneeAngles"), 200:] += 20.0
+    c3d["data"]["points"] = points
+    stepped = tmp_path / source.name
+    c3d.write(str(stepped))
+    schema = ChannelSchema.load("biomechzoo4emg")
+    before, after = (next(t for t in scan_c3d([p], schema)[0] if t.notes["side"] == "R") for p in (source, stepped))
+    frame = 200 * 10  # point frame 200 on the 1 kHz analog clock
+    np.testing.assert_array_equal(before.target[:frame], after.target[:frame])
+    np.testing.assert_allclose(after.target[frame:] - before.target[frame:], 20.0, atol=1e-3)

@@ -41,7 +41,7 @@ def _write(root, tables, trial="levelground_ccw_normal_01_01", subject="AB06", m
     return root / subject / "10_09_18" / mode
 
 
-def test_imu_interpolation_is_exact_on_a_linear_signal_and_trial_is_cropped(tmp_path):
+def test_the_imu_is_held_onto_the_emg_clock_and_the_trial_is_cropped(tmp_path):
     tables = _tables()
     _write(tmp_path, tables)
     (trial,) = load_camargo(tmp_path)
@@ -49,11 +49,28 @@ def test_imu_interpolation_is_exact_on_a_linear_signal_and_trial_is_cropped(tmp_
     imu_t = tables["imu"]["Header"].to_numpy()
     clock = t[(t >= imu_t[0]) & (t <= imu_t[-1])]  # cropped to the span every sensor covers
     assert trial.data.shape == (len(clock), 40)
+    newest = np.searchsorted(imu_t, clock + 1e-9, side="right") - 1  # the newest IMU sample at or before each frame
     for i, name in enumerate(COLUMNS["imu"]):
-        np.testing.assert_allclose(trial.channel(name), (i + 1) * (clock - T0) - i, atol=1e-5)
+        np.testing.assert_allclose(trial.channel(name), (i + 1) * (imu_t[newest] - T0) - i, atol=1e-5)
     start = np.searchsorted(t, clock[0])
     np.testing.assert_allclose(trial.channel("knee_sagittal"), tables["gon"]["knee_sagittal"][start:start + len(clock)], atol=1e-5)
     assert (trial.subject, trial.mode, trial.name) == ("AB06", "levelground", "levelground_ccw_normal_01_01")
+
+
+def test_an_imu_step_after_a_frame_moves_no_frame_at_or_before_it(tmp_path):
+    tables = _tables()
+    _write(tmp_path / "a", tables)
+    step_at = T0 + 0.4013  # between two IMU samples
+    stepped = {k: v.copy() for k, v in tables.items()}
+    later = stepped["imu"]["Header"] > step_at
+    stepped["imu"].loc[later, COLUMNS["imu"]] += 50.0
+    _write(tmp_path / "b", stepped)
+    (before,), (after,) = load_camargo(tmp_path / "a"), load_camargo(tmp_path / "b")
+    clock = tables["emg"]["Header"].to_numpy()
+    clock = clock[(clock >= tables["imu"]["Header"].iloc[0])][: len(before)]
+    at_or_before = clock <= step_at
+    np.testing.assert_array_equal(before.data[at_or_before], after.data[at_or_before])
+    assert not np.array_equal(before.data[~at_or_before], after.data[~at_or_before])
 
 
 def test_mat_table_round_trip_matches_csv(tmp_path):

@@ -32,6 +32,9 @@ def test_real_uci_recording_loads_with_channels_identified_and_ragged_rows_count
     assert trial.notes["dropped_rows"] == 20  # 19 knee-only rows and one empty row at the end
     assert "dropped 20 incomplete trailing rows" in caplog.text
     assert trial.target[0] == pytest.approx(57.6) and 0.0 < trial.target.min() and trial.target.max() < 90.0
+    # the knee is read at its true 50 Hz (every 20th row, the logger's up-sampling left out) and held
+    rows = np.loadtxt(UCI.read_text().splitlines()[7:7 + 5681], delimiter="\t")
+    np.testing.assert_allclose(trial.target, rows[(np.arange(5681) // 20) * 20, 4], atol=1e-5)
     emg = trial.data[:, :4]
     assert np.abs(emg.mean(0)).max() < 0.01 and (emg.std(0) > 1e-3).all()  # zero-mean raw EMG, all live
 
@@ -59,8 +62,36 @@ def test_user_format_with_time_column_resamples_and_flips_a_negative_knee(tmp_pa
     path, fmt = _user_files(tmp_path, rows + ["100;-25.0"])
     trial = load_text(path, fmt)
     assert trial.data.shape == (99, 2)  # 0..98 ms at 1 kHz
-    np.testing.assert_allclose(trial.target, 0.25 * np.arange(99), atol=1e-5)  # flexion now positive
+    np.testing.assert_allclose(trial.target, 0.5 * (np.arange(99) // 2), atol=1e-5)  # held; flexion now positive
     assert trial.notes["dropped_rows"] == 1
+
+
+@pytest.mark.skipif(not UCI.exists(), reason="real data ../shared/data/real/ not present")
+def test_a_knee_step_after_a_row_moves_no_frame_at_or_before_it(tmp_path):
+    lines = UCI.read_text().splitlines()
+    step_row = 1001  # data row; the knee's next true sample is row 1020
+    for i in range(7 + step_row, len(lines)):
+        fields = lines[i].split("\t")
+        if len(fields) >= 5 and fields[4].strip():
+            fields[4] = f"{float(fields[4]) + 20.0:.1f}"
+            lines[i] = "\t".join(fields)
+    stepped = tmp_path / UCI.name
+    stepped.write_text("\n".join(lines) + "\n")
+    before, after = load_uci_lowerlimb(UCI), load_uci_lowerlimb(stepped)
+    np.testing.assert_array_equal(before.data[:step_row], after.data[:step_row])
+    np.testing.assert_allclose(after.target[1020:] - before.target[1020:], 20.0, atol=1e-4)
+
+
+def test_a_step_in_a_slower_file_moves_no_frame_before_it(tmp_path):
+    """A 500 Hz file onto the 1 kHz clock: a step from row k on (k x 2 ms) leaves every frame before it alone."""
+    rows = [f"{2 * i};{-0.5 * i};{0.01 * (-1) ** i}" for i in range(50)]
+    path, fmt = _user_files(tmp_path, rows)
+    stepped_rows = [f"{2 * i};{-0.5 * i - 30.0 * (i >= 20)};{0.01 * (-1) ** i + (i >= 20)}" for i in range(50)]
+    (tmp_path / "b").mkdir()
+    stepped, _ = _user_files(tmp_path / "b", stepped_rows)
+    before, after = load_text(path, fmt), load_text(stepped, fmt)
+    np.testing.assert_array_equal(before.data[:40], after.data[:40])
+    assert (before.data[40:] != after.data[40:]).all()
 
 
 def test_ragged_row_inside_the_data_is_an_error_naming_the_line(tmp_path):

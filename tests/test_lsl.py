@@ -30,7 +30,7 @@ GOOD = {"model": "focalgatednet", "streams": [{"name": "emg", "channels": [{"ind
     (lambda m: m["streams"][0].pop("name"), "streams[0]", "at least one of name, type, source_id"),
     (lambda m: m["streams"][0]["channels"][0].update(knee_sign=2), "streams[0].channels[0].knee_sign", "1 or -1"),
     (lambda m: m["streams"][0]["channels"][0].update(scale=0), "streams[0].channels[0]", "non-zero"),
-    (lambda m: m["streams"][0].update(interpolation="cubic"), "streams[0].interpolation", "'linear' or 'hold'"),
+    (lambda m: m["streams"][0].update(interpolation="linear"), "streams[0].interpolation", "only 'hold'"),
     (lambda m: m["streams"][0].update(rate=1000), "streams[0].rate", "Extra inputs"),
     (lambda m: m["streams"].append({"type": "IMU", "channels": [{"index": 3, "channel": "gastrocmed"}]}), "top level", "['gastrocmed']"),
     (lambda m: m["streams"][0]["channels"].append({"index": 0, "channel": "soleus"}), "streams[0]", "indices [0]"),

@@ -136,7 +136,8 @@ def test_a_silent_sub_stream_is_held_then_reset_past_max_gap_frames(server, refe
             await start(ws, streams=streams, encoding="binary", max_wait_ms=10)
             return await send_rounds(ws, fast, slow, "binary", skip_slow=skip)
 
-    held = [m for m in asyncio.run(main(range(30, 31))) if m["type"] == "gap"]  # 10 ms without IMU samples
+    held = [m for m in asyncio.run(main(range(30, 32))) if m["type"] == "gap"]  # 20 ms without IMU samples: past its
+    # newest sample's period (5 ms) and the 10 ms wait, so some frames hold it
     assert [(g["stream"], g["action"]) for g in held] == [("imu", "held")]
     assert 0 < held[0]["frames"] <= MAX_GAP and held[0]["seq"] == held[0]["expected_seq"] + held[0]["frames"]
     reset = [m for m in asyncio.run(main(range(30, 36))) if m["type"] == "gap"]  # 60 ms: past max_gap_frames
@@ -202,4 +203,4 @@ def test_bad_sub_stream_input_gets_its_code_and_the_session_keeps_working(server
                      "wrong_channel_count", "unknown_stream", "wrong_channel_count", "unknown_stream"], refused
     assert "either `channels` or `streams`" in refused[0]["message"] and "['emg']" in refused[1]["message"]
     assert "rate_hz" in refused[3]["message"] and "'gyro'" in refused[4]["message"]
-    assert after["type"] == "prediction" and after["seq"] == 187, after  # the refused messages changed nothing
+    assert after["type"] == "prediction" and after["seq"] == 197, after  # the refused messages changed nothing
