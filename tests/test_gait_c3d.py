@@ -92,21 +92,48 @@ def test_schema_channel_without_a_c3d_source_is_named():
         load_c3d([ZOO / "Turn_HC002D25.c3d"], schema)
 
 
-def test_a_knee_step_from_a_point_frame_on_moves_no_earlier_frame(tmp_path):
-    """Raise the knee by 20 deg from point frame 200 on, write the file, read it again: every model-clock
-    frame before 200 x 10 is unchanged (an interpolated knee moved the 9 frames before it by up to 18 deg)."""
+def knee_step(source: Path, out: Path, from_frame: int, deg: float = 20.0) -> Path:
+    """A copy of a C3D file whose right knee angle is raised by `deg` from point frame `from_frame` on."""
     import ezc3d
 
-    source = ZOO / "Straight_HC003B08.c3d"
     c3d = ezc3d.c3d(str(source))
     labels = [s.strip() for s in c3d["parameters"]["POINT"]["LABELS"]["value"]]
     points = c3d["data"]["points"]
-    points[0, labels.index("RKneeAngles"), 200:] += 20.0
+    points[0, labels.index("RKneeAngles"), from_frame:] += deg
     c3d["data"]["points"] = points
-    stepped = tmp_path / source.name
-    c3d.write(str(stepped))
+    out.mkdir(parents=True, exist_ok=True)
+    c3d.write(str(out / source.name))
+    return out / source.name
+
+
+def test_a_knee_step_from_a_point_frame_on_moves_no_earlier_frame(tmp_path):
+    """Raise the knee by 20 deg from point frame 200 on, write the file, read it again: every model-clock
+    frame before 200 x 10 is unchanged (an interpolated knee moved the 9 frames before it by up to 18 deg)."""
+    source = ZOO / "Straight_HC003B08.c3d"
+    stepped = knee_step(source, tmp_path, 200)
     schema = ChannelSchema.load("biomechzoo4emg")
     before, after = (next(t for t in scan_c3d([p], schema)[0] if t.notes["side"] == "R") for p in (source, stepped))
     frame = 200 * 10  # point frame 200 on the 1 kHz analog clock
     np.testing.assert_array_equal(before.target[:frame], after.target[:frame])
     np.testing.assert_allclose(after.target[frame:] - before.target[frame:], 20.0, atol=1e-3)
+
+
+def test_data_align_writes_what_the_model_sees_and_no_row_before_a_step_moves(tmp_path):
+    """`kneecast data align`: one CSV per trial, time_s + the schema's channels; a knee step from point
+    frame 150 on leaves every row before 1.5 s as it was."""
+    import subprocess
+    import sys
+
+    source = ZOO / "Straight_HC003B08.c3d"
+    stepped = knee_step(source, tmp_path / "stepped", 150)
+    for name, path in (("a", source), ("b", stepped)):
+        result = subprocess.run([sys.executable, "-m", "kneecast", "data", "align", str(path), "--out", str(tmp_path / name)],
+                                capture_output=True, text=True, timeout=300)
+        assert result.returncode == 0, result.stderr
+    before = np.loadtxt(tmp_path / "a" / "Straight_HC003B08_R.csv", delimiter=",", skiprows=1)
+    after = np.loadtxt(tmp_path / "b" / "Straight_HC003B08_R.csv", delimiter=",", skiprows=1)
+    header = (tmp_path / "a" / "Straight_HC003B08_R.csv").read_text().splitlines()[0].split(",")
+    assert header == ["time_s", *SCHEMA.names]
+    np.testing.assert_allclose(before[:3, 0], [0.0, 0.001, 0.002])
+    changed = np.flatnonzero((before != after).any(axis=1))
+    assert changed[0] == 1500 and before[changed[0], 0] == pytest.approx(1.5)

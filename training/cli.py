@@ -1,4 +1,4 @@
-"""`kneecast train` and `kneecast experiment`. Heavy imports happen inside the handlers.
+"""`kneecast train`, `kneecast experiment` and `kneecast data align`. Heavy imports happen inside the handlers.
 
 Their data, window and training flags are generated from the config dataclasses (training/config.py
 and gait.windows.WindowSpec), so a default is stated once, in the dataclass.
@@ -7,7 +7,7 @@ and gait.windows.WindowSpec), so a default is stated once, in the dataclass.
 from __future__ import annotations
 
 # The pyproject extra each subcommand needs (kneecast/cli.py hides a command whose extra is missing).
-EXTRAS = {"train": "train", "experiment": "train"}
+EXTRAS = {"train": "train", "experiment": "train", "data": "train"}
 
 WINDOW_HELP = {"seq_len": "input frames per window", "label_len": "decoder overlap: the last label_len input frames",
                "pred_len": "future target frames forecast (steps of the schema's clock)"}
@@ -48,6 +48,31 @@ def _experiment(args) -> int:
     return 0
 
 
+def _align(args) -> int:
+    """Write what the model sees: each trial on the model's clock, through the loaders training uses."""
+    from dataclasses import replace
+    from pathlib import Path
+
+    import numpy as np
+
+    from kneecast.training.config import DataConfig, given
+    from kneecast.training.data import load_trials
+
+    data = replace(DataConfig(), **given(args, DataConfig), data=tuple(args.recordings))
+    try:
+        trials = load_trials(data)
+    except ValueError as error:
+        raise SystemExit(f"kneecast data align: {error}") from None
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    for trial in trials:
+        path = out / f"{trial.name}.csv"
+        table = np.column_stack([np.arange(len(trial.data)) / trial.sample_rate_hz, trial.data])
+        np.savetxt(path, table, delimiter=",", fmt="%.9g", header=",".join(["time_s", *trial.schema.names]), comments="")
+        print(f"{path}: {len(trial.data)} frames at {trial.sample_rate_hz:g} Hz, subject {trial.subject}")
+    return 0
+
+
 def register(subparsers) -> None:
     from kneecast.gait.windows import WindowSpec
     from kneecast.training.config import DataConfig, ExperimentConfig, TrainConfig, add_flags
@@ -74,3 +99,18 @@ def register(subparsers) -> None:
     add_flags(experiment.add_argument_group("windows"), defaults.spec, skip=("stride",), helps=WINDOW_HELP)
     add_flags(experiment.add_argument_group("training"), defaults.train)
     experiment.set_defaults(handler=_experiment)
+
+    data = subparsers.add_parser("data", help="recordings as the model sees them",
+                                 description="Tools for recordings, through the same loaders as training, evaluation "
+                                             "and serving.")
+    commands = data.add_subparsers(dest="data_command", metavar="ACTION", required=True)
+    align = commands.add_parser("align", help="write each trial on the model's clock as CSV (time_s + schema channels)",
+                                description="Each trial, one CSV named after it: a time_s column and one column per "
+                                            "schema channel on the model's clock, causally aligned (every slower "
+                                            "channel held at its newest sample): exactly the frames training, "
+                                            "evaluation and serving use.")
+    align.add_argument("recordings", nargs="+", metavar="FILE|DIR", help="recording files or directories, as --data takes")
+    align.add_argument("--out", required=True, help="directory to write the CSV files into")
+    add_flags(align, DataConfig(), skip=("data", "subjects", "minutes", "data_seed", "protocol", "subject", "train_frac",
+                                         "val_frac", "train_stride", "eval_stride"))
+    align.set_defaults(handler=_align)
