@@ -111,18 +111,33 @@ def chronological_split(lengths: list[int], train: float = 0.8, val: float = 0.1
     return parts
 
 
-def leave_one_subject_out(subjects: list[str], held_out: str, lengths: list[int], val: float = 0.1) -> Split:
-    """Train on every other subject (the last `val` of each trial validates), test on `held_out`."""
-    if held_out not in subjects:
-        raise ValueError(f"subject {held_out!r} is not in the data ({sorted(set(subjects))})")
+def leave_one_subject_out(subjects: list[str], held_out: str | list[str], lengths: list[int], val: float = 0.1,
+                          val_subjects: list[str] = ()) -> Split:
+    """Test on the `held_out` people (one, or several), train on the others. Validation (early stopping,
+    model selection) uses the `val_subjects` people whole, who then never train; without them, the last
+    `val` of each training trial. Either way no validation window comes from a test person."""
+    held_out = [held_out] if isinstance(held_out, str) else list(held_out)
+    for role, people in (("held-out", held_out), ("validation", val_subjects)):
+        unknown = [p for p in people if p not in subjects]
+        if unknown:
+            raise ValueError(f"{role} subject(s) {unknown} not in the data ({sorted(set(subjects))})")
+    both = sorted(set(held_out) & set(val_subjects))
+    if both:
+        raise ValueError(f"subject(s) {both} are both test and validation people; a test person must stay untouched")
     parts = Split([], [], [])
     for trial, (subject, n) in enumerate(zip(subjects, lengths)):
-        if subject == held_out:
+        if subject in held_out:
             parts.test.append(Segment(trial, 0, n))
+        elif subject in val_subjects:
+            parts.val.append(Segment(trial, 0, n))
+        elif val_subjects:
+            parts.train.append(Segment(trial, 0, n))
         else:
             fit_end = int(n * (1 - val))
             parts.train.append(Segment(trial, 0, fit_end))
             parts.val.append(Segment(trial, fit_end, n))
+    if not parts.train:
+        raise ValueError("no subject is left to train on")
     return parts
 
 

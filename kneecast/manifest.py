@@ -110,7 +110,8 @@ class TrainingData(Record):
     source: str
     protocol: str | None = None
     subjects: list[str]
-    held_out: list[str] | None  # required, null under the paper protocol
+    held_out: list[str] | None  # required, null under the paper protocol: the test people
+    validation_people: list[str] | None = None  # loso: people held out from training for validation and selection
     trials: int | None = None
     modes: list[str] | None = None
     frames: dict[str, int] | None = None

@@ -60,6 +60,19 @@ def test_leave_one_subject_out_keeps_the_held_out_subject_out_of_training(trials
     _assert_inside(WindowSet(arrays, split.val, target, SPEC), split.val)
 
 
+def test_named_test_and_validation_people_never_share_a_window_with_training():
+    subjects = ["A", "A", "B", "C", "D", "D", "E"]
+    lengths = [1000] * len(subjects)
+    split = leave_one_subject_out(subjects, ["B", "E"], lengths, val_subjects=["D"])
+    people = lambda part: {subjects[s.trial] for s in part}  # noqa: E731
+    assert people(split.test) == {"B", "E"} and people(split.val) == {"D"} and people(split.train) == {"A", "C"}
+    assert all((s.start, s.stop) == (0, 1000) for s in split.train + split.val + split.test)  # whole trials
+    with pytest.raises(ValueError, match=r"\['D'\] are both test and validation people"):
+        leave_one_subject_out(subjects, ["D"], lengths, val_subjects=["D"])
+    with pytest.raises(ValueError, match=r"validation subject\(s\) \['Z'\] not in the data"):
+        leave_one_subject_out(subjects, ["B"], lengths, val_subjects=["Z"])
+
+
 def test_windows_are_zero_copy_views(trials):
     data = trials[0].data
     inputs, future = window_views(data, trials[0].schema.target_index, SPEC)

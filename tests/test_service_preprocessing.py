@@ -62,3 +62,53 @@ def test_streamed_raw_emg_is_filtered_as_in_training(trial):
     np.testing.assert_allclose(answer["trajectory"][0], model.run(alone[None])[0], atol=1e-3)
     unfiltered = model.run(raw_window[None])[0]
     assert np.abs(np.asarray(predictions[-1].trajectory) - unfiltered).max() > 0.01  # the filter is not a no-op here
+
+
+def test_a_c3d_recording_streamed_as_it_arrives_live_is_forecast_as_offline_evaluation_forecasts_it(trial):
+    """The file's own streams, each at its own rate and in the order a live lab delivers them (the
+    100 Hz knee sample of time t, then the 1 kHz EMG sample of t), sent one sample per message as
+    protocol v1.1 sub-streams: the service's aligned frames and forecasts equal the offline path's
+    (the C3D loader's held knee, the envelope, the model), frame for frame."""
+    import json
+
+    import ezc3d
+    import websockets
+
+    from kneecast.gait.c3d import C3D_SOURCES
+    from kneecast.protocol import encode_binary_frames
+
+    model = ModelRepository(REPO / "models").load(NAME)
+    side, emg = trial.notes["side"], [c.name for c in trial.schema.by_group("emg")]
+    raw = ezc3d.c3d(str(RECORDINGS / trial.notes["file"]))
+    analog_labels = [s.strip() for s in raw["parameters"]["ANALOG"]["LABELS"]["value"]]
+    point_labels = [s.strip() for s in raw["parameters"]["POINT"]["LABELS"]["value"]]
+    n = 128 + 20 * STRIDE
+    emg_mv = np.stack([raw["data"]["analogs"][0, analog_labels.index(C3D_SOURCES[c][1].format(side=side)), :n]
+                       for c in emg], axis=1).astype(np.float32) * 1000.0  # volts -> mV, as the loader
+    knee = raw["data"]["points"][0, point_labels.index(f"{side}KneeAngles"), : n // 10 + 1, None].astype(np.float32)
+    offline = transform_trial(trial, model.manifest.preprocessing).data
+
+    async def live(url: str) -> list[dict]:
+        predictions = []
+        async with websockets.connect(url) as ws:
+            streams = [{"name": "emg", "rate_hz": 1000.0, "channels": emg}, {"name": "knee", "rate_hz": 100.0,
+                                                                            "channels": ["knee_sagittal"]}]
+            await ws.send(json.dumps({"type": "start", "model": NAME, "streams": streams, "stride": STRIDE,
+                                      "trajectory": True, "encoding": "binary"}))
+            assert json.loads(await ws.recv())["channels"] == model.channel_names
+            for j in range(n):
+                if j % 10 == 0:
+                    await ws.send(encode_binary_frames(j // 10, knee[j // 10 : j // 10 + 1], 1))
+                await ws.send(encode_binary_frames(j, emg_mv[j : j + 1], 0))
+                if j >= 127 and (j - 127) % STRIDE == 0:  # lock-step: this frame completes a window
+                    while (message := json.loads(await asyncio.wait_for(ws.recv(), 10)))["type"] != "prediction":
+                        pass
+                    predictions.append(message)
+        return predictions
+
+    with BackgroundServer(Settings(model_repository=REPO / "models", model=[NAME], warmup_runs=1)) as running:
+        predictions = asyncio.run(live(running.ws_url))
+    assert [p["seq"] for p in predictions] == list(range(127, n, STRIDE))
+    for prediction in predictions:
+        window = offline[prediction["seq"] - 127 : prediction["seq"] + 1][None].astype(np.float32)
+        np.testing.assert_allclose(prediction["trajectory"], model.run(window)[0], atol=1e-3)

@@ -42,8 +42,11 @@ class DataConfig:
     data_seed: int = option(0, "synthetic: generator seed")
     protocol: str = option("paper", "paper: one subject, chronological split; loso: leave one subject out",
                            choices=PROTOCOLS)
-    subject: str | None = option(None, "paper: the subject used (default: the first); loso: the one held out "
-                                 "(default: the last)")
+    subject: str | None = option(None, "paper: the subject used (default: the first); loso: the test subject(s) "
+                                 "held out, comma-separated (default: the last)")
+    val_subjects: str | None = option(None, "loso: comma-separated validation people, held out from training and used "
+                                      "for early stopping and selection (default: the last --val-frac of each "
+                                      "training trial)")
     train_frac: float = option(0.8, "paper protocol: the first fraction of each trial trains, the rest tests")
     val_frac: float = option(0.1, "validation: this fraction of each trial, taken from the end of train")
     emg_envelope: bool = option(False, "turn the schema's EMG channels into envelopes (band-pass, rectify, low-pass: "
@@ -54,6 +57,14 @@ class DataConfig:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "data", tuple(self.data))  # a checkpoint or JSON may hand back a list
+
+    @property
+    def test_people(self) -> list[str]:
+        return [s for s in (self.subject or "").split(",") if s]
+
+    @property
+    def validation_people(self) -> list[str]:
+        return [s for s in (self.val_subjects or "").split(",") if s]
 
     @property
     def synthetic(self) -> bool:

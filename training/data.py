@@ -64,8 +64,11 @@ def _split(trials: list, config: DataConfig) -> tuple[list, Split]:
             raise ValueError(f"subject {subject!r} is not in the data ({sorted(set(subjects))})")
         return chosen, chronological_split([len(t.data) for t in chosen], config.train_frac, config.val_frac)
     if config.protocol == "loso":
-        held_out = config.subject if config.subject is not None else subjects[-1]
-        return trials, leave_one_subject_out(subjects, held_out, [len(t.data) for t in trials], config.val_frac)
+        held_out = config.test_people or [subjects[-1]]
+        return trials, leave_one_subject_out(subjects, held_out, [len(t.data) for t in trials], config.val_frac,
+                                             config.validation_people)
+    if config.val_subjects:
+        raise ValueError("--val-subjects needs --protocol loso (the paper protocol validates on each trial's end)")
     raise ValueError(f"unknown protocol {config.protocol!r}; known: {', '.join(PROTOCOLS)}")
 
 
@@ -88,6 +91,8 @@ def build_dataset(trials: list, spec: WindowSpec, config: DataConfig = DataConfi
         "protocol": config.protocol,
         "subjects": sorted({t.subject for t in chosen}),
         "held_out": sorted({chosen[s.trial].subject for s in split.test}) if config.protocol == "loso" else None,
+        "validation_people": config.validation_people or None,
+        "trials_per_split": {name: sorted({chosen[s.trial].name for s in getattr(split, name)}) for name in ("train", "val", "test")},
         "trials": len(chosen),
         "modes": sorted({t.mode for t in chosen}),
         "frames": {name: int(sum(len(f) for f in sets[name].frames())) for name in sets},

@@ -1,8 +1,14 @@
-"""Issue 10's evaluation: zoo models and both floors, several seeds, paper protocol or leave-one-subject-out,
-MAE and RMSE at forecast step h (1, 10, 20, 40, 60, 80, 100 ms), with the spread across seeds and folds.
+"""Zoo models and both floors, several seeds, paper protocol or held-out people, MAE and RMSE at forecast
+step h (1, 10, 20, 40, 60, 80, 100 ms), with the spread across seeds and folds.
 
-Each (fold, arch, seed) result is stored as it completes (`runs/*.json`), so a re-run with the same
-arguments resumes. The floors are deterministic and run once per fold.
+Untouched test people: `--test-people A,B,C --val-people D,E,F` trains on everyone else, validates
+(early stopping, best epoch) on D, E, F, and scores `--score val` (design: choosing a variant or a
+recipe) or `--score test` (the final run, once, after every choice is made). `--held-out` instead
+makes one fold per person (validation from the tails of the training trials).
+
+Each (fold, arch, seed) result is stored as it completes (`runs/*.json`) under a key of the code
+(the source of kneecast.gait, .training and this script) and every argument that shapes a run, so
+a re-run with the same code and arguments resumes, and a change to either trains afresh.
 
     python docs/report/accuracy/compare.py --data synthetic --archs focalgatednet-anchored,... \
         --seeds 0,1,2 --lr 1e-3 --out docs/report/accuracy/synthetic
@@ -13,6 +19,7 @@ arguments resumes. The floors are deterministic and run once per fold.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import time
 from dataclasses import replace
@@ -45,6 +52,29 @@ def load(data: DataConfig, envelope: bool) -> list:
     return trials
 
 
+# The arguments that do not change what a run computes (where it goes, how tables are drawn).
+NOT_IN_KEY = ("out", "tables_only", "archs", "seeds", "paired_seeds", "threads", "held_out")
+
+
+def run_key(args) -> str:
+    """What a stored run depends on: the source code that trains and scores it and the run's arguments."""
+    import kneecast.gait
+    import kneecast.training
+
+    digest = hashlib.sha256()
+    for package in (kneecast.gait, kneecast.training):
+        for source in sorted(Path(package.__file__).parent.rglob("*.py")):
+            digest.update(source.read_bytes())
+    digest.update(Path(__file__).read_bytes())
+    config = {k: v for k, v in sorted(vars(args).items()) if k not in NOT_IN_KEY}
+    digest.update(json.dumps(config, sort_keys=True, default=str).encode())
+    return digest.hexdigest()[:12]
+
+
+def run_path(out: Path, fold, arch: str, seed: int, key: str) -> Path:
+    return out / "runs" / f"{fold or 'paper'}-{arch}-{seed}-{key}.json"
+
+
 def run_one(arch, dataset, args, seed, path: Path) -> dict:
     if path.exists():
         return json.loads(path.read_text())
@@ -54,7 +84,7 @@ def run_one(arch, dataset, args, seed, path: Path) -> dict:
                          keep_untrained=args.keep_untrained)
     started, cpu_started = time.perf_counter(), time.process_time()
     model, log = fit(arch, dataset, "compact", config)
-    metrics, _, _ = evaluate(model, dataset, "test", horizons_ms=HORIZONS, limit=args.test_windows)
+    metrics, _, _ = evaluate(model, dataset, args.score, horizons_ms=HORIZONS, limit=args.test_windows or None)
     # wall-clock depends on the other jobs on the cores; CPU time is what the run would take on an idle core
     result = {"arch": arch, "seed": seed, "seconds": time.perf_counter() - started,
               "cpu_seconds": time.process_time() - cpu_started, "at": metrics["at"],
@@ -110,15 +140,15 @@ def train_all(args, out: Path, archs: list[str], folds: list, seeds: list[int]) 
     """Every (fold, arch, seed) run, resumed from `out/runs/` where stored; also each fold's data summary."""
     base = DataConfig(data=(args.data,), format=args.format, train_stride=args.train_stride, eval_stride=args.eval_stride)
     trials = load(base, args.envelope)
-    runs, summaries = [], []
+    runs, summaries, key = [], [], run_key(args)
     for i, fold in enumerate(folds):
-        data = replace(base, protocol=args.protocol, subject=fold)
+        data = replace(base, protocol=args.protocol, subject=fold, val_subjects=args.val_people or None)
         dataset = build_dataset(trials, WindowSpec(128, 64, 100), data, source=args.data)
         summaries.append(dataset.summary)
         print(f"fold {fold}: {dataset.summary['windows']}", flush=True)
         for arch in archs:
             for seed in run_seeds(arch, i, seeds, args.paired_seeds):
-                result = run_one(arch, dataset, args, seed, out / "runs" / f"{fold or 'paper'}-{arch}-{seed}.json")
+                result = run_one(arch, dataset, args, seed, run_path(out, fold, arch, seed, key))
                 runs.append(result | {"fold": fold or "paper"})
     return runs, summaries
 
@@ -129,13 +159,13 @@ def run_seeds(arch: str, fold_index: int, seeds: list[int], paired: bool) -> lis
     return [seeds[fold_index % len(seeds)]] if paired else seeds
 
 
-def stored_runs(out: Path, archs: list[str], folds: list, seeds: list[int], paired: bool) -> list[dict]:
+def stored_runs(out: Path, archs: list[str], folds: list, seeds: list[int], paired: bool, key: str) -> list[dict]:
     """The runs already in `out/runs/` (no data loaded, nothing trained): the tables of what has run so far."""
     runs = []
     for i, fold in enumerate(folds):
         for arch in archs:
             for seed in run_seeds(arch, i, seeds, paired):
-                path = out / "runs" / f"{fold or 'paper'}-{arch}-{seed}.json"
+                path = run_path(out, fold, arch, seed, key)
                 if path.exists():
                     runs.append(json.loads(path.read_text()) | {"fold": fold or "paper"})
     return runs
@@ -147,15 +177,21 @@ def main() -> None:
     p.add_argument("--format", help="delimited-text recordings: a FORMAT.json or a bundled name (uci_lowerlimb)")
     p.add_argument("--protocol", default="paper", choices=("paper", "loso"))
     p.add_argument("--held-out", default="", help="loso: comma-separated subjects held out, one fold each")
+    p.add_argument("--test-people", default="", help="loso: comma-separated test people, held out together in one fold")
+    p.add_argument("--val-people", default="", help="loso: comma-separated validation people, never trained on")
+    p.add_argument("--score", default="test", choices=("val", "test"),
+                   help="the split scored: val for design choices, test once for the final figures")
     p.add_argument("--archs", required=True)
     p.add_argument("--seeds", default="0,1,2")
     p.add_argument("--paired-seeds", action="store_true", help="loso: fold i trains with seed i only (one run per fold)")
     p.add_argument("--epochs", type=int, default=4)
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--max-train-windows", type=int, default=3200)
-    p.add_argument("--train-stride", type=int, default=10)
-    p.add_argument("--eval-stride", type=int, default=25)
-    p.add_argument("--test-windows", type=int, default=2000)
+    # Strides prime to a held slow channel's period (10 frames for a 100 Hz knee, 20 for 50 Hz): a stride of 10
+    # would see every window at one phase of the hold, and score (or train) only that phase.
+    p.add_argument("--train-stride", type=int, default=1)
+    p.add_argument("--eval-stride", type=int, default=3)
+    p.add_argument("--test-windows", type=int, default=0, help="evenly spaced windows scored (0: all)")
     p.add_argument("--envelope", action="store_true", help="EMG band-pass, rectify, low-pass first (gait/transforms.py)")
     p.add_argument("--keep-untrained", action="store_true", help="model selection includes epoch 0 (the untrained model)")
     p.add_argument("--threads", type=int, default=1)
@@ -168,21 +204,29 @@ def main() -> None:
     out = Path(args.out)
     started = time.perf_counter()
     archs, seeds = args.archs.split(","), [int(s) for s in args.seeds.split(",")]
-    folds = args.held_out.split(",") if args.protocol == "loso" else [None]
+    if args.protocol == "loso" and bool(args.held_out) == bool(args.test_people):
+        p.error("loso: give --held-out (one fold per person) or --test-people (one fold), not both")
+    folds = ([args.test_people] if args.test_people else args.held_out.split(",")) if args.protocol == "loso" else [None]
     if args.tables_only:
         previous = out / "summary.json"  # keep the data summaries a training invocation wrote
-        runs = stored_runs(out, archs, folds, seeds, args.paired_seeds)
+        runs = stored_runs(out, archs, folds, seeds, args.paired_seeds, run_key(args))
         summaries = json.loads(previous.read_text())["data"] if previous.exists() else []
         archs = [a for a in archs if any(r["arch"] == a for r in runs)]
     else:
         runs, summaries = train_all(args, out, archs, folds, seeds)
     summary = summarise(runs, archs)
     cpu = [r["cpu_seconds"] for r in runs if "cpu_seconds" in r]
-    (out / "summary.json").write_text(json.dumps({"args": vars(args), "data": summaries, "summary": summary}, indent=1))
+    from kneecast.provenance import provenance
+
+    (out / "summary.json").write_text(json.dumps({"provenance": provenance(), "args": vars(args), "data": summaries,
+                                                  "summary": summary}, indent=1))
     spread = "seeds" if args.protocol == "paper" else "seeds or held-out subjects, whichever is larger"
-    report = [f"# {args.data}, protocol {args.protocol}" + (f" (held out: {args.held_out})" if args.protocol == "loso" else ""), "",
+    people = (f" (test people: {args.test_people}; validation people: {args.val_people or 'tails of training trials'})"
+              if args.test_people else f" (held out: {args.held_out})" if args.protocol == "loso" else "")
+    scored = "the validation split (design)" if args.score == "val" else "the test split"
+    report = [f"# {args.data}, protocol {args.protocol}{people}", "", f"Scored on {scored}.", "",
               f"Seeds {args.seeds}; {args.epochs} epochs x {args.max_train_windows} windows, lr {args.lr} halved per epoch; "
-              f"train stride {args.train_stride}, eval stride {args.eval_stride}, {args.test_windows} test windows"
+              f"train stride {args.train_stride}, eval stride {args.eval_stride}, {args.test_windows or 'all'} scored windows"
               f"{'; EMG envelope' if args.envelope else ''}. Generated by `compare.py` in "
               f"{(time.perf_counter() - started) / 60:.1f} min (this invocation); the {len(runs)} runs took "
               f"{sum(r['seconds'] for r in runs) / 60:.1f} min of wall-clock one after another"
