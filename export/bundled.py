@@ -3,7 +3,7 @@
 `focalgatednet-anchored-slope` (FocalGatedNet's compact preset as a correction over persistence plus a
 learned per-step share of the velocity: training/models/anchored.py; of issue 10's variants, the one
 with the lowest validation loss on the synthetic benchmark, and the best on its test split at every
-horizon within 5%, docs/report/accuracy.md) on the fixed-seed synthetic benchmark (the paper's 40 channels in
+horizon within 5%, records/2026-12-accuracy-interpolated/accuracy.md) on the fixed-seed synthetic benchmark (the paper's 40 channels in
 schema order, 128 samples in, 100 steps of the 1 kHz knee angle out), trained by the paper's protocol
 with the training budget reduced to minutes on 2 CPU cores, then exported fp32 + int8. Everything that
 could vary between runs is pinned: the data seed, the training seed, and torch's thread count (float
@@ -28,7 +28,7 @@ class Recipe:
     data_seed: int = 0
     protocol: str = "paper"
     train_stride: int = 1
-    eval_stride: int = 10
+    eval_stride: int = 7  # prime to the held 200 Hz IMU's 5-frame period: every phase of it is scored
     epochs: int = 6  # the paper's budget (10 epochs over every window at 1e-4) cut to minutes on 2 cores:
     lr: float = 1e-3  # a larger first step (still halved every epoch) makes up for far fewer steps
     max_train_windows: int | None = 4096  # random training windows per epoch

@@ -24,7 +24,7 @@ ARCHITECTURES: dict[str, str] = {
     # FocalGatedNet as a correction over a floor (training/models/anchored.py): issue 10's fix.
     "focalgatednet-anchored": "kneecast.training.models.anchored:build_anchored",
     "focalgatednet-anchored-persistence": "kneecast.training.models.anchored:build_anchored_persistence",
-    # Levers measured for the last gaps (docs/report/accuracy.md, section 2): step 1 exactly at the floor.
+    # Levers measured for the last gaps (records/2026-12-accuracy-interpolated/accuracy.md, section 2): step 1 exactly at the floor.
     "focalgatednet-anchored-step1": "kneecast.training.models.anchored:build_anchored_step1",
     "focalgatednet-anchored-free-blend": "kneecast.training.models.anchored:build_anchored_free_blend",
     "focalgatednet-anchored-slope": "kneecast.training.models.anchored:build_anchored_slope",

@@ -12,7 +12,7 @@ NLinear avoids that by subtracting the last value; this variant does the same fo
 the two that starts as constant velocity (the served variant), and the output head of the
 FocalGatedNet core is initialised to zero, so an untrained model IS the floor and training can only
 learn corrections that lower the loss. The ramp says that the future starts at the present: the
-correction must vanish as the horizon does. Without it (measured, docs/report/accuracy.md) the shared
+correction must vanish as the horizon does. Without it (measured, records/2026-12-accuracy-interpolated/accuracy.md) the shared
 output head adds ~0.2 deg of noise at 1 ms, where the floors are nearly exact; a ramp over the first
 10 steps only let that noise back in on the small real recordings (UCI 1 ms: 0.099 vs 0.047 deg). Subtracting the last
 value also fixes the decoder input: its pred_len zero placeholders now mean "hold the last angle" instead of "the training mean".
@@ -89,7 +89,7 @@ class AnchoredFocalGatedNet(nn.Module):
     extrapolating the slope wins at 1-20 ms and loses at 100 ms, so each horizon learns how much of it
     to keep, and the untrained model is still exactly constant velocity. The weights' departure from 1
     is ramped like the correction, so near the present the anchor stays constant velocity, the better
-    floor there (both versions are measured in docs/report/accuracy.md). "slope": persistence + w_h
+    floor there (both versions are measured in records/2026-12-accuracy-interpolated/accuracy.md). "slope": persistence + w_h
     (constant velocity - persistence) with w_h starting at 0 and not ramped: the persistence anchor that
     wins at long horizons, with a learned slope for the first steps (with `velocity_at_step1`, step 1's
     weight is pinned to 1: constant velocity)."""

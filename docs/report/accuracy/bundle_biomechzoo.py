@@ -3,13 +3,15 @@ repository (issue 10, section 5): `models/focalgatednet-biomechzoo/1/`.
 
 The EMG is preprocessed offline by the same streaming transform the service must apply per session
 (gait/transforms.py `emg_envelope`); the specs go into the manifest's `preprocessing` field, which
-the service applies to streamed raw EMG, and into `training_data.preprocessing`. The test split is
-one held-out subject (leave-one-subject-out), so the manifest's accuracy is what a new person gets.
+the service applies to streamed raw EMG, and into `training_data.preprocessing`.
 
-    python docs/report/accuracy/bundle_biomechzoo.py --held-out HC038 --out models/focalgatednet-biomechzoo/1
+People (docs/report/accuracy.md, "Protocol"): the test people HC003, HC034 and HC042 were drawn before
+any run of this round (a seeded draw among the people no earlier report had scored) and are used by no
+choice; the validation people HC030, HC038 and HC044 choose the variant and stop the training; the
+other seven train. So the manifest's test accuracy is what three people the model never saw, in any
+step, get.
 
-The defaults repeat the HC038 fold of docs/report/accuracy/biomechzoo-3200/ (seed 1, 4 epochs x 3200 windows),
-so the manifest's figures are that fold's.
+    python docs/report/accuracy/bundle_biomechzoo.py --out models/focalgatednet-biomechzoo/1
 """
 
 from __future__ import annotations
@@ -48,17 +50,20 @@ def main() -> None:
     p.add_argument("--arch", default="focalgatednet-anchored-step1",
                    help="default: the variant with the lowest validation loss on these recordings (docs/report/accuracy.md)")
     p.add_argument("--name", default="focalgatednet-biomechzoo")
-    p.add_argument("--held-out", default="HC038")
+    p.add_argument("--test-people", default="HC003,HC034,HC042")
+    p.add_argument("--val-people", default="HC030,HC038,HC044")
     p.add_argument("--epochs", type=int, default=4)
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--max-train-windows", type=int, default=3200)
-    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", default="models/focalgatednet-biomechzoo/1")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
 
-    data = DataConfig(data=(args.data,), protocol="loso", subject=args.held_out, train_stride=10, eval_stride=5)
+    # strides prime to the held 100 Hz knee's 10-frame period, so every phase of it trains and is scored
+    data = DataConfig(data=(args.data,), protocol="loso", subject=args.test_people, val_subjects=args.val_people,
+                      train_stride=1, eval_stride=3)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the legs used are listed in the data summary instead
         trials = load_trials(data)

@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import subprocess
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -39,9 +40,10 @@ HORIZONS = (1, 10, 20, 40, 60, 80, 100)
 TABLE_HORIZONS = (1, 10, 20, 40, 60, 80, 100)
 
 
-def load(data: DataConfig, envelope: bool) -> list:
+def load(data: DataConfig, envelope: bool, knee_only: bool = False) -> list:
     """The trials `data` names (training.data.load_trials: C3D folders go to gait/c3d.py), with the EMG
-    envelope applied offline when asked."""
+    envelope applied offline when asked. `knee_only`, the sensor ablation: every channel but the knee is
+    zeroed, so the same architecture sees the knee alone and the difference is what the sensors add."""
     trials = load_trials(data)
     if envelope:
         from kneecast.gait.transforms import emg_envelope, transform_trial
@@ -49,11 +51,34 @@ def load(data: DataConfig, envelope: bool) -> list:
         schema = trials[0].schema
         specs = emg_envelope([c.name for c in schema.by_group("emg")], schema.sample_rate_hz)
         trials = [transform_trial(t, specs) for t in trials]
+    if knee_only:
+        for trial in trials:
+            others = [i for i in range(trial.data.shape[1]) if i != trial.schema.target_index]
+            trial.data[:, others] = 0.0
     return trials
 
 
 # The arguments that do not change what a run computes (where it goes, how tables are drawn).
 NOT_IN_KEY = ("out", "tables_only", "archs", "seeds", "paired_seeds", "threads", "held_out")
+
+
+CODE = ("gait", "training", "docs/report/accuracy/compare.py")  # what computes a run, relative to the checkout
+
+
+def code_provenance(key: str) -> dict:
+    """The provenance of the code the runs use, taken when they start: the commit, "-dirty" only when the
+    files that compute a run differ from it (work elsewhere in the tree does not change a figure), and
+    the run key that names the stored runs."""
+    from kneecast.provenance import git_commit, provenance
+
+    record = provenance() | {"code_key": key}
+    repository = Path(__file__).resolve().parents[3]
+    changed = subprocess.run(["git", "-C", str(repository), "status", "--porcelain", "--", *CODE],
+                             capture_output=True, text=True).stdout.strip()
+    commit = git_commit()
+    if commit is not None:
+        record["commit"] = commit.removesuffix("-dirty") + ("-dirty" if changed else "")
+    return record
 
 
 def run_key(args) -> str:
@@ -113,7 +138,7 @@ def summarise(runs: list[dict], archs: list[str]) -> dict:
             per_fold = [np.mean([r["at"][h]["mae"] for r in mine if r["fold"] == f]) for f in folds]
             out[arch][h] = {"mae": float(mae.mean()), "rmse": float(rmse.mean()),
                             "mae_seed_std": float(np.std(per_seed)), "mae_fold_std": float(np.std(per_fold)),
-                            "n": len(mine)}
+                            "mae_per_seed": {str(s): float(v) for s, v in zip(seeds, per_seed)}, "n": len(mine)}
     return out
 
 
@@ -138,8 +163,9 @@ def table(summary: dict, metric: str = "mae") -> str:
 
 def train_all(args, out: Path, archs: list[str], folds: list, seeds: list[int]) -> tuple[list[dict], list[dict]]:
     """Every (fold, arch, seed) run, resumed from `out/runs/` where stored; also each fold's data summary."""
-    base = DataConfig(data=(args.data,), format=args.format, train_stride=args.train_stride, eval_stride=args.eval_stride)
-    trials = load(base, args.envelope)
+    base = DataConfig(data=(args.data,), format=args.format, train_stride=args.train_stride, eval_stride=args.eval_stride,
+                      minutes=args.synthetic_minutes)
+    trials = load(base, args.envelope, args.knee_only)
     runs, summaries, key = [], [], run_key(args)
     for i, fold in enumerate(folds):
         data = replace(base, protocol=args.protocol, subject=fold, val_subjects=args.val_people or None)
@@ -174,6 +200,8 @@ def stored_runs(out: Path, archs: list[str], folds: list, seeds: list[int], pair
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--data", default="synthetic")
+    p.add_argument("--synthetic-minutes", type=float, default=DataConfig().minutes,
+                   help="synthetic: minutes of every mode per subject (the benchmark's default)")
     p.add_argument("--format", help="delimited-text recordings: a FORMAT.json or a bundled name (uci_lowerlimb)")
     p.add_argument("--protocol", default="paper", choices=("paper", "loso"))
     p.add_argument("--held-out", default="", help="loso: comma-separated subjects held out, one fold each")
@@ -193,6 +221,7 @@ def main() -> None:
     p.add_argument("--eval-stride", type=int, default=3)
     p.add_argument("--test-windows", type=int, default=0, help="evenly spaced windows scored (0: all)")
     p.add_argument("--envelope", action="store_true", help="EMG band-pass, rectify, low-pass first (gait/transforms.py)")
+    p.add_argument("--knee-only", action="store_true", help="sensor ablation: every channel but the knee zeroed")
     p.add_argument("--keep-untrained", action="store_true", help="model selection includes epoch 0 (the untrained model)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--override", action="append", default=[], type=lambda kv: (kv.split("=")[0], json.loads(kv.split("=")[1])),
@@ -203,6 +232,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     out = Path(args.out)
     started = time.perf_counter()
+    origin = code_provenance(run_key(args))
     archs, seeds = args.archs.split(","), [int(s) for s in args.seeds.split(",")]
     if args.protocol == "loso" and bool(args.held_out) == bool(args.test_people):
         p.error("loso: give --held-out (one fold per person) or --test-people (one fold), not both")
@@ -216,9 +246,7 @@ def main() -> None:
         runs, summaries = train_all(args, out, archs, folds, seeds)
     summary = summarise(runs, archs)
     cpu = [r["cpu_seconds"] for r in runs if "cpu_seconds" in r]
-    from kneecast.provenance import provenance
-
-    (out / "summary.json").write_text(json.dumps({"provenance": provenance(), "args": vars(args), "data": summaries,
+    (out / "summary.json").write_text(json.dumps({"provenance": origin, "args": vars(args), "data": summaries,
                                                   "summary": summary}, indent=1))
     spread = "seeds" if args.protocol == "paper" else "seeds or held-out subjects, whichever is larger"
     people = (f" (test people: {args.test_people}; validation people: {args.val_people or 'tails of training trials'})"
@@ -227,7 +255,7 @@ def main() -> None:
     report = [f"# {args.data}, protocol {args.protocol}{people}", "", f"Scored on {scored}.", "",
               f"Seeds {args.seeds}; {args.epochs} epochs x {args.max_train_windows} windows, lr {args.lr} halved per epoch; "
               f"train stride {args.train_stride}, eval stride {args.eval_stride}, {args.test_windows or 'all'} scored windows"
-              f"{'; EMG envelope' if args.envelope else ''}. Generated by `compare.py` in "
+              f"{'; EMG envelope' if args.envelope else ''}{'; knee alone (every other channel zeroed)' if args.knee_only else ''}. Generated by `compare.py` in "
               f"{(time.perf_counter() - started) / 60:.1f} min (this invocation); the {len(runs)} runs took "
               f"{sum(r['seconds'] for r in runs) / 60:.1f} min of wall-clock one after another"
               + (f", {sum(cpu) / 60:.1f} min of CPU ({len(cpu)} runs timed)" if cpu else "") + ".", "",

@@ -1,0 +1,147 @@
+"""The tables of docs/report/accuracy.md, from the committed summaries in docs/results/accuracy/, and the
+rule that chose the served variant on validation data.
+
+    python docs/report/accuracy/tables.py --write    # refresh every table block of accuracy.md and the README
+    python docs/report/accuracy/tables.py --choose   # the variant the rule picks from the design runs
+
+A block in accuracy.md is the lines between `<!-- tables.py BLOCK -->` and `<!-- end -->`, where BLOCK
+is `design`, a results folder's name (its MAE table), `floors FOLDER ARCH` (the per-seed floor check)
+or `readme` (the README's accuracy rows, in the README).
+
+The rule, fixed before the design runs: on each set, a candidate's score is its MAE at each horizon
+divided by the better floor's there, averaged over the seven horizons; the served variant has the lowest
+mean score over the three sets. Only validation data (validation people, or the validation part of
+one person's recording) enters it. tests/test_accuracy_tables.py checks that accuracy.md holds exactly
+these tables and that run_all.sh serves the chosen variant.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+from pathlib import Path
+
+RESULTS = Path(__file__).parents[3] / "docs" / "results" / "accuracy"
+SETS = ("biomechzoo", "uci", "synthetic")
+FLOORS = ("persistence", "constant-velocity")
+HORIZONS = ("1", "10", "20", "40", "60", "80", "100")
+
+
+def load(target: str) -> dict:
+    return json.loads((RESULTS / target / "summary.json").read_text())
+
+
+def scores(summary: dict) -> dict[str, float]:
+    """Each learned model's mean over horizons of MAE / the better floor's MAE (1: as good as the floors)."""
+    rows = summary["summary"]
+    floor = {h: min(rows[f][h]["mae"] for f in FLOORS) for h in HORIZONS}
+    return {arch: sum(row[h]["mae"] / floor[h] for h in HORIZONS) / len(HORIZONS)
+            for arch, row in rows.items() if arch not in FLOORS}
+
+
+def choose() -> tuple[str, dict]:
+    per_set = {name: scores(load(f"{name}-design")) for name in SETS}
+    common = set.intersection(*(set(s) for s in per_set.values()))
+    mean = {arch: sum(per_set[name][arch] for name in SETS) / len(SETS) for arch in common}
+    return min(mean, key=mean.get), {"per_set": per_set, "mean": mean}
+
+
+def design_table() -> str:
+    chosen, table = choose()
+    lines = ["| candidate | " + " | ".join(SETS) + " | mean |", "|---|" + "---:|" * (len(SETS) + 1)]
+    for arch in sorted(table["mean"], key=table["mean"].get):
+        cells = [f"{table['per_set'][name][arch]:.3f}" for name in SETS] + [f"{table['mean'][arch]:.3f}"]
+        name = f"**{arch}** (chosen)" if arch == chosen else arch
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def mae_table(target: str) -> str:
+    """Mean MAE over seeds at each horizon, ± the larger of the seed and fold spreads; floors once."""
+    rows = load(target)["summary"]
+    lines = ["| model | " + " | ".join(f"{h} ms" for h in HORIZONS) + " |", "|---|" + "---:|" * len(HORIZONS)]
+    for arch, row in rows.items():
+        cells = []
+        for h in HORIZONS:
+            v = row[h]
+            spread = max(v["mae_seed_std"], v["mae_fold_std"])
+            cells.append(f"{v['mae']:.3f}" + (f" ±{spread:.3f}" if spread > 0 else ""))
+        label = f"{arch} (floor)" if arch in FLOORS else arch
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+README_SETS = {"biomechzoo": "biomechZoo, 3 untouched people", "uci": "UCI, one person (later 20 %)",
+               "synthetic": "synthetic, one subject (later 20 %)"}
+README_HORIZONS = ("1", "20", "60", "100")
+
+
+def readme_table(served: str) -> str:
+    """The README's accuracy rows: per set the served variant, the paper-faithful model and the floors."""
+    lines = ["| data (test), mean of 3 seeds | model | " + " | ".join(f"{h} ms" for h in README_HORIZONS) + " |",
+             "|---|---|" + "---:|" * len(README_HORIZONS)]
+    for name, label in README_SETS.items():
+        rows = load(name)["summary"]
+        cell = lambda arch, h: f"{rows[arch][h]['mae']:.3f}"  # noqa: E731
+        lines.append(f"| {label} | **{served}** | " + " | ".join(f"**{cell(served, h)}**" for h in README_HORIZONS) + " |")
+        lines.append("| | focalgatednet, paper-faithful | " + " | ".join(cell("focalgatednet", h) for h in README_HORIZONS) + " |")
+        lines.append("| | persistence / constant velocity | "
+                     + " | ".join(f"{cell('persistence', h)} / {cell('constant-velocity', h)}" for h in README_HORIZONS) + " |")
+    return "\n".join(lines)
+
+
+def floor_check(target: str, arch: str) -> str:
+    """Per seed: the horizons where `arch` is worse than the better floor (by more than float rounding)."""
+    rows = load(target)["summary"]
+    floor = {h: min(rows[f][h]["mae"] for f in FLOORS) for h in HORIZONS}
+    lines = []
+    for seed, per_h in sorted(rows[arch]["1"]["mae_per_seed"].items()):
+        worse = [h for h in HORIZONS if rows[arch][h]["mae_per_seed"][seed] > floor[h] + 1e-6]
+        lines.append(f"seed {seed}: " + ("never worse than a floor" if not worse else f"worse than a floor at {', '.join(worse)} ms"))
+    return "; ".join(lines)
+
+
+REPORT = Path(__file__).parents[1] / "accuracy.md"
+README = Path(__file__).parents[3] / "README.md"
+RUN_ALL = Path(__file__).with_name("run_all.sh")
+
+
+def served() -> str:
+    """The variant run_all.sh's final targets train (its SERVED line)."""
+    return re.search(r"^SERVED=(\S+)$", RUN_ALL.read_text(), re.MULTILINE).group(1)
+BLOCK = re.compile(r"(<!-- tables\.py (?P<block>[^>]+?) -->\n)(?P<body>.*?)(<!-- end -->)", re.DOTALL)
+
+
+def render(block: str) -> str:
+    kind, *rest = block.split()
+    if kind == "design":
+        return design_table()
+    if kind == "floors":
+        return floor_check(*rest)
+    if kind == "readme":
+        return readme_table(served())
+    return mae_table(kind)
+
+
+def refreshed(text: str) -> str:
+    """accuracy.md with every block's body rendered anew from the summaries."""
+    return BLOCK.sub(lambda m: m.group(1) + render(m.group("block")) + "\n" + m.group(4), text)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--choose", action="store_true", help="print the variant the rule picks")
+    p.add_argument("--write", action="store_true", help="refresh the table blocks of docs/report/accuracy.md")
+    args = p.parse_args()
+    if args.choose:
+        print(choose()[0])
+    elif args.write:
+        for path in (REPORT, README):
+            path.write_text(refreshed(path.read_text()))
+    else:
+        print(refreshed(REPORT.read_text()))
+
+
+if __name__ == "__main__":
+    main()
