@@ -8,6 +8,8 @@
 #   TINY=1 OUT=/tmp/x docs/report/accuracy/run_all.sh TARGET   # seconds: what CI runs for every target
 #
 # Two targets may run side by side on two cores (each uses one torch thread); timings are not their point.
+# ARCHS=a,b runs a subset of a target's models (to split one target across two processes): stored runs
+# resume, so a last run without ARCHS trains nothing new and writes the whole table.
 set -e
 PY=${PY:-.venv/bin/python}
 C=docs/report/accuracy/compare.py
@@ -40,4 +42,4 @@ synthetic) set -- $SYN --archs $FINAL --seeds 0,1,2 ;;
 *) echo "usage: $0 biomechzoo-design|uci-design|synthetic-design|biomechzoo|biomechzoo-knee-only|uci|uci-knee-only|synthetic" >&2
    exit 2 ;;
 esac
-$PY $C "$@" $TINY_ARGS --out "$OUT/$target"
+$PY $C "$@" $TINY_ARGS ${ARCHS:+--archs $ARCHS} --out "$OUT/$target"
