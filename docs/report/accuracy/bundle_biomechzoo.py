@@ -33,6 +33,7 @@ from kneecast.training.config import DataConfig
 from kneecast.training.data import build_dataset, load_trials
 from kneecast.training.evaluate import evaluate
 from kneecast.training.train import TrainConfig, train_model
+from kneecast.training.zoo import FLOORS, build
 
 DATA = Path(__file__).parents[3] / ".." / "shared" / "data" / "real" / "biomechzoo"
 HORIZONS = (1, 10, 20, 40, 60, 80, 100)
@@ -58,8 +59,13 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", default="models/focalgatednet-biomechzoo/1")
+    p.add_argument("--card", default="docs/results/models/focalgatednet-biomechzoo-1.json",
+                   help="the model card's figures: people per split, test MAE beside both floors, provenance")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
+    from kneecast.provenance import provenance
+
+    origin = provenance()  # taken before training: the code that made the model
 
     # strides prime to the held 100 Hz knee's 10-frame period, so every phase of it trains and is scored
     data = DataConfig(data=(args.data,), protocol="loso", subject=args.test_people, val_subjects=args.val_people,
@@ -88,6 +94,18 @@ def main() -> None:
     add_preprocessing(args.out, specs)
     at = manifest["metrics"]["test"]["at"]
     print(json.dumps({h: round(v["mae"], 3) for h, v in at.items()}))
+    floors = {}
+    for floor in FLOORS:
+        module = build(floor, dataset.shape, "compact").eval()
+        floors[floor] = {h: m["mae"] for h, m in evaluate(module, dataset, "test", horizons_ms=HORIZONS)[0]["at"].items()}
+    summary = dataset.summary
+    card = {"provenance": origin, "model": f"{args.name}/{Path(args.out).name}", "architecture": args.arch,
+            "people": {"train": sorted(set(summary["subjects"]) - set(summary["held_out"]) - set(summary["validation_people"])),
+                       "validation": summary["validation_people"], "test": summary["held_out"]},
+            "never_seen": summary["held_out"], "test_windows": summary["windows"]["test"],
+            "test_mae_deg": {h: v["mae"] for h, v in at.items()}, "floors_test_mae_deg": floors}
+    Path(args.card).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.card).write_text(json.dumps(card, indent=1) + "\n")
 
 
 if __name__ == "__main__":

@@ -5,8 +5,8 @@ rule that chose the served variant on validation data.
     python docs/report/accuracy/tables.py --choose   # the variant the rule picks from the design runs
 
 A block in accuracy.md is the lines between `<!-- tables.py BLOCK -->` and `<!-- end -->`, where BLOCK
-is `design`, a results folder's name (its MAE table), `floors FOLDER ARCH` (the per-seed floor check)
-or `readme` (the README's accuracy rows, in the README).
+is `design`, a results folder's name (its MAE table), `floors FOLDER ARCH` (the per-seed floor check),
+`ablation SET` (the served variant with and without the sensors) or `readme` (the README's rows).
 
 The rule, fixed before the design runs: on each set, a candidate's score is its MAE at each horizon
 divided by the better floor's there, averaged over the seven horizons; the served variant has the lowest
@@ -91,6 +91,18 @@ def readme_table(served: str) -> str:
     return "\n".join(lines)
 
 
+def ablation_table(name: str) -> str:
+    """The served variant with every sensor against the knee alone, on one set's test data."""
+    arch = served()
+    full, knee = load(name)["summary"][arch], load(f"{name}-knee-only")["summary"][arch]
+    lines = [f"| {arch} | " + " | ".join(f"{h} ms" for h in HORIZONS) + " |", "|---|" + "---:|" * len(HORIZONS)]
+    lines.append("| knee + sensors | " + " | ".join(f"{full[h]['mae']:.3f}" for h in HORIZONS) + " |")
+    lines.append("| knee alone | " + " | ".join(f"{knee[h]['mae']:.3f}" for h in HORIZONS) + " |")
+    lines.append("| what the sensors add (knee alone - with them) | "
+                 + " | ".join(f"{knee[h]['mae'] - full[h]['mae']:+.3f}" for h in HORIZONS) + " |")
+    return "\n".join(lines)
+
+
 def floor_check(target: str, arch: str) -> str:
     """Per seed: the horizons where `arch` is worse than the better floor (by more than float rounding)."""
     rows = load(target)["summary"]
@@ -119,6 +131,8 @@ def render(block: str) -> str:
         return design_table()
     if kind == "floors":
         return floor_check(*rest)
+    if kind == "ablation":
+        return ablation_table(*rest)
     if kind == "readme":
         return readme_table(served())
     return mae_table(kind)
