@@ -17,6 +17,8 @@ import re
 import sys
 from importlib import metadata
 
+from kneecast import provenance
+
 # Packages that contribute subcommands, in the order `--help` lists them.
 COMMAND_PACKAGES = ("gait", "training", "export", "service", "clients", "loadtest", "lsl")
 REQUIREMENT_NAME = re.compile(r"\s*([A-Za-z0-9][A-Za-z0-9._-]*)\s*(?:\[([^\]]*)\])?")
@@ -98,6 +100,7 @@ def main(argv: list[str] | None = None) -> int:
         print(unavailable[argv[0]], file=sys.stderr)
         return 2
     args = parser.parse_args(argv)
+    provenance.record_command(argv)  # the command line every report's provenance names
     return int(args.handler(args) or 0)
 
 

@@ -1,7 +1,7 @@
 """Measurement: the one package that times models and loads the service (`kneecast bench`, `kneecast loadtest`).
 
 - `model_timing`: `kneecast bench`, every model-timing figure (batch 1, per window by batch size, zoo archs).
-- `roofline`: FLOPs per window from the graph, this machine's GEMM peaks, the floor they set.
+- `roofline`: FLOPs per window from the graph; the floor: its matrix products alone, timed at its own shapes.
 - `serve_paper`: train, export, serve and load-test the paper preset in one command.
 - `load_generator`: open-loop streaming sessions on a fixed clock, latency from the schedule.
 - `stream_load`: `kneecast loadtest`, measured runs and sweeps with the server's own metrics and CPU.

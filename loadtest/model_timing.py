@@ -9,8 +9,9 @@ it is the same graph the service would serve) and as peers the service does not 
 what the paper's code does; onnxruntime's transformer optimizer; dynamic int8; OpenVINO int8 from
 NNCF; with `int8_sweep`, the static int8 options export/quantize.py chose between). Every variant
 computes the same thing: raw window in, degrees out, normalisation included. Each row also has the
-floor its precision allows (loadtest/roofline.py: FLOPs from the graph / this machine's measured GEMM
-peak). `archs` adds zoo architectures (untrained, at `preset`) as PyTorch eager and onnxruntime fp32.
+floor its precision allows (loadtest/roofline.py: the time this machine's GEMM kernels take for the
+model's matrix products alone, at the model's own shapes). `archs` adds zoo architectures (untrained,
+at `preset`) as PyTorch eager and onnxruntime fp32.
 
 Timing: `threads` intra-op threads everywhere, warm-up first, then the timed batch-1 runs round-robin
 in blocks over all variants, so that background load on a shared machine hits every variant alike;
@@ -31,6 +32,7 @@ from typing import Callable
 import numpy as np
 
 from kneecast.loadtest.report import cpu_label, fmt, machine, write_json
+from kneecast.loadtest.roofline import FLOOR_KERNELS, FLOOR_REPEATS, GEMM_SHAPE, floors_ms, flops_per_window, gemm_peaks
 
 PAPER_CLAIM_MS = 2.98  # FocalGatedNet's average inference time in the paper (a desktop GPU)
 BLOCK = 50  # timed runs per variant per round
@@ -49,9 +51,11 @@ class Variant:
     runtime: str  # "pytorch eager fp32", "onnxruntime fp32", ...
     run: Callable[[np.ndarray], np.ndarray]  # windows [B, seq_len, C] float32 -> forecast [B, pred_len]
     params: int  # parameter count of the model
-    precision: str = "fp32"  # what its matrix products compute in: fp32, int8 or bf16 (picks its GEMM peak)
+    precision: str = "fp32"  # what its matrix products compute in: fp32, int8 or bf16 (picks its floor's kernels)
     served: bool = True  # whether `kneecast serve` can serve it (False: a peer, for comparison)
+    graph: Path | None = None  # the model's fp32 ONNX file: its FLOPs and its matrix products' shapes
     gflop: float | None = None  # FLOPs per window from the graph, GFLOP
+    floor_ms: float | None = None  # its matrix products alone, at its shapes, in its precision (roofline.py)
     times_ms: list[float] = field(default_factory=list)
     ms_per_window: dict[int, list[float]] = field(default_factory=dict)  # batch size -> one figure per round
 
@@ -227,14 +231,14 @@ def exported_variants(tmp: Path, arch: str, preset: str, threads: int, graph_lev
     fp32 = tmp / f"{arch}.{preset}.onnx"
     export_onnx(graph, fp32, 128, schema.n_channels)
     if calibration is None:
-        return [*eager_variants(label, graph, params, threads),
-                Variant(label, "onnxruntime fp32", ort_runner(fp32, threads, "fp32", graph_level), params, gflop=gflop(fp32))]
+        return with_graph([*eager_variants(label, graph, params, threads),
+                           Variant(label, "onnxruntime fp32", ort_runner(fp32, threads, "fp32", graph_level), params)], fp32)
     int8 = fp32.with_suffix(".int8.onnx")
     quantize_int8(fp32, int8, "static", calibration)
     config = graph.model.config
     variants = [*eager_variants(label, graph, params, threads), *served_variants(label, params, fp32, int8, threads, graph_level),
                 *peer_variants(tmp, label, params, fp32, config.n_heads, config.d_model, threads, calibration, int8_sweep)]
-    return with_gflop(variants, gflop(fp32))
+    return with_graph(variants, fp32)
 
 
 def find_bundled(models_root: Path, name: str = "focalgatednet") -> Path | None:
@@ -262,19 +266,27 @@ def bundled_variants(tmp: Path, folder: Path, threads: int, graph_level: str | N
                 *served_variants(label, params, fp32, int8, threads, graph_level, served_level),
                 *peer_variants(tmp, label, params, fp32, model_config.n_heads, model_config.d_model, threads, calibration,
                                int8_sweep)]
-    return with_gflop(variants, gflop(fp32))
+    return with_graph(variants, fp32)
 
 
-def gflop(path: Path) -> float:
-    from kneecast.loadtest.roofline import flops_per_window
-
-    return flops_per_window(path) / 1e9
-
-
-def with_gflop(variants: list[Variant], value: float) -> list[Variant]:
+def with_graph(variants: list[Variant], fp32: Path) -> list[Variant]:
+    """`variants` of the model whose fp32 graph is `fp32`, with its FLOPs per window."""
+    gflop = flops_per_window(fp32) / 1e9
     for v in variants:
-        v.gflop = value
+        v.graph, v.gflop = fp32, gflop
     return variants
+
+
+def measure_floors(tmp: Path, variants: list[Variant], threads: int) -> dict[str, dict[str, float]]:
+    """Each model's floor (ms) per precision its variants compute in, measured once per model and set on
+    every variant; {model: {precision: ms}}."""
+    models: dict[str, tuple[Path, set[str]]] = {}
+    for v in variants:
+        models.setdefault(v.model, (v.graph, set()))[1].add(v.precision)
+    floors = {model: floors_ms(tmp, graph, threads, tuple(sorted(precisions))) for model, (graph, precisions) in models.items()}
+    for v in variants:
+        v.floor_ms = floors[v.model].get(v.precision)
+    return floors
 
 
 def sample_windows(n: int, seq_len: int = 128, seed: int = 0) -> np.ndarray:
@@ -320,32 +332,30 @@ def time_batches(variants: list[Variant], windows: np.ndarray, batches: tuple[in
                 v.ms_per_window.setdefault(b, []).append((time.perf_counter() - t0) * 1e3 / (calls * b))
 
 
-def results(variants: list[Variant], peaks: dict[str, float]) -> list[dict]:
-    """One row per variant: latency, batch throughput, ratios to its model's PyTorch eager row and to the
-    floor its precision's measured GEMM peak sets (`peaks`: FLOP/s by precision)."""
+def results(variants: list[Variant]) -> list[dict]:
+    """One row per variant: latency, batch throughput, ratios to its model's PyTorch eager row and to its
+    floor (its matrix products alone, at its precision)."""
     rows = []
     eager = {}
     for v in variants:
         t = np.asarray(v.times_ms)
         per_window = {b: float(np.median(ms)) for b, ms in v.ms_per_window.items()}
-        peak = peaks.get(v.precision)
-        floor_ms = v.gflop * 1e9 / peak * 1e3 if v.gflop is not None and peak else None
         row = {"model": v.model, "runtime": v.runtime, "served": v.served, "precision": v.precision, "params": v.params,
                "gflop_per_window": v.gflop, "runs": int(len(t)),
                "mean_ms": float(t.mean()), "p50_ms": float(np.percentile(t, 50)), "p99_ms": float(np.percentile(t, 99)),
-               "min_ms": float(t.min()), "max_ms": float(t.max()), "floor_ms": floor_ms,
+               "min_ms": float(t.min()), "max_ms": float(t.max()), "floor_ms": v.floor_ms,
                "ms_per_window_by_batch": {str(b): ms for b, ms in per_window.items()},
                "batch8_windows_per_s": 1e3 / per_window[8] if 8 in per_window else None}
         base = eager.setdefault(v.model, row)  # each model's first variant: PyTorch eager, `threads` threads
         row["p50_ratio_to_eager"] = row["p50_ms"] / base["p50_ms"]
         row["p99_ratio_to_eager"] = row["p99_ms"] / base["p99_ms"]
-        row["p50_ratio_to_floor"] = row["p50_ms"] / floor_ms if floor_ms else None
+        row["p50_ratio_to_floor"] = row["p50_ms"] / v.floor_ms if v.floor_ms else None
         row["vs_paper_2.98ms"] = "faster" if row["p50_ms"] < PAPER_CLAIM_MS else "slower"
         rows.append(row)
     return rows
 
 
-def verdict(rows: list[dict], cpu: str, threads: int, peaks: dict[str, float]) -> str:
+def verdict(rows: list[dict], cpu: str, threads: int) -> str:
     paper = [r for r in rows if r["model"].startswith("paper preset")]
     served = [r for r in paper if r["served"]] or paper
     best, fastest = min(served, key=lambda r: r["p50_ms"]), min(paper, key=lambda r: r["p50_ms"])
@@ -357,12 +367,12 @@ def verdict(rows: list[dict], cpu: str, threads: int, peaks: dict[str, float]) -
     if fastest is not best:
         line += f" (fastest peer: {fastest['runtime']}, p50 {fastest['p50_ms']:.2f} ms)"
     floors = {r["precision"]: r["floor_ms"] for r in paper if r["floor_ms"]}
-    if floors and best["gflop_per_window"]:
+    if floors and best["floor_ms"]:
         precision, floor = min(floors.items(), key=lambda kv: kv[1])
-        line += (f". Floor: {best['gflop_per_window']:.2f} GFLOP per window at this machine's best measured GEMM peak "
-                 f"({precision}, {peaks[precision] / 1e12:.2f} TOPS on {threads} threads) is {floor:.2f} ms, so "
-                 f"{PAPER_CLAIM_MS} ms is " + ("above the floor: reachable in principle" if floor <= PAPER_CLAIM_MS
-                                               else "below this machine's floor: out of reach here")
+        line += (f". Floor: the paper preset's matrix products alone ({best['gflop_per_window']:.2f} GFLOP per window, at its "
+                 f"own shapes) take {floor:.2f} ms in {FLOOR_KERNELS[precision]} on {threads} threads, the fastest kernels "
+                 f"measured, so {PAPER_CLAIM_MS} ms is " + ("above that floor: reachable in principle" if floor <= PAPER_CLAIM_MS
+                                                             else "below what these kernels reach on this CPU")
                  + f"; the served best is {best['p50_ms'] / best['floor_ms']:.1f}x its own floor ({best['floor_ms']:.2f} ms)")
     line += "."
     bundled = [r for r in rows if r["model"].startswith("bundled") and r["served"]]
@@ -377,10 +387,11 @@ def markdown(report: dict) -> str:
     m = report["machine"]
     batches = report["batches"]
     peaks = ", ".join(f"{p} {v / 1e9:.0f} GFLOP/s" for p, v in report["gemm_peaks_flops"].items())
+    kernels = ", ".join(f"{p}: {k}" for p, k in report["floor"]["kernels"].items())
     lines = [f"Batch-1 inference, {report['threads']} threads, {report['runs']} timed runs per variant after "
              f"{report['warmup']} warm-up; ms per window at batch {', '.join(map(str, batches))} is the median of "
-             f"{report['batch_runs']} interleaved rounds. CPU: {cpu_label(m)}. Measured GEMM peaks ({report['threads']} threads): {peaks}; "
-             "floor = FLOPs per window / the row's precision's peak.", "",
+             f"{report['batch_runs']} interleaved rounds. CPU: {cpu_label(m)}. Floor = {report['floor']['what']} ({kernels}); "
+             f"for scale, one {'x'.join(map(str, GEMM_SHAPE))} GEMM runs at {peaks}.", "",
              "| model | runtime | served | p50 ms | p99 ms | mean ms | min ms | p50 / eager | p99 / eager | floor ms | "
              "p50 / floor | batch-8 windows/s |" + "".join(f" ms/window @{b} |" for b in batches),
              "|---|---|:---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|" + "---:|" * len(batches)]
@@ -412,8 +423,6 @@ def parse_archs(text: str | None) -> tuple[str, ...]:
 def bench(runs: int, warmup: int, batch_runs: int, threads: int, models_root: Path, out_dir: Path,
           batches: tuple[int, ...] = DEFAULT_BATCHES, archs: tuple[str, ...] = (), preset: str = "compact",
           graph_level: str | None = None, int8_sweep: bool = False) -> dict:
-    from kneecast.loadtest.roofline import gemm_peaks
-
     if runs < 1 or warmup < 0 or batch_runs < 1 or threads < 1 or not batches or min(batches) < 1:
         raise SystemExit("kneecast bench: --runs, --batch-runs, --threads and every --batches size must be >= 1, "
                          "--warmup >= 0")
@@ -433,14 +442,19 @@ def bench(runs: int, warmup: int, batch_runs: int, threads: int, models_root: Pa
         for arch in archs:
             variants += exported_variants(Path(tmp), arch, preset, threads, graph_level)
         peaks = gemm_peaks(Path(tmp), threads)
+        floors = measure_floors(Path(tmp), variants, threads)
         time_batch_one(variants, windows, runs, warmup)
         time_batches(variants, windows, tuple(batches), batch_runs)
     m = machine()
-    rows = results(variants, peaks)
+    rows = results(variants)
     report = {"paper_claim_ms": PAPER_CLAIM_MS, "threads": threads, "runs": runs, "warmup": warmup,
               "batch_runs": batch_runs, "batches": list(batches), "graph_level": graph_level or "as kneecast serve",
-              "machine": m, "gemm_peaks_flops": peaks, "bundled_model": str(folder) if folder else None,
-              "results": rows, "verdict": verdict(rows, m["cpu_model"], threads, peaks)}
+              "machine": m, "gemm_peaks_flops": peaks, "floor": {
+                  "what": f"the model's matrix products alone, at its own batch-1 shapes, as one graph of GEMMs, best of "
+                          f"{FLOOR_REPEATS} runs on {threads} threads",
+                  "kernels": {p: FLOOR_KERNELS[p] for p in sorted({p for f in floors.values() for p in f})}, "ms": floors},
+              "bundled_model": str(folder) if folder else None,
+              "results": rows, "verdict": verdict(rows, m["cpu_model"], threads)}
     write_json(report, out_dir / "bench.json")
     (out_dir / "bench.md").write_text(markdown(report))
     print(markdown(report))

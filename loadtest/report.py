@@ -7,6 +7,8 @@ import os
 import platform
 from pathlib import Path
 
+from kneecast.provenance import provenance
+
 PERCENTILE_KEYS = ("p50", "p90", "p99", "p99.9", "max")
 ISA_FLAGS = ("avx2", "avx512f", "avx512_vnni", "avx_vnni", "avx512_bf16", "amx_bf16", "amx_int8", "amx_tile")
 FIGURE_COLUMNS = ("p50 ms | p90 ms | p99 ms | p99.9 ms | max ms | forecasts/s | stale replaced | missing | errors | "
@@ -172,4 +174,6 @@ def latency_plot(histograms: list[tuple[str, object]], path: Path, title: str) -
 
 
 def write_json(data: dict, path: Path) -> None:
-    path.write_text(json.dumps(data, indent=2, default=float) + "\n")
+    """`data` with the run's provenance (CPU, date, commit, command) first, so the file alone says where
+    its figures came from."""
+    path.write_text(json.dumps({"provenance": provenance(), **data}, indent=2, default=float) + "\n")

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 # The pyproject extra each subcommand needs (kneecast/cli.py hides a command whose extra is missing).
@@ -131,5 +130,7 @@ def _bench(args: argparse.Namespace) -> int:
           f"contiguous {drift['contiguous']}")
     print(f"forecast timestamps are their frames' LSL times: {figures['forecast_timestamps_are_frame_times']}")
     if args.json:
-        args.json.write_text(json.dumps(figures, indent=1) + "\n")
+        from kneecast.loadtest.report import write_json  # with the provenance every report carries
+
+        write_json(figures, args.json)
     return 0

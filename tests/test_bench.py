@@ -33,8 +33,11 @@ def test_short_bench_reports(tmp_path, capsys):
         if r["runtime"].split(" (")[0] == "pytorch eager fp32":  # the baseline, threads = 2
             assert r["p50_ratio_to_eager"] == 1.0 and r["p99_ratio_to_eager"] == 1.0
     assert "2.98 ms" in report["verdict"]
-    # Served or not, the floor its precision's measured GEMM peak sets, FLOPs from the graph.
+    # Served or not, the floor at its precision: the model's own matrix products alone, FLOPs from the graph.
     assert set(report["gemm_peaks_flops"]) >= {"fp32", "int8"} and "floor" in report["verdict"]
+    assert "matrix products alone" in report["floor"]["what"] and set(report["floor"]["kernels"]) >= {"fp32", "int8"}
+    assert {r["model"] for r in rows} == set(report["floor"]["ms"])
+    assert report["provenance"]["command"].startswith("kneecast bench --runs 4") and report["provenance"]["cpu"]
     for r in rows:
         assert isinstance(r["served"], bool) and r["floor_ms"] > 0 and r["p50_ratio_to_floor"] > 0
         assert r["served"] == (r["runtime"] in ("onnxruntime fp32", "onnxruntime int8 (static)") or r["runtime"].startswith("openvino ")
