@@ -6,7 +6,8 @@ rule that chose the served variant on validation data.
 
 A block in accuracy.md is the lines between `<!-- tables.py BLOCK -->` and `<!-- end -->`, where BLOCK
 is `design`, a results folder's name (its MAE table), `floors FOLDER ARCH` (the per-seed floor check),
-`ablation SET` (the served variant with and without the sensors) or `readme` (the README's rows).
+`ablation SET` (the served variant with and without the sensors), `card PATH` (a bundled model's card),
+`manifest FOLDER` (a bundled model's manifest metrics) or `readme` (the README's rows).
 
 The rule, fixed before the design runs: on each set, a candidate's score is its MAE at each horizon
 divided by the better floor's there, averaged over the seven horizons; the served variant has the lowest
@@ -22,7 +23,8 @@ import json
 import re
 from pathlib import Path
 
-RESULTS = Path(__file__).parents[3] / "docs" / "results" / "accuracy"
+REPO = Path(__file__).parents[3]
+RESULTS = REPO / "docs" / "results" / "accuracy"
 SETS = ("biomechzoo", "uci", "synthetic")
 FLOORS = ("persistence", "constant-velocity")
 HORIZONS = ("1", "10", "20", "40", "60", "80", "100")
@@ -103,6 +105,37 @@ def ablation_table(name: str) -> str:
     return "\n".join(lines)
 
 
+def card_table(path: str) -> str:
+    """A bundled model's card (bundle_biomechzoo.py --card): who it never saw, and its test MAE beside the floors."""
+    card = json.loads((REPO / path).read_text())
+    horizons = [h for h in HORIZONS if h in card["test_mae_deg"]]
+    lines = [f"| `{card['model']}` on {', '.join(card['never_seen'])} ({card['test_windows']} windows) | "
+             + " | ".join(f"{h} ms" for h in horizons) + " |", "|---|" + "---:|" * len(horizons)]
+    lines.append(f"| {card['architecture']} (served) | " + " | ".join(f"{card['test_mae_deg'][h]:.3f}" for h in horizons) + " |")
+    for floor, mae in card["floors_test_mae_deg"].items():
+        lines.append(f"| {floor} (floor) | " + " | ".join(f"{mae[h]:.3f}" for h in horizons) + " |")
+    people = card["people"]
+    lines.append("")
+    lines.append(f"Trained on {', '.join(people['train'])}; validation (early stopping) {', '.join(people['validation'])}; "
+                 f"never seen in any step: {', '.join(people['test'])}. Measured on {card['provenance']['cpu']}, "
+                 f"{card['provenance']['date'][:10]}, commit {card['provenance']['commit'][:12]}.")
+    return "\n".join(lines)
+
+
+def manifest_table(folder: str) -> str:
+    """A bundled model's test metrics as its manifest records them (fp32, and int8's delta)."""
+    manifest = json.loads((REPO / folder / "manifest.json").read_text())
+    at = manifest["metrics"]["test"]["at"]
+    horizons = [h for h in HORIZONS if h in at]
+    lines = [f"| `{folder}` ({manifest['architecture']}), test split | " + " | ".join(f"{h} ms" for h in horizons) + " |",
+             "|---|" + "---:|" * len(horizons)]
+    lines.append("| fp32 (served) | " + " | ".join(f"{at[h]['mae']:.3f}" for h in horizons) + " |")
+    delta = manifest["quantization"]["accuracy"]["per_horizon_ms"]  # on the first 1024 test windows
+    lines.append("| int8 MAE - fp32 MAE (1024 test windows) | "
+                 + " | ".join(f"{delta[h]['mae_delta_deg']:+.3f}" if h in delta else "" for h in horizons) + " |")
+    return "\n".join(lines)
+
+
 def floor_check(target: str, arch: str) -> str:
     """Per seed: the horizons where `arch` is worse than the better floor (by more than float rounding)."""
     rows = load(target)["summary"]
@@ -115,7 +148,8 @@ def floor_check(target: str, arch: str) -> str:
 
 
 REPORT = Path(__file__).parents[1] / "accuracy.md"
-README = Path(__file__).parents[3] / "README.md"
+README = REPO / "README.md"
+MODELS_DOC = REPO / "docs" / "models.md"
 RUN_ALL = Path(__file__).with_name("run_all.sh")
 
 
@@ -133,6 +167,10 @@ def render(block: str) -> str:
         return floor_check(*rest)
     if kind == "ablation":
         return ablation_table(*rest)
+    if kind == "card":
+        return card_table(*rest)
+    if kind == "manifest":
+        return manifest_table(*rest)
     if kind == "readme":
         return readme_table(served())
     return mae_table(kind)
@@ -151,7 +189,7 @@ def main() -> None:
     if args.choose:
         print(choose()[0])
     elif args.write:
-        for path in (REPORT, README):
+        for path in (REPORT, README, MODELS_DOC):
             path.write_text(refreshed(path.read_text()))
     else:
         print(refreshed(REPORT.read_text()))
