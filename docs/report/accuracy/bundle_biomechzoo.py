@@ -1,5 +1,5 @@
 """Train the winning variant on the biomechZoo EMG + knee recordings and export it into the model
-repository (issue 10, section 5): `models/focalgatednet-biomechzoo/1/`.
+repository: `models/focalgatednet-biomechzoo/2/`.
 
 The EMG is preprocessed offline by the same streaming transform the service must apply per session
 (gait/transforms.py `emg_envelope`); the specs go into the manifest's `preprocessing` field, which
@@ -11,7 +11,7 @@ choice; the validation people HC030, HC038 and HC044 choose the variant and stop
 other seven train. So the manifest's test accuracy is what three people the model never saw, in any
 step, get.
 
-    python docs/report/accuracy/bundle_biomechzoo.py --out models/focalgatednet-biomechzoo/1
+    python docs/report/accuracy/bundle_biomechzoo.py --out models/focalgatednet-biomechzoo/2
 """
 
 from __future__ import annotations
@@ -48,8 +48,8 @@ def add_preprocessing(folder: str | Path, specs: list[dict]) -> None:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--data", default=str(DATA))
-    p.add_argument("--arch", default="focalgatednet-anchored-step1",
-                   help="default: the variant with the lowest validation loss on these recordings (docs/report/accuracy.md)")
+    p.add_argument("--arch", default="focalgatednet-anchored-slope",
+                   help="default: the served variant, chosen on validation data (docs/report/accuracy.md)")
     p.add_argument("--name", default="focalgatednet-biomechzoo")
     p.add_argument("--test-people", default="HC003,HC034,HC042")
     p.add_argument("--val-people", default="HC030,HC038,HC044")
@@ -58,8 +58,8 @@ def main() -> None:
     p.add_argument("--max-train-windows", type=int, default=3200)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--out", default="models/focalgatednet-biomechzoo/1")
-    p.add_argument("--card", default="docs/results/models/focalgatednet-biomechzoo-1.json",
+    p.add_argument("--out", default="models/focalgatednet-biomechzoo/2")
+    p.add_argument("--card", default="docs/results/models/focalgatednet-biomechzoo-2.json",
                    help="the model card's figures: people per split, test MAE beside both floors, provenance")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
