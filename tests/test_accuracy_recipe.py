@@ -60,3 +60,20 @@ def test_a_stored_run_is_keyed_by_the_arguments(tmp_path):
         assert subprocess.run(base + extra, cwd=REPO, capture_output=True, text=True, timeout=300).returncode == 0
     stored = sorted(p.name for p in (tmp_path / "runs").iterdir())
     assert len(stored) == 2 and all(name.startswith("paper-nlinear-0-") for name in stored)  # the repeat resumed
+
+
+def test_the_bundled_real_data_model_s_recipe_runs_at_tiny_scale_and_writes_its_card(tmp_path):
+    if not (REAL / "biomechzoo").is_dir():
+        pytest.skip(f"{REAL} is absent")
+    out, card = tmp_path / "focalgatednet-biomechzoo" / "2", tmp_path / "card.json"
+    result = subprocess.run([sys.executable, str(RUN_ALL.parent / "bundle_biomechzoo.py"), "--data", str(REAL / "biomechzoo"),
+                             "--epochs", "1", "--max-train-windows", "32", "--out", str(out), "--card", str(card)],
+                            cwd=REPO, capture_output=True, text=True, timeout=900)
+    assert result.returncode == 0, result.stderr[-3000:]
+    written = json.loads(card.read_text())
+    assert written["people"]["test"] == written["never_seen"] == ["HC003", "HC034", "HC042"]
+    assert not set(written["people"]["test"]) & set(written["people"]["train"] + written["people"]["validation"])
+    assert {"cpu", "date", "commit", "command"} <= set(written["provenance"])
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["training_data"]["held_out"] == ["HC003", "HC034", "HC042"]
+    assert manifest["training_data"]["validation_people"] == ["HC030", "HC038", "HC044"]
