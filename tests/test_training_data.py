@@ -186,4 +186,4 @@ def test_flags_are_generated_from_every_config_field():
     changes = {k: v for cls in (ExperimentConfig, DataConfig, WindowSpec, TrainConfig) for k, v in given(args, cls).items()}
     config = ExperimentConfig().with_(**changes)
     assert config.archs == ("nlinear", "lstm", "gru") and config.spec.seq_len == 64
-    assert config.data_config.eval_stride == 5 and config.data_config.train_stride == 10 and config.train.epochs == 2
+    assert config.data_config.eval_stride == 5 and config.data_config.train_stride == 1 and config.train.epochs == 2

@@ -98,7 +98,9 @@ class TrainConfig:
 
 @dataclass(frozen=True)
 class ExperimentConfig:
-    data_config: DataConfig = DataConfig(train_stride=10, eval_stride=25)
+    # Every window can train (3200 random ones per epoch), and scored windows are every 7th: strides prime to a
+    # held slow channel's period (10 frames for a 100 Hz knee), so no phase of the hold is left out.
+    data_config: DataConfig = DataConfig(train_stride=1, eval_stride=7)
     spec: WindowSpec = WindowSpec(128, 64, 100)
     preset: str = option("compact", "model size preset: compact | paper")
     archs: tuple[str, ...] = option(tuple(ARCHITECTURES), "architectures to compare (space- or comma-separated)",

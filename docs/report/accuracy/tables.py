@@ -86,7 +86,7 @@ def readme_table(served: str) -> str:
     for name, label in README_SETS.items():
         rows = load(name)["summary"]
         cell = lambda arch, h: f"{rows[arch][h]['mae']:.3f}"  # noqa: E731
-        lines.append(f"| {label} | **{served}** | " + " | ".join(f"**{cell(served, h)}**" for h in README_HORIZONS) + " |")
+        lines.append(f"| {label} | **{served}** | " + " | ".join(cell(served, h) for h in README_HORIZONS) + " |")
         lines.append("| | focalgatednet, paper-faithful | " + " | ".join(cell("focalgatednet", h) for h in README_HORIZONS) + " |")
         lines.append("| | persistence / constant velocity | "
                      + " | ".join(f"{cell('persistence', h)} / {cell('constant-velocity', h)}" for h in README_HORIZONS) + " |")
