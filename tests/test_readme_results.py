@@ -72,7 +72,7 @@ def replicas(report: dict) -> list[str]:
 
 
 def lsl_bridge(report: dict) -> list[str]:
-    return [f"{report['recording']} recording, {report['max_wait_ms']:g} ms lookahead",
+    return [f"{report['recording']} recording, {report['max_wait_ms']:g} ms wait for a late stream",
             f"adds p99 {report['bridge_latency_ms']['p99']:.1f} ms beyond the service's own",
             f"MAE within {report['accuracy']['max_mae_difference_deg']:.2g} deg of offline"]
 
