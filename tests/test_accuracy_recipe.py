@@ -32,7 +32,7 @@ def test_every_target_names_zoo_models_only_and_the_usage_lists_them_all():
         line = re.search(rf"^{variable}=(\S+)$", RUN_ALL.read_text(), re.MULTILINE).group(1)
         served = re.search(r"^SERVED=(\S+)$", RUN_ALL.read_text(), re.MULTILINE).group(1)
         assert set(line.replace("$SERVED", served).split(",")) <= set(ARCHITECTURES)
-    usage = re.search(r"usage: \$0 (\S+)", RUN_ALL.read_text()).group(1).split("|")
+    usage = re.search(r"usage: \$0 ([a-z|-]+)", RUN_ALL.read_text()).group(1).split("|")
     assert usage == TARGETS
 
 
