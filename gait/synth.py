@@ -326,6 +326,8 @@ def _simulate(subject: Subject, mode: str, name: str, plan, rng: np.random.Gener
     header = t0 + np.arange(n) / FS
     n_imu = int((n - 1) / FS * IMU_FS - IMU_CLOCK_OFFSET_S * IMU_FS) + 1
     imu_header = t0 + IMU_CLOCK_OFFSET_S + np.arange(n_imu) / IMU_FS
+    # The IMU's own samples: the simulated signal read at each IMU sample instant, as the sensor measures it.
+    # This makes the recording, not the model's input: loaders hold these samples onto the 1 kHz clock.
     imu_values = np.stack([np.interp(imu_header, header, row) for row in imu], 1)
     return RawTrial(subject.name, mode, name, {"emg": (header, emg.T), "gon": (header, gon.T), "imu": (imu_header, imu_values)},
                     truth={"emg_delay_s": subject.delay_s})

@@ -36,22 +36,31 @@ def command_line() -> str:
     return shlex.join(sys.argv)
 
 
-def cpu_model() -> str:
-    """The CPU's model name from /proc/cpuinfo, else what `platform` knows."""
+def cpuinfo() -> dict[str, str]:
+    """The first processor's fields in /proc/cpuinfo (none off Linux)."""
+    fields: dict[str, str] = {}
     try:
         with open("/proc/cpuinfo") as f:
             for line in f:
+                if not line.strip():
+                    break
                 key, _, value = line.partition(":")
-                if key.strip() == "model name":
-                    return value.strip()
+                fields[key.strip()] = value.strip()
     except OSError:
         pass
-    return platform.processor() or platform.machine() or "unknown"
+    return fields
 
 
-def git_commit(repository: Path = REPOSITORY) -> str | None:
-    """HEAD of `repository`, with "-dirty" when tracked files differ from it (as `git describe --dirty`);
-    None when kneecast does not run from a git checkout (an installed package, a container) or git is missing."""
+def cpu_model(info: dict[str, str] | None = None) -> str:
+    """The CPU's model name from /proc/cpuinfo (or the `cpuinfo()` fields given), else what `platform` knows."""
+    info = cpuinfo() if info is None else info
+    return info.get("model name") or platform.processor() or platform.machine() or "unknown"
+
+
+def git_commit(repository: Path = REPOSITORY, paths: tuple[str, ...] = ()) -> str | None:
+    """HEAD of `repository`, with "-dirty" when tracked files differ from it (as `git describe --dirty`;
+    with `paths`, only changes below those paths count); None when kneecast does not run from a git
+    checkout (an installed package, a container) or git is missing."""
     def git(*args: str) -> str:
         return subprocess.run(["git", "-C", str(repository), *args], capture_output=True, text=True, check=True,
                               timeout=10).stdout.strip()
@@ -60,7 +69,7 @@ def git_commit(repository: Path = REPOSITORY) -> str | None:
         if Path(git("rev-parse", "--show-toplevel")).resolve() != repository:
             return None  # installed inside someone else's checkout (a venv in a repository): not our commit
         commit = git("rev-parse", "HEAD")
-        return commit + "-dirty" if git("status", "--porcelain", "--untracked-files=no") else commit
+        return commit + "-dirty" if git("status", "--porcelain", "--untracked-files=no", "--", *paths) else commit
     except (OSError, subprocess.SubprocessError):
         return None
 

@@ -7,7 +7,7 @@ import os
 import platform
 from pathlib import Path
 
-from kneecast.provenance import provenance
+from kneecast.provenance import cpu_model, cpuinfo, provenance
 
 PERCENTILE_KEYS = ("p50", "p90", "p99", "p99.9", "max")
 ISA_FLAGS = ("avx2", "avx512f", "avx512_vnni", "avx_vnni", "avx512_bf16", "amx_bf16", "amx_int8", "amx_tile")
@@ -22,28 +22,13 @@ def figure_header(first: str, *last: str) -> list[str]:
     return [f"| {' | '.join(names)} |", f"|{'|'.join(aligns)}|"]
 
 
-def cpuinfo() -> dict[str, str]:
-    """The first processor's fields in /proc/cpuinfo (none off Linux)."""
-    fields: dict[str, str] = {}
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if not line.strip():
-                    break
-                key, _, value = line.partition(":")
-                fields[key.strip()] = value.strip()
-    except OSError:
-        pass
-    return fields
-
-
 def machine() -> dict:
     """Where the figures were measured: CPU model, family and model numbers, the instruction sets the
     runtimes' kernels use, cores visible, OS. The numbers because a VM's model name can hide the
     generation: a Zen 2 and a Zen 5 both call themselves "AMD EPYC"."""
     info = cpuinfo()
     numbers = f"family {info['cpu family']} model {info['model']}" if "cpu family" in info and "model" in info else None
-    return {"cpu_model": info.get("model name") or platform.processor() or "unknown", "cpu_family_model": numbers,
+    return {"cpu_model": cpu_model(info), "cpu_family_model": numbers,
             "cpu_flags": [flag for flag in ISA_FLAGS if flag in info.get("flags", "").split()],
             "cores": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version()}
 

@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
-import subprocess
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -62,6 +61,7 @@ def load(data: DataConfig, envelope: bool, knee_only: bool = False) -> list:
 NOT_IN_KEY = ("out", "tables_only", "archs", "seeds", "paired_seeds", "threads", "held_out")
 
 
+REPOSITORY = Path(__file__).resolve().parents[3]
 CODE = ("gait", "training", "docs/report/accuracy/compare.py")  # what computes a run, relative to the checkout
 
 
@@ -71,26 +71,15 @@ def code_provenance(key: str) -> dict:
     the run key that names the stored runs."""
     from kneecast.provenance import git_commit, provenance
 
-    record = provenance() | {"code_key": key}
-    repository = Path(__file__).resolve().parents[3]
-    changed = subprocess.run(["git", "-C", str(repository), "status", "--porcelain", "--", *CODE],
-                             capture_output=True, text=True).stdout.strip()
-    commit = git_commit()
-    if commit is not None:
-        record["commit"] = commit.removesuffix("-dirty") + ("-dirty" if changed else "")
-    return record
+    return provenance() | {"commit": git_commit(paths=CODE), "code_key": key}
 
 
 def run_key(args) -> str:
-    """What a stored run depends on: the source code that trains and scores it and the run's arguments."""
-    import kneecast.gait
-    import kneecast.training
-
+    """What a stored run depends on: the source of the CODE paths that train and score it, and its arguments."""
     digest = hashlib.sha256()
-    for package in (kneecast.gait, kneecast.training):
-        for source in sorted(Path(package.__file__).parent.rglob("*.py")):
+    for path in map(REPOSITORY.joinpath, CODE):
+        for source in sorted(path.rglob("*.py")) if path.is_dir() else [path]:
             digest.update(source.read_bytes())
-    digest.update(Path(__file__).read_bytes())
     config = {k: v for k, v in sorted(vars(args).items()) if k not in NOT_IN_KEY}
     digest.update(json.dumps(config, sort_keys=True, default=str).encode())
     return digest.hexdigest()[:12]

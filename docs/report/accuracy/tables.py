@@ -34,10 +34,15 @@ def load(target: str) -> dict:
     return json.loads((RESULTS / target / "summary.json").read_text())
 
 
+def better_floor(rows: dict) -> dict[str, float]:
+    """At each horizon, the lower of the two floors' MAE."""
+    return {h: min(rows[f][h]["mae"] for f in FLOORS) for h in HORIZONS}
+
+
 def scores(summary: dict) -> dict[str, float]:
     """Each learned model's mean over horizons of MAE / the better floor's MAE (1: as good as the floors)."""
     rows = summary["summary"]
-    floor = {h: min(rows[f][h]["mae"] for f in FLOORS) for h in HORIZONS}
+    floor = better_floor(rows)
     return {arch: sum(row[h]["mae"] / floor[h] for h in HORIZONS) / len(HORIZONS)
             for arch, row in rows.items() if arch not in FLOORS}
 
@@ -139,9 +144,9 @@ def manifest_table(folder: str) -> str:
 def floor_check(target: str, arch: str) -> str:
     """Per seed: the horizons where `arch` is worse than the better floor (by more than float rounding)."""
     rows = load(target)["summary"]
-    floor = {h: min(rows[f][h]["mae"] for f in FLOORS) for h in HORIZONS}
+    floor = better_floor(rows)
     lines = []
-    for seed, per_h in sorted(rows[arch]["1"]["mae_per_seed"].items()):
+    for seed in sorted(rows[arch]["1"]["mae_per_seed"]):
         worse = [h for h in HORIZONS if rows[arch][h]["mae_per_seed"][seed] > floor[h] + 1e-6]
         lines.append(f"seed {seed}: " + ("never worse than a floor" if not worse else f"worse than a floor at {', '.join(worse)} ms"))
     return "; ".join(lines)
