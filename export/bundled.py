@@ -58,7 +58,7 @@ def build_bundled(out_dir: str | Path, recipe: Recipe = Recipe(), checkpoint_pat
                       protocol=recipe.protocol, train_stride=recipe.train_stride, eval_stride=recipe.eval_stride)
     trials = load_trials(data)
     spec = WindowSpec()  # the paper's contract: 128 in, label 64, 100 out
-    train = TrainConfig(epochs=recipe.epochs, lr=recipe.lr, runs=recipe.runs, seed=recipe.seed, max_train_windows=recipe.max_train_windows,
+    train = TrainConfig(epochs=recipe.epochs, lr=recipe.lr, lr_decay=0.5, patience=3, budget_min=0, keep_untrained=False, runs=recipe.runs, seed=recipe.seed, max_train_windows=recipe.max_train_windows,
                         max_val_windows=recipe.max_val_windows, device="cpu", progress=progress)
     with tempfile.TemporaryDirectory() as tmp:
         checkpoint = train_model(recipe.arch, trials, spec, recipe.preset, train, data,

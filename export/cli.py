@@ -22,6 +22,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--int8-keep-fp32", default=None, metavar="RULES",
                    help="static int8: comma-separated rules whose nodes stay fp32 (default: all of "
                         "embeddings_and_head,concat_input,activation_product; 'none' for none; docs/performance.md)")
+    p.add_argument("--strict", action="store_true",
+                   help="refuse to export a model worse than a floor (persistence, constant velocity) at any horizon "
+                        "on its own validation data (without it: a warning, recorded in the manifest's "
+                        "metrics.validation.worse_than_floor)")
     p.add_argument("--exporter", choices=("dynamo", "torchscript"), default="dynamo")
     p.add_argument("--opset", type=int, default=18)
     p.add_argument("--data", nargs="+", default=None,
@@ -41,6 +45,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _export(args: argparse.Namespace) -> int:
+    import sys
     from dataclasses import replace
 
     from kneecast.export.artifact import export_checkpoint, windows_from_dataset
@@ -59,6 +64,17 @@ def _export(args: argparse.Namespace) -> int:
         dataset = checkpoint.rebuild_dataset(moved)
     except ValueError as error:
         raise SystemExit(f"kneecast export: {args.checkpoint}: {error}") from None
+    if "validation" not in checkpoint.metrics:  # written before train compared with the floors: compare now
+        from kneecast.training.evaluate import against_floors
+
+        checkpoint.metrics["validation"] = against_floors(checkpoint.build_model(), dataset, "val", limit=1024)
+    worse = checkpoint.metrics["validation"]["worse_than_floor"]
+    for w in worse:
+        print(f"WARNING: {checkpoint.arch} IS WORSE THAN {w['floor'].upper()} AT {w['horizon_ms']} MS ON ITS OWN VALIDATION "
+              f"DATA ({w['model_mae_deg']:.3f} vs {w['floor_mae_deg']:.3f} deg MAE)", file=sys.stderr)
+    if worse and args.strict:
+        raise SystemExit(f"kneecast export: --strict: {args.checkpoint} is worse than a floor at "
+                         f"{len(worse)} (horizon, floor) pair(s) on its validation data; nothing written")
     manifest = export_checkpoint(checkpoint, args.out, windows_from_dataset(dataset), name=args.name, version=args.version,
                                  int8=args.int8, int8_method=args.int8_method, int8_options=options, exporter=args.exporter, opset=args.opset)
     _print_summary(manifest, args.out)

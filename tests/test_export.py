@@ -239,3 +239,32 @@ def test_bundled_model_is_what_the_default_recipe_builds():
     spec = WindowSpec(manifest["seq_len"], manifest["label_len"], manifest["pred_len"])
     shape = ModelShape(spec, n_channels=len(manifest["channels"]), target_index=manifest["config"]["target_index"])
     assert manifest["config"] == json.loads(json.dumps(asdict(build(recipe.arch, shape, preset=recipe.preset).config)))
+
+
+def test_export_warns_about_a_model_worse_than_a_floor_and_strict_refuses(tmp_path, checkpoint):
+    # one epoch of the plain model on a few hundred windows: far behind holding the last value
+    worse = checkpoint.metrics["validation"]["worse_than_floor"]
+    assert {w["floor"] for w in worse} == {"persistence", "constant-velocity"}
+    assert all(w["model_mae_deg"] > w["floor_mae_deg"] for w in worse)
+    path = tmp_path / "weak.pt"
+    checkpoint.save(path)
+    command = [sys.executable, "-m", "kneecast", "export", str(path), "--no-int8"]
+    refused = subprocess.run([*command, "--out", str(tmp_path / "strict" / "1"), "--strict"], cwd=ROOT,
+                             capture_output=True, text=True)
+    assert refused.returncode != 0 and "--strict" in refused.stderr and "nothing written" in refused.stderr
+    assert not (tmp_path / "strict").exists()
+    warned = subprocess.run([*command, "--out", str(tmp_path / "warned" / "1")], cwd=ROOT, capture_output=True,
+                            text=True, check=True)
+    assert "IS WORSE THAN PERSISTENCE AT 1 MS ON ITS OWN VALIDATION DATA" in warned.stderr
+    manifest = json.loads((tmp_path / "warned" / "1" / "manifest.json").read_text())
+    assert manifest["metrics"]["validation"]["worse_than_floor"] == json.loads(json.dumps(worse))
+
+
+def test_a_model_that_is_its_floor_is_not_flagged(dataset):
+    from kneecast.training.evaluate import against_floors
+
+    # the anchored variant starts as persistence plus no velocity: equal to a floor is not worse than it
+    untrained = build("focalgatednet-anchored-slope", dataset.shape, **TINY)
+    check = against_floors(untrained, dataset, "val", limit=256)
+    assert check["split"] == "val" and check["windows"] == 256
+    assert not [w for w in check["worse_than_floor"] if w["floor"] == "persistence"]

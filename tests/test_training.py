@@ -68,7 +68,7 @@ def test_keep_untrained_never_ends_worse_than_the_floor_the_model_starts_as():
     wild = dict(epochs=1, lr=10.0, max_train_windows=64, progress=False, overrides=tiny)
     floor, _ = fit("constant-velocity", dataset, config=TrainConfig(progress=False))
     kept, log = fit("focalgatednet-anchored", dataset, config=TrainConfig(keep_untrained=True, **wild))
-    wrecked, _ = fit("focalgatednet-anchored", dataset, config=TrainConfig(**wild))
+    wrecked, _ = fit("focalgatednet-anchored", dataset, config=TrainConfig(keep_untrained=False, **wild))
     x = torch.from_numpy(dataset.test.batch(list(range(8)))[0])
     with torch.no_grad():
         torch.testing.assert_close(kept(x), floor(x), atol=1e-5, rtol=0)
@@ -165,10 +165,21 @@ def test_training_learns_and_is_deterministic_given_a_seed():
     other, _ = fit("nlinear", dataset, config=TrainConfig(epochs=3, seed=1, progress=False))
     history = log["runs"][0]["history"]
     assert history[-1]["val_loss"] < history[0]["val_loss"]
-    assert [h["lr"] for h in history] == [1e-4, 5e-5, 2.5e-5]  # halved after every epoch
+    # epoch 0 is the untrained model (keep_untrained), then the default rate decays by 0.8 per epoch
+    assert [h["lr"] for h in history] == pytest.approx([0.0, 1e-3, 8e-4, 6.4e-4])
+    assert log["runs"][0]["stopped"] in ("epochs", "patience")
     for name, value in first.state_dict().items():
         assert torch.equal(value, again.state_dict()[name])
     assert any(not torch.equal(v, other.state_dict()[k]) for k, v in first.state_dict().items())
+
+
+def test_a_budget_stops_training_between_epochs_and_says_so():
+    dataset = build_dataset([sine_trial()], SPEC, DataConfig(train_stride=5, eval_stride=50))
+    _, log = fit("lstm", dataset, config=TrainConfig(epochs=50, patience=50, runs=3, budget_min=1e-4, progress=False))
+    assert len(log["runs"]) == 1, "no further run starts once the budget is spent"
+    assert log["runs"][0]["stopped"] == "budget" and log["runs"][0]["epochs"] == 1
+    _, log = fit("nlinear", dataset, config=TrainConfig(epochs=2, budget_min=0, progress=False))
+    assert log["runs"][0]["stopped"] == "epochs" and log["runs"][0]["epochs"] == 2
 
 
 def test_runs_keep_the_best_by_validation():
@@ -210,6 +221,6 @@ def test_an_interrupted_training_resumes_to_the_same_weights(tmp_path):
     # would be off by orders of magnitude more.
     diffs = {k: (v - resumed.state_dict[k]).abs().max().item() for k, v in reference.state_dict.items()}
     assert max(diffs.values()) < 1e-6, (epochs_done, diffs)
-    losses = [[e["train_loss"], e["val_loss"]] for e in resumed.data_summary["training"]["runs"][0]["history"]]
-    expected = [[e["train_loss"], e["val_loss"]] for e in reference.data_summary["training"]["runs"][0]["history"]]
+    losses = [[e["train_loss"], e["val_loss"]] for e in resumed.data_summary["training"]["runs"][0]["history"] if e["epoch"]]
+    expected = [[e["train_loss"], e["val_loss"]] for e in reference.data_summary["training"]["runs"][0]["history"] if e["epoch"]]
     assert np.allclose(losses, expected, rtol=1e-5)

@@ -18,8 +18,11 @@ def _train(args) -> int:
     from dataclasses import replace
 
     from kneecast.gait.windows import WindowSpec
+    import sys
+
     from kneecast.training.config import DataConfig, TrainConfig, given
     from kneecast.training.data import load_trials
+    from kneecast.training.evaluate import floor_table
     from kneecast.training.train import train_model
 
     data = replace(DataConfig(), **given(args, DataConfig))
@@ -30,7 +33,14 @@ def _train(args) -> int:
         raise SystemExit(f"kneecast train: {error}") from None
     checkpoint = train_model(args.arch, trials, spec, args.preset, replace(TrainConfig(), **given(args, TrainConfig)),
                              data, out_checkpoint=args.out)
-    print(json.dumps({"checkpoint": args.out, "test_at_step_h": checkpoint.metrics["test"]["at"]}, indent=1))
+    validation = checkpoint.metrics["validation"]
+    print(floor_table(validation), file=sys.stderr)
+    for worse in validation["worse_than_floor"]:
+        print(f"WARNING: {args.arch} IS WORSE THAN {worse['floor'].upper()} AT {worse['horizon_ms']} MS ON ITS OWN "
+              f"VALIDATION DATA ({worse['model_mae_deg']:.3f} vs {worse['floor_mae_deg']:.3f} deg)", file=sys.stderr)
+    print(json.dumps({"checkpoint": args.out, "validation_mae_at_step_h": validation["mae_at_deg"],
+                      "worse_than_floor": validation["worse_than_floor"],
+                      "test_at_step_h": checkpoint.metrics["test"]["at"]}, indent=1))
     return 0
 
 
@@ -76,10 +86,14 @@ def _align(args) -> int:
 def register(subparsers) -> None:
     from kneecast.gait.windows import WindowSpec
     from kneecast.training.config import DataConfig, ExperimentConfig, TrainConfig, add_flags
+    from kneecast.training.zoo import SERVED
 
     train = subparsers.add_parser("train", help="train one architecture by the paper's protocol",
-                                  description="Train one model of the zoo and write a checkpoint (resumes from <out>.state).")
-    train.add_argument("arch", help="architecture name (see training/zoo.py)")
+                                  description="Train one model of the zoo and write a checkpoint (resumes from <out>.state). "
+                                              "At the end it prints the model's validation MAE per horizon beside both "
+                                              "floors', and warns where the model is worse.")
+    train.add_argument("arch", nargs="?", default=SERVED,
+                       help=f"architecture name (see training/zoo.py; default: {SERVED}, the served variant)")
     train.add_argument("--out", required=True, help="checkpoint path to write")
     train.add_argument("--preset", default="compact", help="model size preset: compact | paper (default: compact)")
     add_flags(train.add_argument_group("data"), DataConfig())
@@ -97,7 +111,7 @@ def register(subparsers) -> None:
     add_flags(experiment, defaults)
     add_flags(experiment.add_argument_group("data"), defaults.data_config)
     add_flags(experiment.add_argument_group("windows"), defaults.spec, skip=("stride",), helps=WINDOW_HELP)
-    add_flags(experiment.add_argument_group("training"), defaults.train)
+    add_flags(experiment.add_argument_group("training"), defaults.train, skip=("budget_min",))
     experiment.set_defaults(handler=_experiment)
 
     data = subparsers.add_parser("data", help="recordings as the model sees them",

@@ -79,21 +79,37 @@ class DataConfig:
 
 @dataclass(frozen=True)
 class TrainConfig:
-    epochs: int = option(10, "at most this many epochs")
-    lr: float = option(1e-4, "initial learning rate (paper: 1e-4)")
-    lr_decay: float = option(0.5, "multiplies the learning rate after every epoch")
-    patience: int = option(3, "epochs without validation improvement before stopping")
+    """How one model trains. The defaults converge on a recording of any size without tuning: an epoch is
+    a fresh random draw of `max_train_windows` windows (all of them when fewer), the rate starts at 1e-3
+    and decays gently, and training stops when the validation loss has not improved for `patience`
+    epochs or the `budget_min` is spent, keeping the best epoch. The paper's recipe (1e-4 halved every
+    epoch, 10 epochs over every window) is `--lr 1e-4 --lr-decay 0.5 --epochs 10 --max-train-windows 0`
+    less the budget; at 1e-4 and 4 epochs the compact models stay near their initialisation on a
+    small recording (issue 30's measurements)."""
+
+    epochs: int = option(30, "at most this many epochs")
+    lr: float = option(1e-3, "initial learning rate (paper: 1e-4)")
+    lr_decay: float = option(0.8, "multiplies the learning rate after every epoch (paper: 0.5)")
+    patience: int = option(3, "epochs without validation improvement before stopping (the best epoch is kept)")
+    budget_min: float = option(10.0, "wall-clock minutes of training, all runs together: no epoch starts that would "
+                               "end past it (0: no limit). A stop by budget depends on the machine's speed; the "
+                               "training log records it")
     batch_size: int = option(32, "windows per step")
     runs: int = option(1, "independent seeds; the best by validation loss is kept (paper: 10)")
-    keep_untrained: bool = option(False, "model selection includes the untrained model (epoch 0): a model that starts "
+    keep_untrained: bool = option(True, "model selection includes the untrained model (epoch 0): a model that starts "
                                   "as a floor (focalgatednet-anchored*) then never ends worse than it on validation")
     seed: int = option(0, "training seed")
-    max_train_windows: int | None = option(None, "a fresh random subset of this many windows per epoch (default: all)")
-    max_val_windows: int | None = option(None, "a fixed evenly spaced subset for validation (default: all)")
+    max_train_windows: int | None = option(4096, "a fresh random subset of this many windows per epoch (0: all)")
+    max_val_windows: int | None = option(1024, "a fixed evenly spaced subset for validation (0: all)")
     device: str = option("auto", "auto (CUDA when present) | cpu | cuda")
     bf16: bool = option(False, "bf16 autocast (CPU AMX or GPU); keep only if metrics hold")
     progress: bool = option(True, "progress bar with loss and windows/s")
     overrides: dict = field(default_factory=dict)  # model config overrides (passed to the builder); no flag
+
+    def __post_init__(self) -> None:  # 0 on the command line means "no limit", as None does in code
+        for name in ("max_train_windows", "max_val_windows"):
+            if getattr(self, name) == 0:
+                object.__setattr__(self, name, None)
 
 
 @dataclass(frozen=True)
@@ -105,7 +121,10 @@ class ExperimentConfig:
     preset: str = option("compact", "model size preset: compact | paper")
     archs: tuple[str, ...] = option(tuple(ARCHITECTURES), "architectures to compare (space- or comma-separated)",
                                     separator=",")
-    train: TrainConfig = TrainConfig(epochs=4, runs=1, max_train_windows=3200, max_val_windows=512)
+    # per model, the budget is what is left of `budget_min` shared among the models still to train
+    train: TrainConfig = TrainConfig(max_train_windows=3200, max_val_windows=512)
+    budget_min: float = option(30.0, "wall-clock minutes for the whole experiment: each model trains within an "
+                               "equal share of what is left (0: no limit; each model then has --epochs)")
     test_windows: int | None = option(2000, "evenly spaced test windows evaluated (default: all)")
     timing_runs: int = option(200, "batch-1 forward passes timed per model")
     threads: int | None = option(None, "torch intra-op threads (default: torch's choice)")
@@ -116,14 +135,16 @@ class ExperimentConfig:
         """Seconds on 2 cores: for the test suite and a smoke check, not for conclusions."""
         return cls(data_config=DataConfig(subjects=1, minutes=0.1, train_stride=20, eval_stride=50),
                    spec=WindowSpec(32, 16, 100),
-                   train=TrainConfig(epochs=1, max_train_windows=64, max_val_windows=64, progress=False),
+                   train=TrainConfig(epochs=1, max_train_windows=64, max_val_windows=64, progress=False), budget_min=0,
                    test_windows=64, timing_runs=5, plot_seconds=0.5, threads=1)
 
     def with_(self, **changes) -> "ExperimentConfig":
-        """A copy with fields changed by name: its own, or those of its data, window or training config."""
+        """A copy with fields changed by name: its own (first: `budget_min` is the experiment's), or those of
+        its data, window or training config."""
+        own = {f.name for f in fields(self)}
         for name in ("data_config", "spec", "train"):
             nested = getattr(self, name)
-            mine = {k: changes.pop(k) for k in [f.name for f in fields(nested)] if k in changes}
+            mine = {k: changes.pop(k) for k in [f.name for f in fields(nested)] if k in changes and k not in own}
             changes[name] = replace(nested, **mine)
         if "archs" in changes:
             changes["archs"] = tuple(changes["archs"])
@@ -139,10 +160,12 @@ class ExperimentConfig:
         t, d = self.train, self.data_config
         if t.runs < 10:
             out.append(f"{t.runs} run(s) per model instead of 10 (best by validation)")
-        if t.epochs < 10:
-            out.append(f"at most {t.epochs} epoch(s) instead of 10 (the learning rate halves every epoch, so the "
-                       f"skipped epochs {t.epochs + 1}-10 would add {100 * sum(0.5**e for e in range(t.epochs, 10)) / sum(0.5**e for e in range(10)):.0f}% "
-                       "of the paper's summed learning rate)")
+        if (t.lr, t.lr_decay, t.epochs) != (1e-4, 0.5, 10):
+            out.append(f"Adam at {t.lr:g}, x{t.lr_decay:g} per epoch, at most {t.epochs} epochs (early stop after "
+                       f"{t.patience} without improvement) instead of the paper's 1e-4 halved per epoch for 10 epochs")
+        if self.budget_min:
+            out.append(f"a wall-clock budget of {self.budget_min:g} min for the whole experiment, shared equally among "
+                       "the models still to train (a model stopped by it says so in its training log)")
         if d.train_stride > 1:
             out.append(f"training windows every {d.train_stride} frames instead of every frame")
         if t.max_train_windows is not None:

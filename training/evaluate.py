@@ -115,3 +115,36 @@ def evaluate(model: torch.nn.Module, dataset, split: str = "test", horizons_ms=N
     pred, true = predict(model.to(device), getattr(dataset, split), device=device, limit=limit)
     pred_deg, true_deg = dataset.to_degrees(pred), dataset.to_degrees(true)
     return horizon_metrics(pred_deg, true_deg, dataset.schema.sample_rate_hz, horizons_ms), pred_deg, true_deg
+
+
+# A model counts as worse than a floor only past float noise: an anchored model that IS the floor at
+# a step (persistence at step 1) must not be flagged for a 1e-7 degree rounding difference.
+WORSE_TOLERANCE_DEG = 1e-4
+
+
+def against_floors(model: torch.nn.Module, dataset, split: str = "val", limit: int | None = None) -> dict:
+    """MAE at step h (degrees) on `split` of the model and of both floors, and every (horizon, floor)
+    where the model is worse: what `kneecast train` prints and `kneecast export` warns about. The
+    default split is validation, so the check never touches the test people."""
+    from kneecast.training.zoo import FLOORS, build
+
+    rows = {"model": model, **{floor: build(floor, dataset.shape) for floor in FLOORS}}
+    mae = {name: {h: m["mae"] for h, m in evaluate(m_, dataset, split, limit=limit)[0]["at"].items()}
+           for name, m_ in rows.items()}
+    worse = [{"horizon_ms": h, "floor": floor, "model_mae_deg": mae["model"][h], "floor_mae_deg": mae[floor][h]}
+             for h in mae["model"] for floor in FLOORS if mae["model"][h] > mae[floor][h] + WORSE_TOLERANCE_DEG]
+    windows = len(getattr(dataset, split)) if limit is None else min(limit, len(getattr(dataset, split)))
+    return {"split": split, "windows": windows, "mae_at_deg": mae, "worse_than_floor": worse}
+
+
+def floor_table(check: dict) -> str:
+    """`against_floors`'s result as a few lines of text, the worse cells marked in capitals."""
+    mae = check["mae_at_deg"]
+    names = list(mae)
+    lines = [f"{check['split']} MAE at step h (deg, {check['windows']} windows):",
+             "  " + f"{'horizon':>8}" + "".join(f"{n:>19}" for n in names)]
+    worse = {(w["horizon_ms"], w["floor"]) for w in check["worse_than_floor"]}
+    for h in mae["model"]:
+        flag = " WORSE THAN " + " AND ".join(f for f in names[1:] if (h, f) in worse) if any((h, f) in worse for f in names[1:]) else ""
+        lines.append("  " + f"{h + ' ms':>8}" + "".join(f"{mae[n][h]:19.3f}" for n in names) + flag)
+    return "\n".join(lines)

@@ -17,6 +17,7 @@ from pathlib import Path
 import torch
 
 from kneecast.gait.windows import Segment, WindowSet
+from kneecast.provenance import cpu_model
 from kneecast.training.config import ExperimentConfig
 from kneecast.training.data import Dataset, build_dataset, load_trials
 from kneecast.training.evaluate import evaluate, fitting_horizons, horizon_steps, inference_time_ms, predict
@@ -39,6 +40,15 @@ def _plot_series(model, dataset: Dataset, seconds: float) -> dict:
         step = horizon_steps(h, rate)
         out[str(h)] = {"pred": pred[:, step - 1].round(3).tolist(), "true": true[:, step - 1].round(3).tolist()}
     return out
+
+
+def _model_budget(config: ExperimentConfig, started: float, to_train: int) -> float:
+    """Minutes the next model may train: an equal share of the experiment's budget left, less a tenth kept
+    for evaluating it (0, no limit, when the experiment has none)."""
+    if not config.budget_min:
+        return 0.0
+    left = config.budget_min - (time.perf_counter() - started) / 60.0
+    return max(0.9 * left / max(to_train, 1), 0.05)
 
 
 def _run_model(arch: str, dataset: Dataset, config: ExperimentConfig, out: Path) -> dict:
@@ -85,14 +95,18 @@ def run_experiment(config: ExperimentConfig, out_dir: str | Path) -> dict:
     trials = load_trials(config.data_config)
     dataset = build_dataset(trials, config.spec, config.data_config, source=config.data_config.describe())
     print(f"data: {dataset.summary}", flush=True)
-    models = {arch: _run_model(arch, dataset, config, out) for arch in config.archs}
+    models = {}
+    for arch in config.archs:
+        to_train = sum(1 for a in config.archs if a not in FLOORS and a not in models)
+        budget = _model_budget(config, started, to_train)
+        models[arch] = _run_model(arch, dataset, replace(config, train=replace(config.train, budget_min=budget)), out)
     results = {
         "config": json.loads(json.dumps(asdict(config), default=str)),
         "data": dataset.summary,
         "schema": dataset.schema.name,
         "reductions": config.reductions(dataset),
         "machine": {"threads": torch.get_num_threads(), "torch": torch.__version__,
-                    "cpu": _cpu_name()},
+                    "cpu": cpu_model()},
         "wall_seconds_this_invocation": time.perf_counter() - started,
         "horizons_ms": fitting_horizons(dataset.spec.pred_len, dataset.schema.sample_rate_hz),
         "floors": [a for a in config.archs if a in FLOORS],
@@ -102,14 +116,3 @@ def run_experiment(config: ExperimentConfig, out_dir: str | Path) -> dict:
     write_report(results, out)
     return results
 
-
-def _cpu_name() -> str:
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    import platform
-
-    return platform.processor() or "unknown"

@@ -1,9 +1,15 @@
-"""The paper's training protocol, deterministic and resumable.
+"""Training by the paper's protocol, with defaults that converge without tuning; deterministic and resumable.
 
-Adam at 1e-4 halved after every epoch, at most 10 epochs, early stopping after 3 epochs without a
-better validation loss (the best epoch's weights are kept; with `keep_untrained` the untrained model
-is epoch 0 and competes too), batch 32, MSE on the normalised target,
-and `runs` independent seeds of which the best by validation loss wins (the paper uses 10).
+Adam with a per-epoch learning-rate decay, early stopping after `patience` epochs without a better
+validation loss (the best epoch's weights are kept; with `keep_untrained` the untrained model is epoch
+0 and competes too), batch 32, MSE on the normalised target, and `runs` independent seeds of which the
+best by validation loss wins (the paper uses 10). The rates and sizes are TrainConfig's (the paper's:
+1e-4 halved every epoch, 10 epochs over every window).
+
+Budget: no epoch starts that would end past `budget_min` minutes of this invocation's training (the
+last epoch's duration is the estimate; the first epoch always runs). A stop by budget is recorded in
+the run's log (`"stopped": "budget"`) because it makes the result depend on the machine's speed: a
+model that must rebuild bit-for-bit sets `budget_min=0`.
 
 Determinism: run r starts from torch seed (seed, r); epoch e shuffles with numpy seed (seed, r, e) and
 re-seeds torch (dropout) the same way, so a run resumed from its end-of-epoch state repeats the
@@ -30,7 +36,7 @@ from kneecast.gait.windows import WindowSpec
 from kneecast.training.checkpoint import Checkpoint
 from kneecast.training.config import DataConfig, TrainConfig
 from kneecast.training.data import Dataset, build_dataset
-from kneecast.training.evaluate import evaluate, predict
+from kneecast.training.evaluate import against_floors, evaluate, predict
 from kneecast.training.zoo import build
 
 
@@ -78,6 +84,13 @@ def _train_epoch(model, optimizer, dataset: Dataset, config: TrainConfig, device
     return total / max(seen, 1)
 
 
+def _over_budget(config: TrainConfig, started: float, current: dict, runs: list) -> bool:
+    """Whether the next epoch would end past the budget (never before a run's first epoch has run)."""
+    if not config.budget_min or current["epoch"] == 0:
+        return False
+    return time.perf_counter() - started + current.get("last_epoch_s", 0.0) > 60.0 * config.budget_min
+
+
 def fit(arch: str, dataset: Dataset, preset: str = "compact", config: TrainConfig = TrainConfig(),
         state_path: str | Path | None = None) -> tuple[torch.nn.Module, dict]:
     """Train `arch` on `dataset` by the paper's protocol; returns the best run's module (eval mode, CPU)
@@ -101,6 +114,8 @@ def fit(arch: str, dataset: Dataset, preset: str = "compact", config: TrainConfi
                               "best_run": 0, "best_val_loss": val, "seconds": time.perf_counter() - started}
 
     for run in range(len(state["runs"]), config.runs):
+        if state["runs"] and config.budget_min and time.perf_counter() - started > 60.0 * config.budget_min:
+            break  # the budget is spent: the runs done so far compete
         current = state["current"]
         torch.manual_seed(config.seed * 1000 + run)
         model = build(arch, dataset.shape, preset=preset, **config.overrides).to(device)
@@ -114,8 +129,13 @@ def fit(arch: str, dataset: Dataset, preset: str = "compact", config: TrainConfi
         else:  # resume this run where its last finished epoch left it
             model.load_state_dict(current["model"])
             optimizer.load_state_dict(current["optimizer"])
+        current.setdefault("stopped", None)
         while current["epoch"] < config.epochs and current["bad_epochs"] < config.patience:
+            if _over_budget(config, started, current, state["runs"]):
+                current["stopped"] = "budget"
+                break
             epoch = current["epoch"]
+            epoch_started = time.perf_counter()
             for group in optimizer.param_groups:
                 group["lr"] = config.lr * config.lr_decay**epoch
             train_loss = _train_epoch(model, optimizer, dataset, config, device, run, epoch)
@@ -132,11 +152,14 @@ def fit(arch: str, dataset: Dataset, preset: str = "compact", config: TrainConfi
                 tqdm.write(f"{arch} run {run + 1} epoch {epoch + 1}: train {train_loss:.4f} val {val:.4f}"
                            f"{' *' if improved else ''}")
             current["epoch"] = epoch + 1
+            current["last_epoch_s"] = time.perf_counter() - epoch_started
             current["model"], current["optimizer"] = model.state_dict(), optimizer.state_dict()
             state["current"] = current
             if state_path:
                 _save_atomic(state, state_path)
-        summary = {"run": run, "epochs": current["epoch"], "val_loss": current["best_val"], "history": current["history"]}
+        stopped = current["stopped"] or ("patience" if current["bad_epochs"] >= config.patience else "epochs")
+        summary = {"run": run, "epochs": current["epoch"], "val_loss": current["best_val"], "stopped": stopped,
+                   "history": current["history"]}
         state["runs"].append(summary)
         if state["best"] is None or current["best_val"] < state["best"]["val_loss"]:
             state["best"] = {"run": run, "val_loss": current["best_val"], "state": current["best_state"]}
@@ -161,12 +184,13 @@ def train_model(arch: str, trials: list, spec: WindowSpec = WindowSpec(), preset
     dataset = build_dataset(trials, spec, data, source=data.describe() if source is None else source)
     state_path = Path(str(out_checkpoint) + ".state") if out_checkpoint else None
     model, log = fit(arch, dataset, preset, config, state_path)
+    validation = against_floors(model, dataset, "val", limit=config.max_val_windows)
     test_metrics, _, _ = evaluate(model, dataset, "test", limit=eval_limit)
     checkpoint = Checkpoint(
         arch=arch, preset=preset, overrides=dict(config.overrides), schema=dataset.schema, spec=dataset.spec,
         normalizer=dataset.normalizer, state_dict=model.state_dict(),
         data_summary=dataset.summary | {"seed": config.seed, "runs": config.runs, "training": log},
-        metrics={"test": test_metrics}, data=data,
+        metrics={"test": test_metrics, "validation": validation}, data=data,
     )
     if out_checkpoint:
         checkpoint.save(out_checkpoint)

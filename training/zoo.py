@@ -41,6 +41,9 @@ ARCHITECTURES: dict[str, str] = {
     "persistence": "kneecast.training.models.floors:build_persistence",
     "constant-velocity": "kneecast.training.models.floors:build_constant_velocity",
 }
+# The variant the project serves, on every data set: chosen on validation people only, by a rule fixed
+# before the runs (docs/report/accuracy.md, "Choosing the served variant"); `kneecast train`'s default.
+SERVED = "focalgatednet-anchored-slope"
 ABLATIONS = ("focalgatednet", "focalgatednet-dcf-only", "focalgatednet-glu-only", "transformer")
 FLOORS = ("persistence", "constant-velocity")
 

@@ -77,7 +77,8 @@ def main() -> None:
     specs = emg_envelope([c.name for c in schema.by_group("emg")], schema.sample_rate_hz)
     trials = [transform_trial(t, specs) for t in trials]
     spec = WindowSpec(128, 64, 100)
-    config = TrainConfig(epochs=args.epochs, lr=args.lr, seed=args.seed, max_train_windows=args.max_train_windows,
+    config = TrainConfig(epochs=args.epochs, lr=args.lr, lr_decay=0.5, patience=3, budget_min=0, keep_untrained=False, seed=args.seed,
+                         max_train_windows=args.max_train_windows,
                          max_val_windows=512, progress=False)
     checkpoint = train_model(args.arch, trials, spec, "compact", config, data, source="biomechzoo sample study (C3D)")
     dataset = build_dataset(trials, spec, data, source="biomechzoo")

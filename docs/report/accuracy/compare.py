@@ -93,7 +93,7 @@ def run_one(arch, dataset, args, seed, path: Path) -> dict:
     if path.exists():
         return json.loads(path.read_text())
     overrides = {} if arch in FLOORS else dict(args.override)
-    config = TrainConfig(epochs=args.epochs, lr=args.lr, seed=seed, max_train_windows=args.max_train_windows,
+    config = TrainConfig(epochs=args.epochs, lr=args.lr, lr_decay=0.5, patience=3, budget_min=0, seed=seed, max_train_windows=args.max_train_windows,
                          max_val_windows=512, progress=False, overrides=overrides,
                          keep_untrained=args.keep_untrained)
     started, cpu_started = time.perf_counter(), time.process_time()
