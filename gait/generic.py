@@ -15,20 +15,19 @@ are read, then held, so no frame depends on a later sample.
 
 from __future__ import annotations
 
-import json
 import logging
-from dataclasses import MISSING, dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from kneecast.gait.alignment import sample_and_hold
 from kneecast.gait.camargo import check_stream
+from kneecast.gait.format import load_format
 from kneecast.gait.recording import Trial
 from kneecast.gait.schema import ChannelSchema
 
 log = logging.getLogger(__name__)
-FORMAT_DIR = Path(__file__).with_name("formats")
 
 
 @dataclass(frozen=True)
@@ -43,6 +42,8 @@ class TextFormat:
     sample_rate_hz: float | None = None  # ...a known constant rate
     time_scale_s: float = 1.0  # seconds per unit of the time column (0.001 for ms)
     original_rates_hz: dict[str, float] = field(default_factory=dict)  # channel -> its true rate, if stored up-sampled
+    subject: str | None = None  # which person each file is: a regex with (?P<subject>...) or a file,subject CSV
+    format: str = "text"
     description: str = field(default="", compare=False)
 
     def __post_init__(self) -> None:
@@ -60,32 +61,11 @@ class TextFormat:
     @classmethod
     def load(cls, name_or_path: str | Path, **overrides) -> "TextFormat":
         """A bundled format by name (`uci_lowerlimb`) or a user's JSON file by path, with `overrides`
-        (e.g. the command line's schema or knee_flexion) replacing its keys. A relative `schema` path
-        inside the file is relative to the file, not to the current directory."""
-        path = Path(name_or_path)
-        if not path.suffix:
-            path = FORMAT_DIR / f"{name_or_path}.json"
-        if not path.is_file():
-            bundled = sorted(p.stem for p in FORMAT_DIR.glob("*.json"))
-            raise ValueError(f"{path}: no such format file (bundled formats: {', '.join(bundled)})")
-        try:
-            data = json.loads(path.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as error:
-            raise ValueError(f"{path}: format is not valid JSON ({error})") from None
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ValueError(f"{path}: unknown format keys {unknown} (known: {sorted(known)})")
-        if Path(data.get("schema", "")).suffix and not Path(data["schema"]).is_absolute():
-            data["schema"] = str(path.parent / data["schema"])
-        data |= overrides
-        missing = sorted(f.name for f in fields(cls) if f.name not in data and f.default is MISSING and f.default_factory is MISSING)
-        if missing:
-            raise ValueError(f"{path}: format lacks the required keys {missing}")
-        try:
-            return cls(**data)
-        except ValueError as error:
-            raise ValueError(f"{path}: {error}") from None
+        (e.g. the command line's schema or knee_flexion) replacing its keys (gait/format.py)."""
+        fmt = load_format(name_or_path, **overrides)
+        if not isinstance(fmt, cls):
+            raise ValueError(f"{name_or_path}: a {fmt.format} format, not one for delimited text")
+        return fmt
 
 
 def _split(line: str, delimiter: str | None) -> list[str]:
@@ -94,7 +74,8 @@ def _split(line: str, delimiter: str | None) -> list[str]:
 
 def load_text(path: str | Path, fmt: TextFormat | str | Path, subject: str | None = None,
               mode: str = "generic") -> Trial:
-    """One delimited-text recording as a Trial on its schema's clock (knee flexion positive)."""
+    """One delimited-text recording as a Trial on its schema's clock (knee flexion positive); `subject`
+    defaults to the file's stem (a set of files gets its subjects from `gait.format.SubjectRule`)."""
     path = Path(path)
     fmt = fmt if isinstance(fmt, TextFormat) else TextFormat.load(fmt)
     schema = ChannelSchema.load(fmt.schema)

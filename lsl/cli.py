@@ -37,7 +37,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     r.add_argument("--seconds", type=float, help="publish only the first SECONDS (synthetic: its length, default 30)")
     r.add_argument("--loop", action="store_true", help="start over at the end, until Ctrl+C")
     r.add_argument("--trial", help="Camargo tree: the trial whose name contains this (default: the first)")
-    r.add_argument("--format", dest="fmt", help="gait/formats config for a generic text file")
+    r.add_argument("--format", dest="fmt", help="the recording's format (a FORMAT.json or a bundled name): text and C3D files")
     r.add_argument("--seed", type=int, default=0, help="seed of the synthetic trial")
     r.set_defaults(handler=_replay)
 

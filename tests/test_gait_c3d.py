@@ -1,5 +1,6 @@
-"""The C3D loader on the real biomechZoo files: channel mapping, one clock, disconnected-EMG detection
-checked against the recording's own channel summary, subjects, and clear errors."""
+"""The C3D loader with the bundled biomechzoo format on the real biomechZoo files: channel mapping, one
+clock, disconnected-EMG detection checked against the recording's own channel summary, subjects, and
+clear errors. tests/test_gait_c3d_formats.py covers other labs' files (written here)."""
 
 from __future__ import annotations
 
@@ -9,14 +10,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from kneecast.gait.c3d import C3D_SOURCES, CONNECTED_STD_MV, load_c3d, scan_c3d, subject_of
+from dataclasses import replace
+
+from kneecast.gait.c3d import C3DFormat, load_c3d, scan_c3d
 from kneecast.gait.schema import ChannelSchema
 
 pytest.importorskip("ezc3d")
 ZOO = Path(__file__).parents[1] / ".." / "shared" / "data" / "real" / "biomechzoo"
 pytestmark = pytest.mark.skipif(not ZOO.exists(), reason="real data ../shared/data/real/biomechzoo not present")
 SCHEMA = ChannelSchema.load("biomechzoo4emg")
-EMG_LABELS = [C3D_SOURCES[c.name][1] for c in SCHEMA.by_group("emg")]
+FORMAT = C3DFormat.load("biomechzoo")
+EMG_LABELS = [FORMAT.channels[c.name]["analog"] for c in SCHEMA.by_group("emg")]
+CONNECTED_STD_MV = FORMAT.disconnected["min_std"]
 
 
 def summary() -> dict[str, set[str]]:
@@ -27,7 +32,7 @@ def summary() -> dict[str, set[str]]:
 
 @pytest.fixture(scope="module")
 def scanned():
-    return scan_c3d(sorted(ZOO.glob("*.c3d")))
+    return scan_c3d(sorted(ZOO.glob("*.c3d")), FORMAT)
 
 
 def test_detection_agrees_with_the_channel_summary(scanned):
@@ -45,7 +50,17 @@ def test_detection_agrees_with_the_channel_summary(scanned):
             missing = {label.format(side=s.side) for label in EMG_LABELS} - connected[s.path.name]
             named = {part.split(" (std")[0] for part in s.reason.split(": ", 1)[1].split(" < ")[0].split(", ")}
             assert named == missing, s
-    assert all(s.side is None and "Static" in s.reason for s in skipped if s.path.name.startswith("Static_"))
+    assert all(s.side is None and "does not match the format's subject regex" in s.reason
+               for s in skipped if s.path.name.startswith("Static_"))
+
+
+def test_the_relative_rule_finds_the_same_electrodes_without_knowing_the_unit(scanned):
+    """The default rule (a level far below the set's own) needs no threshold in volts: on this set it
+    keeps every leg the authors' 5 mV rule keeps, plus one whose tibialis anterior reads 4.7 mV."""
+    kept = {t.name for t in scanned[0]}
+    relative = replace(FORMAT, disconnected={"rule": "relative", "ratio": 0.05})
+    assert {t.name for t in scan_c3d(sorted(ZOO.glob("*.c3d")), relative)[0]} - kept == {"Turn_HC030A22_R"}
+    assert {t.name for t in scan_c3d(sorted(ZOO.glob("*.c3d")), replace(relative, disconnected={"rule": "relative", "ratio": 0.1}))[0]} == kept
 
 
 def test_trials_on_the_emg_clock_with_the_knee_held(scanned):
@@ -75,21 +90,21 @@ def test_load_warns_about_skips_and_subjects_come_from_names():
     files = [ZOO / "Straight_HC040A14.c3d", ZOO / "Turn_HC002D25.c3d", ZOO / "Static_HC030A01.c3d"]
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        trials = load_c3d(files)
-    assert [t.name for t in trials] == ["Turn_HC002D25_R"]
+        trials = load_c3d(files, "biomechzoo")
+    assert [t.name for t in trials] == ["Turn_HC002D25_R"] and trials[0].subject == "HC002" and trials[0].mode == "turn"
     text = str(caught[0].message)
-    assert "Straight_HC040A14.c3d/L: EMG not connected: L Rect" in text and "Static_HC030A01.c3d: Static trial" in text
-    assert subject_of(Path("Turn_HC21A23.c3d")) == ("HC21", "Turn")
+    assert "Straight_HC040A14.c3d/L: EMG not connected: L Rect" in text
+    assert "Static_HC030A01.c3d: file name does not match the format's subject regex" in text
     with pytest.warns(UserWarning, match="skipped"), pytest.raises(ValueError, match="no usable trial in 1 C3D file"):
-        load_c3d([ZOO / "Straight_HC040A14.c3d"])
-    with pytest.raises(ValueError, match=r"bad_name\.c3d: file name does not follow"):
-        subject_of(Path("bad_name.c3d"))
+        load_c3d([ZOO / "Straight_HC040A14.c3d"], "biomechzoo")
+    with pytest.raises(ValueError, match=r"subject rule .* matches none of the 1 file\(s\) \(e.g. 'Static_HC030A01'\)"):
+        load_c3d([ZOO / "Static_HC030A01.c3d"], "biomechzoo")
 
 
-def test_schema_channel_without_a_c3d_source_is_named():
-    schema = ChannelSchema.load("uci4emg")
-    with pytest.raises(ValueError, match=r"channel\(s\) \['bicepsfemoris', 'vastusmedialis', 'semitendinosus'\] have no C3D source"):
-        load_c3d([ZOO / "Turn_HC002D25.c3d"], schema)
+def test_schema_channel_the_format_does_not_map_is_named():
+    with pytest.raises(ValueError, match=r"schema 'uci4emg' channels \['bicepsfemoris', 'vastusmedialis', 'semitendinosus'\] "
+                                         r"are not mapped to C3D labels"):
+        load_c3d([ZOO / "Turn_HC002D25.c3d"], "biomechzoo", schema="uci4emg")
 
 
 def knee_step(source: Path, out: Path, from_frame: int, deg: float = 20.0) -> Path:
@@ -112,7 +127,7 @@ def test_a_knee_step_from_a_point_frame_on_moves_no_earlier_frame(tmp_path):
     source = ZOO / "Straight_HC003B08.c3d"
     stepped = knee_step(source, tmp_path, 200)
     schema = ChannelSchema.load("biomechzoo4emg")
-    before, after = (next(t for t in scan_c3d([p], schema)[0] if t.notes["side"] == "R") for p in (source, stepped))
+    before, after = (next(t for t in scan_c3d([p], FORMAT, schema)[0] if t.notes["side"] == "R") for p in (source, stepped))
     frame = 200 * 10  # point frame 200 on the 1 kHz analog clock
     np.testing.assert_array_equal(before.target[:frame], after.target[:frame])
     np.testing.assert_allclose(after.target[frame:] - before.target[frame:], 20.0, atol=1e-3)
@@ -127,7 +142,8 @@ def test_data_align_writes_what_the_model_sees_and_no_row_before_a_step_moves(tm
     source = ZOO / "Straight_HC003B08.c3d"
     stepped = knee_step(source, tmp_path / "stepped", 150)
     for name, path in (("a", source), ("b", stepped)):
-        result = subprocess.run([sys.executable, "-m", "kneecast", "data", "align", str(path), "--out", str(tmp_path / name)],
+        result = subprocess.run([sys.executable, "-m", "kneecast", "data", "align", str(path), "--format", "biomechzoo",
+                                 "--out", str(tmp_path / name)],
                                 capture_output=True, text=True, timeout=300)
         assert result.returncode == 0, result.stderr
     before = np.loadtxt(tmp_path / "a" / "Straight_HC003B08_R.csv", delimiter=",", skiprows=1)

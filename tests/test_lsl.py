@@ -128,7 +128,7 @@ def test_the_loop_replay_bridge_service_forecast_outlet_on_loopback():
 @pytest.mark.skipif(not BIOMECHZOO.is_dir(), reason="the real recordings are not here")
 def test_a_c3d_recording_publishes_each_sensor_at_its_native_rate():
     trial = sorted(BIOMECHZOO.glob("Straight_*.c3d"))[2]
-    published = load_published(str(trial), prefix="kneecast-test")
+    published = load_published(str(trial), prefix="kneecast-test", fmt="biomechzoo")
     rates = {s.type: s.rate_hz for s in published.streams}
     assert rates == {"EMG": 1000.0, "Goniometer": 100.0}  # the Plug-in-Gait knee at its own 100 Hz
     knee = next(s for s in published.streams if s.type == "Goniometer")

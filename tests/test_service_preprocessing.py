@@ -28,7 +28,7 @@ STRIDE = 50
 def trial():
     if not RECORDINGS.is_dir():
         pytest.skip(f"{RECORDINGS} is absent (the real recordings live in ../shared/data/real/)")
-    return load_c3d(sorted(RECORDINGS.glob("Straight_HC038*.c3d")))[0]
+    return load_c3d(sorted(RECORDINGS.glob("Straight_HC038*.c3d")), "biomechzoo")[0]
 
 
 def test_streamed_raw_emg_is_filtered_as_in_training(trial):
@@ -74,16 +74,17 @@ def test_a_c3d_recording_streamed_as_it_arrives_live_is_forecast_as_offline_eval
     import ezc3d
     import websockets
 
-    from kneecast.gait.c3d import C3D_SOURCES
+    from kneecast.gait.c3d import C3DFormat
     from kneecast.protocol import encode_binary_frames
 
     model = ModelRepository(REPO / "models").load(NAME)
     side, emg = trial.notes["side"], [c.name for c in trial.schema.by_group("emg")]
+    labels = {name: source.get("analog") for name, source in C3DFormat.load("biomechzoo").channels.items()}
     raw = ezc3d.c3d(str(RECORDINGS / trial.notes["file"]))
     analog_labels = [s.strip() for s in raw["parameters"]["ANALOG"]["LABELS"]["value"]]
     point_labels = [s.strip() for s in raw["parameters"]["POINT"]["LABELS"]["value"]]
     n = 128 + 20 * STRIDE
-    emg_mv = np.stack([raw["data"]["analogs"][0, analog_labels.index(C3D_SOURCES[c][1].format(side=side)), :n]
+    emg_mv = np.stack([raw["data"]["analogs"][0, analog_labels.index(labels[c].format(side=side)), :n]
                        for c in emg], axis=1).astype(np.float32) * 1000.0  # volts -> mV, as the loader
     knee = raw["data"]["points"][0, point_labels.index(f"{side}KneeAngles"), : n // 10 + 1, None].astype(np.float32)
     offline = transform_trial(trial, model.manifest.preprocessing).data

@@ -94,7 +94,14 @@ def test_knee_sign_schema_override_and_a_directory_of_text_files(tmp_path):
     (folder / "README.md").write_text("not a recording")
     fmt = write_format(tmp_path / "formats")
     trials = load_trials(DataConfig(data=(str(folder),), format=str(fmt)))
-    assert [t.subject for t in trials] == ["s1", "s2"] and all(t.sample_rate_hz == RATE_HZ for t in trials)
+    assert [t.subject for t in trials] == ["recordings"] * 2 and all(t.sample_rate_hz == RATE_HZ for t in trials)
+    by_name = load_trials(DataConfig(data=(str(folder),), format=str(write_format(tmp_path / "f2", subject="^(?P<subject>s\\d)$"))))
+    assert [t.subject for t in by_name] == ["s1", "s2"]  # the format's subject regex: two people
+    (tmp_path / "f3").mkdir()
+    (tmp_path / "f3" / "people.csv").write_text("file,subject\ns1.csv,P7\ns2,P7\n")
+    assert {t.subject for t in load_trials(DataConfig(data=(str(folder),), format=str(write_format(tmp_path / "f3", subject="people.csv"))))} == {"P7"}
+    with pytest.raises(ValueError, match=r"f4/fmt.json: the format's subject rule \"\^walk_\(\?P<subject>\\d\+\)\$\" matches none of the 2 file\(s\) \(e.g. 's1'\)"):
+        load_trials(DataConfig(data=(str(folder),), format=str(write_format(tmp_path / "f4", subject="^walk_(?P<subject>\\d+)$"))))
     assert trials[0].target.mean() > 20  # stored negative (mean -30), now flexion positive
     flipped = load_trials(DataConfig(data=(str(folder / "s1.csv"),), format=str(fmt), knee_flexion="positive"))
     assert flipped[0].target.mean() < -20  # the flag overrides the format's sign
@@ -106,7 +113,7 @@ def test_wrong_or_missing_format_is_a_clear_error_naming_file_and_column(tmp_pat
     recording = write_recording(tmp_path, seconds=2)
     result = kneecast("train", "nlinear", "--data", str(recording), "--out", str(tmp_path / "x.pt"), check=False)
     assert result.returncode != 0 and "Traceback" not in result.stderr
-    assert f"{recording}: a delimited-text recording needs --format FORMAT.json" in result.stderr
+    assert f"{recording}: delimited-text recordings need --format FORMAT" in result.stderr and "data inspect" in result.stderr
     fmt = write_format(tmp_path / "formats", channels={"vastuslateralis": "VM", "knee_sagittal": "Knee"})
     with pytest.raises(ValueError, match=r"walk\.csv: missing column 'VM' \(has \['Knee', 'VL'\]\)"):
         load_trials(DataConfig(data=(str(recording),), format=str(fmt)))
@@ -129,7 +136,7 @@ def test_c3d_recordings_train_with_emg_envelopes_and_the_manifest_carries_them(t
         pytest.skip(f"{C3D} is absent (the real recordings live in ../shared/data/real/)")
     files = [str(p) for p in sorted(C3D.glob("Straight_HC03[08]*.c3d"))]
     checkpoint = tmp_path / "zoo.pt"
-    kneecast("train", "nlinear", "--data", *files, "--emg-envelope", "--protocol", "loso", "--seq-len", "64",
+    kneecast("train", "nlinear", "--data", *files, "--format", "biomechzoo", "--emg-envelope", "--protocol", "loso", "--seq-len", "64",
              "--label-len", "32", "--pred-len", "20", "--epochs", "1", "--max-train-windows", "256", "--lr", "1e-3",
              "--no-progress", "--out", str(checkpoint))
     model_dir = tmp_path / "models" / "zoo" / "1"
@@ -140,16 +147,20 @@ def test_c3d_recordings_train_with_emg_envelopes_and_the_manifest_carries_them(t
     model = ModelRepository(tmp_path / "models").load("zoo")
     emg = [c["name"] for c in model.channels if c["group"] == "emg"]
     assert emg and model.manifest.preprocessing == emg_envelope(emg, model.sample_rate_hz)
-    without = load_trials(DataConfig(data=tuple(files[:1])))[0].data
-    filtered = load_trials(DataConfig(data=tuple(files[:1]), emg_envelope=True))[0].data
+    without = load_trials(DataConfig(data=tuple(files[:1]), format="biomechzoo"))[0].data
+    filtered = load_trials(DataConfig(data=tuple(files[:1]), format="biomechzoo", emg_envelope=True))[0].data
     emg_columns = [model.channel_names.index(name) for name in emg]
     assert (filtered[:, emg_columns] >= -1e-6).all() and not np.allclose(filtered[:, emg_columns], without[:, emg_columns])
 
 
 def test_a_broken_c3d_file_is_a_clear_error_naming_it(tmp_path):
-    (tmp_path / "walk.c3d").write_bytes(b"\x02P")
-    with pytest.raises(ValueError, match=r"walk\.c3d"):
+    (tmp_path / "Straight_HC001A01.c3d").write_bytes(b"\x02P")
+    with pytest.raises(ValueError, match=r"Straight_HC001A01\.c3d: not a readable C3D file"):
+        load_trials(DataConfig(data=(str(tmp_path),), format="biomechzoo"))
+    with pytest.raises(ValueError, match=r"Straight_HC001A01\.c3d: C3D recordings need --format FORMAT .*data inspect"):
         load_trials(DataConfig(data=(str(tmp_path),)))
+    with pytest.raises(ValueError, match=r"--format uci_lowerlimb is a text format"):
+        load_trials(DataConfig(data=(str(tmp_path),), format="uci_lowerlimb"))
 
 
 def test_export_of_a_checkpoint_without_data_configuration_is_a_clear_error(tmp_path):

@@ -32,7 +32,8 @@ class DataConfig:
 
     data: tuple[str, ...] = option(("synthetic",), "'synthetic' (the fixed-seed benchmark), recording files, or "
                                    "directories: Camargo layout, C3D files, or text files of one --format")
-    format: str | None = option(None, "delimited-text format: a FORMAT.json file or a bundled name (uci_lowerlimb)")
+    format: str | None = option(None, "how the recordings' columns or labels map onto the schema: a FORMAT.json file or "
+                                "a bundled name (biomechzoo, uci_lowerlimb); `kneecast data inspect` writes a skeleton")
     schema: str | None = option(None, "channel schema: a SCHEMA.json file or a bundled name (paper40, uci4emg, ...); "
                                 "default: the format's, or paper40")
     knee_flexion: str | None = option(None, "sign of knee flexion in the recordings (default: the format's; "

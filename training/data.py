@@ -8,6 +8,7 @@ same normaliser, so every metric is in the knee's own unit.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -17,6 +18,9 @@ from kneecast.gait.schema import KNEE_FLEXION_POSITIVE, ChannelSchema
 from kneecast.gait.windows import Normalizer, Split, WindowSet, WindowSpec, chronological_split, leave_one_subject_out
 from kneecast.training.config import PROTOCOLS, DataConfig
 from kneecast.training.models.config import ModelShape
+
+log = logging.getLogger(__name__)
+
 
 @dataclass
 class Dataset:
@@ -137,7 +141,7 @@ def load_trials(config: DataConfig = DataConfig()) -> list:
         else:
             raise ValueError(f"--data {item}: no such file or directory (nor 'synthetic')")
     if c3d:
-        trials += _load_c3d(c3d, schema, config)
+        trials += _load_c3d(c3d, config)
     if text:
         trials += _load_text_files(text, config)
     specs = preprocessing(config, trials[0].schema) if trials else None
@@ -160,25 +164,47 @@ def preprocessing(config: DataConfig, schema: ChannelSchema) -> list[dict] | Non
     return emg_envelope(emg, schema.sample_rate_hz)
 
 
-def _load_text_files(paths: list[Path], config: DataConfig) -> list:
-    from kneecast.gait.generic import TextFormat, load_text
+def _format(paths: list[Path], config: DataConfig, kind: str):
+    from kneecast.gait.format import bundled_formats, load_format
 
     if config.format is None:
-        raise ValueError(f"--data {paths[0]}: a delimited-text recording needs --format FORMAT.json (which columns "
-                         "are which channels, the rate and the knee sign; bundled: uci_lowerlimb)")
+        raise ValueError(f"--data {paths[0]}: {kind} recordings need --format FORMAT (which columns or labels are which "
+                         f"channels, the rates, the knee sign; bundled: {', '.join(bundled_formats())}; "
+                         f"`kneecast data inspect {paths[0]}` writes a skeleton)")
     overrides = {k: v for k, v in (("schema", config.schema), ("knee_flexion", config.knee_flexion)) if v is not None}
-    fmt = TextFormat.load(config.format, **overrides)
-    return [load_text(path, fmt) for path in paths]
+    fmt = load_format(config.format, **overrides)
+    family = "c3d" if kind == "C3D" else "text"
+    if fmt.format != family:
+        raise ValueError(f"--data {paths[0]}: --format {config.format} is a {fmt.format} format; {kind} recordings "
+                         f"need a \"format\": \"{family}\" one")
+    return fmt
 
 
-def _load_c3d(paths: list[Path], schema: ChannelSchema | None, config: DataConfig) -> list:
-    if config.knee_flexion is not None:
-        raise ValueError(f"--data {paths[0]}: --knee-flexion applies to text and Camargo recordings; the C3D loader "
-                         "maps the file's knee angle to kneecast's convention itself")
+def _load_text_files(paths: list[Path], config: DataConfig) -> list:
+    from kneecast.gait.format import SubjectRule
+    from kneecast.gait.generic import load_text
+
+    fmt = _format(paths, config, "delimited-text")
+    try:
+        assigned, skipped = SubjectRule(fmt.subject).assign(sorted(paths), default_mode="generic")
+    except ValueError as error:
+        raise ValueError(f"--format {config.format}: {error}") from None
+    for path, why in skipped.items():
+        log.warning("%s: skipped: %s", path, why)
+    return [load_text(path, fmt, subject=subject, mode=mode) for path, (subject, mode) in assigned.items()]
+
+
+def _load_c3d(paths: list[Path], config: DataConfig) -> list:
     try:
         from kneecast.gait.c3d import load_c3d
     except ModuleNotFoundError as error:
         if error.name != "kneecast.gait.c3d":
             raise ValueError(f"--data {paths[0]}: reading C3D files needs the {error.name!r} package") from None
         raise ValueError(f"--data {paths[0]}: this kneecast has no C3D loader (kneecast.gait.c3d)") from None
-    return load_c3d(paths, schema=schema)
+    fmt = _format(paths, config, "C3D")
+    try:
+        return load_c3d(paths, fmt)
+    except ValueError as error:
+        if "subject rule" in str(error):  # the rule is the format's: say which file holds it
+            raise ValueError(f"--format {config.format}: {error}") from None
+        raise

@@ -68,7 +68,7 @@ def main() -> None:
     origin = provenance()  # taken before training: the code that made the model
 
     # strides prime to the held 100 Hz knee's 10-frame period, so every phase of it trains and is scored
-    data = DataConfig(data=(args.data,), protocol="loso", subject=args.test_people, val_subjects=args.val_people,
+    data = DataConfig(data=(args.data,), format="biomechzoo", protocol="loso", subject=args.test_people, val_subjects=args.val_people,
                       train_stride=1, eval_stride=3)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the legs used are listed in the data summary instead

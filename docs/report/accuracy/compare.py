@@ -191,7 +191,7 @@ def main() -> None:
     p.add_argument("--data", default="synthetic")
     p.add_argument("--synthetic-minutes", type=float, default=DataConfig().minutes,
                    help="synthetic: minutes of every mode per subject (the benchmark's default)")
-    p.add_argument("--format", help="delimited-text recordings: a FORMAT.json or a bundled name (uci_lowerlimb)")
+    p.add_argument("--format", help="the recordings' format: a FORMAT.json or a bundled name (biomechzoo, uci_lowerlimb)")
     p.add_argument("--protocol", default="paper", choices=("paper", "loso"))
     p.add_argument("--held-out", default="", help="loso: comma-separated subjects held out, one fold each")
     p.add_argument("--test-people", default="", help="loso: comma-separated test people, held out together in one fold")

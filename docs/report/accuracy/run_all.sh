@@ -23,7 +23,7 @@ CANDIDATES=persistence,constant-velocity,focalgatednet-anchored-step1,focalgated
 FINAL=persistence,constant-velocity,$SERVED,focalgatednet
 # Test people drawn before any run of this round among those no earlier report scored; validation people the rest
 # of the earlier design folds. Strides prime to the held knee's period (10 frames at 100 Hz, 20 at 50 Hz).
-ZOO="--data $DATA/biomechzoo --protocol loso --test-people HC003,HC034,HC042 --val-people HC030,HC038,HC044 --envelope"
+ZOO="--data $DATA/biomechzoo --format biomechzoo --protocol loso --test-people HC003,HC034,HC042 --val-people HC030,HC038,HC044 --envelope"
 UCI="--data $DATA/uci_lowerlimb_1Nmar.txt --format uci_lowerlimb"
 SYN="--data synthetic --eval-stride 7"
 if [ $# -ne 1 ]; then
