@@ -1,4 +1,4 @@
-"""`kneecast train`, `kneecast experiment` and `kneecast data align`. Heavy imports happen inside the handlers.
+"""`kneecast train`, `kneecast experiment`, `kneecast data align` and `kneecast data inspect`. Heavy imports happen inside the handlers.
 
 Their data, window and training flags are generated from the config dataclasses (training/config.py
 and gait.windows.WindowSpec), so a default is stated once, in the dataclass.
@@ -38,7 +38,10 @@ def _train(args) -> int:
     for worse in validation["worse_than_floor"]:
         print(f"WARNING: {args.arch} IS WORSE THAN {worse['floor'].upper()} AT {worse['horizon_ms']} MS ON ITS OWN "
               f"VALIDATION DATA ({worse['model_mae_deg']:.3f} vs {worse['floor_mae_deg']:.3f} deg)", file=sys.stderr)
-    print(json.dumps({"checkpoint": args.out, "validation_mae_at_step_h": validation["mae_at_deg"],
+    from kneecast.provenance import provenance
+
+    print(json.dumps({"provenance": provenance(), "checkpoint": args.out, "data": checkpoint.data_summary,
+                      "validation_mae_at_step_h": validation["mae_at_deg"],
                       "worse_than_floor": validation["worse_than_floor"],
                       "test_at_step_h": checkpoint.metrics["test"]["at"]}, indent=1))
     return 0
@@ -80,6 +83,34 @@ def _align(args) -> int:
         table = np.column_stack([np.arange(len(trial.data)) / trial.sample_rate_hz, trial.data])
         np.savetxt(path, table, delimiter=",", fmt="%.9g", header=",".join(["time_s", *trial.schema.names]), comments="")
         print(f"{path}: {len(trial.data)} frames at {trial.sample_rate_hz:g} Hz, subject {trial.subject}")
+    return 0
+
+
+def _inspect(args) -> int:
+    """Print each file's labels, rates, units and levels; write format and schema skeletons with --out."""
+    import json
+    from pathlib import Path
+
+    from kneecast.gait.inspect import inspect, skeleton
+
+    try:
+        reports = inspect([Path(p) for p in args.recordings])
+    except ValueError as error:
+        raise SystemExit(f"kneecast data inspect: {error}") from None
+    for report in reports:
+        print(report.render())
+    families = sorted({r.family for r in reports})
+    if len(families) > 1:
+        print(f"note: the files are of {len(families)} kinds ({', '.join(families)}); one format reads one kind")
+    if args.out:
+        out = Path(args.out)
+        schema_path = out.with_name(f"{out.stem}.schema.json")
+        fmt, schema = skeleton(reports, schema_path.name)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(fmt, indent=1) + "\n")
+        schema_path.write_text(json.dumps(schema, indent=1) + "\n")
+        print(f"wrote {out} and {schema_path}: check them (the format's description says what to fill in), then "
+              f"`kneecast data align {args.recordings[0]} --format {out} --out aligned/` shows what a model would read")
     return 0
 
 
@@ -128,3 +159,11 @@ def register(subparsers) -> None:
     add_flags(align, DataConfig(), skip=("data", "subjects", "minutes", "data_seed", "protocol", "subject", "train_frac",
                                          "val_frac", "train_stride", "eval_stride"))
     align.set_defaults(handler=_align)
+    inspect = commands.add_parser("inspect", help="what a format needs: each file's labels, rates, units, levels",
+                                  description="For C3D and delimited-text files: each file's analog and point labels "
+                                              "(or columns), rates, units, duration and level, flat or far-below-the-"
+                                              "others channels flagged. --out writes a format skeleton (and its "
+                                              "schema beside it) to fill in.")
+    inspect.add_argument("recordings", nargs="+", metavar="FILE|DIR", help="recording files or directories")
+    inspect.add_argument("--out", metavar="FORMAT.json", help="write a format skeleton here (and FORMAT.schema.json)")
+    inspect.set_defaults(handler=_inspect)

@@ -17,7 +17,7 @@ from pathlib import Path
 import torch
 
 from kneecast.gait.windows import Segment, WindowSet
-from kneecast.provenance import cpu_model
+from kneecast.provenance import cpu_model, provenance
 from kneecast.training.config import ExperimentConfig
 from kneecast.training.data import Dataset, build_dataset, load_trials
 from kneecast.training.evaluate import evaluate, fitting_horizons, horizon_steps, inference_time_ms, predict
@@ -101,6 +101,7 @@ def run_experiment(config: ExperimentConfig, out_dir: str | Path) -> dict:
         budget = _model_budget(config, started, to_train)
         models[arch] = _run_model(arch, dataset, replace(config, train=replace(config.train, budget_min=budget)), out)
     results = {
+        "provenance": provenance(),
         "config": json.loads(json.dumps(asdict(config), default=str)),
         "data": dataset.summary,
         "schema": dataset.schema.name,
