@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 HOST ?= 127.0.0.1
 PORT ?= 8000
 
-.PHONY: serve test chromium haproxy model experiment bench loadtest clean
+.PHONY: serve test chromium haproxy model model-biomechzoo experiment bench loadtest clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -42,6 +42,12 @@ haproxy:
 # Rebuild the bundled default model bit-for-bit (see docs/models.md, "The bundled model").
 model: $(VENV)/.dev-installed
 	$(BIN)/kneecast model --out models/focalgatednet/1
+
+# The bundled real-data model from the public recordings: fetched and sha256-checked into data/, then
+# trained and exported by its recipe (docs/report/accuracy/bundle_biomechzoo.py; ~10 min on 2 cores).
+model-biomechzoo: $(VENV)/.dev-installed
+	$(BIN)/kneecast data fetch biomechzoo data/biomechzoo
+	$(BIN)/python docs/report/accuracy/bundle_biomechzoo.py --data data/biomechzoo
 
 experiment: $(VENV)/.dev-installed
 	$(BIN)/kneecast experiment --out reports/synthetic

@@ -1,4 +1,4 @@
-"""`kneecast train`, `kneecast experiment`, `kneecast data align` and `kneecast data inspect`. Heavy imports happen inside the handlers.
+"""`kneecast train`, `kneecast experiment`, `kneecast data align|inspect|fetch`. Heavy imports happen inside the handlers.
 
 Their data, window and training flags are generated from the config dataclasses (training/config.py
 and gait.windows.WindowSpec), so a default is stated once, in the dataclass.
@@ -114,6 +114,16 @@ def _inspect(args) -> int:
     return 0
 
 
+def _fetch(args) -> int:
+    from kneecast.gait.fetch import fetch
+
+    try:
+        fetch(args.dataset, args.out_dir, base_url=args.base_url)
+    except ValueError as error:
+        raise SystemExit(f"kneecast data fetch: {error}") from None
+    return 0
+
+
 def register(subparsers) -> None:
     from kneecast.gait.windows import WindowSpec
     from kneecast.training.config import DataConfig, ExperimentConfig, TrainConfig, add_flags
@@ -167,3 +177,11 @@ def register(subparsers) -> None:
     inspect.add_argument("recordings", nargs="+", metavar="FILE|DIR", help="recording files or directories")
     inspect.add_argument("--out", metavar="FORMAT.json", help="write a format skeleton here (and FORMAT.schema.json)")
     inspect.set_defaults(handler=_inspect)
+    fetch = commands.add_parser("fetch", help="download a public data set and check every file's sha256",
+                                description="Download a public data set named in gait/datasets/ into DIR and check "
+                                            "each file against the sha256 the project lists (files already there "
+                                            "and right are kept).")
+    fetch.add_argument("dataset", help="data set name (biomechzoo)")
+    fetch.add_argument("out_dir", metavar="DIR", help="directory to put the files in")
+    fetch.add_argument("--base-url", help="a mirror laid out as BASE/<commit>/<path> (default: the data set's source)")
+    fetch.set_defaults(handler=_fetch)

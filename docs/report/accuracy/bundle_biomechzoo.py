@@ -35,7 +35,7 @@ from kneecast.training.evaluate import evaluate
 from kneecast.training.train import TrainConfig, train_model
 from kneecast.training.zoo import FLOORS, build
 
-DATA = Path(__file__).parents[3] / ".." / "shared" / "data" / "real" / "biomechzoo"
+DATA = "data/biomechzoo"  # where `kneecast data fetch biomechzoo data/biomechzoo` (make model-biomechzoo) puts the files
 HORIZONS = (1, 10, 20, 40, 60, 80, 100)
 
 
@@ -47,7 +47,7 @@ def add_preprocessing(folder: str | Path, specs: list[dict]) -> None:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--data", default=str(DATA))
+    p.add_argument("--data", default=DATA, help=f"the sample study's C3D files (default {DATA})")
     p.add_argument("--arch", default="focalgatednet-anchored-slope",
                    help="default: the served variant, chosen on validation data (docs/report/accuracy.md)")
     p.add_argument("--name", default="focalgatednet-biomechzoo")
