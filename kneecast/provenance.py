@@ -19,6 +19,9 @@ from pathlib import Path
 
 REPOSITORY = Path(__file__).resolve().parent.parent  # the checkout, when kneecast runs from one (an editable install)
 RUNTIMES = ("onnxruntime", "openvino", "torch")  # what computes the timed figures
+# what a figure a `kneecast` command writes can depend on: the package's code, its models, its install.
+# "-dirty" means one of these differs from the commit; edits to docs, tests or records do not count.
+PRODUCT = ("kneecast", "gait", "training", "export", "service", "clients", "loadtest", "lsl", "models", "pyproject.toml", "setup.py")
 _command: list[str] | None = None  # the arguments `kneecast` was run with, set by kneecast.cli.main
 
 
@@ -100,9 +103,10 @@ def versions() -> dict[str, str]:
 
 def provenance() -> dict:
     """The "provenance" entry of a report, taken when it is written: the load average says how busy the
-    cores were over the run's last minutes (the run itself included). No commit, no models: outside a
-    checkout, models/ is not the code's."""
-    commit = git_commit()
+    cores were over the run's last minutes (the run itself included). The commit is "-dirty" when the
+    product's code or models differ from it (`PRODUCT`). No commit, no models: outside a checkout,
+    models/ is not the code's."""
+    commit = git_commit(paths=PRODUCT)
     return {"cpu": cpu_model(), "cores": os.cpu_count(),
             "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
             "commit": commit, "command": command_line(), "models": checkout_models() if commit else None,

@@ -105,11 +105,13 @@ def test_a_lab_s_c3d_files_train_and_evaluate_through_the_cli_with_only_a_format
     result = subprocess.run([sys.executable, "-m", "kneecast", "train", "--data", str(data), "--format", str(fmt),
                              "--protocol", "loso", "--subject", "NP02", "--seq-len", "64", "--label-len", "32",
                              "--pred-len", "20", "--epochs", "1", "--max-train-windows", "64", "--max-val-windows", "64",
-                             "--emg-envelope", "--no-progress", "--out", str(tmp_path / "lab.pt")],
+                             "--emg-envelope", "--out", str(tmp_path / "lab.pt")],  # with the progress lines: on stderr
                             capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stderr[-3000:]
-    out = json.loads(result.stdout)
-    assert set(out["validation_mae_at_step_h"]) == {"model", "persistence", "constant-velocity"}
+    out = json.loads(result.stdout)  # stdout is the JSON alone
+    assert "epoch 1: train" in result.stderr and out["arch"] == "focalgatednet-anchored-slope"
+    assert set(out["validation_mae_at_step_h"]) == set(out["test_mae_at_step_h"]) == {"model", "persistence", "constant-velocity"}
+    assert out["data"]["trials_per_split"]["test"] == ["walkNorm_NP02a01"] and {"cpu", "commit", "command"} <= set(out["provenance"])
     assert all(np.isfinite(v["mae"]) for v in out["test_at_step_h"].values())
     assert "walkNorm_NP02a02" in result.stderr  # the skipped file is said
 

@@ -40,9 +40,10 @@ def _train(args) -> int:
               f"VALIDATION DATA ({worse['model_mae_deg']:.3f} vs {worse['floor_mae_deg']:.3f} deg)", file=sys.stderr)
     from kneecast.provenance import provenance
 
-    print(json.dumps({"provenance": provenance(), "checkpoint": args.out, "data": checkpoint.data_summary,
+    print(json.dumps({"provenance": provenance(), "arch": args.arch, "checkpoint": args.out, "data": checkpoint.data_summary,
                       "validation_mae_at_step_h": validation["mae_at_deg"],
                       "worse_than_floor": validation["worse_than_floor"],
+                      "test_mae_at_step_h": checkpoint.metrics["test_against_floors"]["mae_at_deg"],
                       "test_at_step_h": checkpoint.metrics["test"]["at"]}, indent=1))
     return 0
 

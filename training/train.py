@@ -24,6 +24,7 @@ Public API (used by export to build the bundled model):
 from __future__ import annotations
 
 import os
+import sys
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -150,7 +151,7 @@ def fit(arch: str, dataset: Dataset, preset: str = "compact", config: TrainConfi
                                        "train_loss": train_loss, "val_loss": val})
             if config.progress:
                 tqdm.write(f"{arch} run {run + 1} epoch {epoch + 1}: train {train_loss:.4f} val {val:.4f}"
-                           f"{' *' if improved else ''}")
+                           f"{' *' if improved else ''}", file=sys.stderr)  # stdout is the command's JSON
             current["epoch"] = epoch + 1
             current["last_epoch_s"] = time.perf_counter() - epoch_started
             current["model"], current["optimizer"] = model.state_dict(), optimizer.state_dict()
@@ -186,11 +187,12 @@ def train_model(arch: str, trials: list, spec: WindowSpec = WindowSpec(), preset
     model, log = fit(arch, dataset, preset, config, state_path)
     validation = against_floors(model, dataset, "val", limit=config.max_val_windows)
     test_metrics, _, _ = evaluate(model, dataset, "test", limit=eval_limit)
+    test_floors = against_floors(model, dataset, "test", limit=eval_limit)  # reported, never used to choose
     checkpoint = Checkpoint(
         arch=arch, preset=preset, overrides=dict(config.overrides), schema=dataset.schema, spec=dataset.spec,
         normalizer=dataset.normalizer, state_dict=model.state_dict(),
         data_summary=dataset.summary | {"seed": config.seed, "runs": config.runs, "training": log},
-        metrics={"test": test_metrics, "validation": validation}, data=data,
+        metrics={"test": test_metrics, "validation": validation, "test_against_floors": test_floors}, data=data,
     )
     if out_checkpoint:
         checkpoint.save(out_checkpoint)
