@@ -14,7 +14,7 @@ def register(subparsers) -> None:
                     "against the forecasts, each drawn at the time it predicts; needs matplotlib, the 'tools' extra) "
                     "to --out.")
     p.add_argument("recording", help="'synthetic', a Camargo-layout folder, or a recording file (UCI format "
-                                     "recognised; others need --format)")
+                                     "recognised; others, C3D included, need --format)")
     p.add_argument("--url", default="ws://127.0.0.1:8000/v1/stream", help="server WebSocket URL")
     pace = p.add_mutually_exclusive_group()
     pace.add_argument("--realtime", dest="realtime", action="store_true", default=True,
@@ -22,7 +22,7 @@ def register(subparsers) -> None:
     pace.add_argument("--fast", dest="realtime", action="store_false",
                       help="lock-step: send the next message as soon as the server answered the last one")
     p.add_argument("--out", type=Path, default=Path("reports/replay"), help="output folder (default reports/replay)")
-    p.add_argument("--format", dest="fmt", help="gait/formats config (name or JSON path) for a generic text file")
+    p.add_argument("--format", dest="fmt", help="the recording's format (a bundled name or a FORMAT.json): text and C3D files")
     p.add_argument("--trial", help="Camargo tree: the trial whose name contains this (default: the first)")
     p.add_argument("--seconds", type=float, help="replay only the first SECONDS (synthetic: its length, default 30)")
     p.add_argument("--fill-missing", choices=("zero",),

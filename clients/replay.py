@@ -1,8 +1,9 @@
 """`kneecast replay`: stream a recording to a server and see how well the forecasts track the knee.
 
 RECORDING is `synthetic` (a fresh synthetic walking trial), a Camargo-layout tree (ABxx/<date>/<mode>/
-<sensor>/<trial>.csv|mat; `--trial` picks one), or a delimited-text file: the UCI lower-limb format is
-recognised by its header, anything else needs `--format` (a gait/formats config).
+<sensor>/<trial>.csv|mat; `--trial` picks one), a C3D file with its `--format` (`--trial` picks a side's
+trial), or a delimited-text file: the UCI lower-limb format is recognised by its header, anything else
+needs `--format` (a bundled format name or a FORMAT.json).
 
 Channels: the server wants every model channel in every frame (docs/PROTOCOL.md 1.1: `channels` must
 name each model channel exactly once; there is no subset mode). A recording with fewer channels (the
@@ -53,6 +54,16 @@ def load_recording(recording: str, *, fmt: str | None = None, trial: str | None 
             matches = [t for t in trials if trial is None or trial.lower() in t.name.lower()]
             if not matches:
                 raise ValueError(f"{path}: no trial matching {trial!r} (has {[t.name for t in trials][:10]} ...)")
+            loaded = matches[0]
+        elif path.is_file() and path.suffix.lower() == ".c3d":
+            from kneecast.gait.c3d import load_c3d
+
+            if fmt is None:
+                raise ValueError(f"{path}: a C3D recording needs --format (a C3D format file or a bundled name, e.g. biomechzoo)")
+            trials = load_c3d([path], fmt)
+            matches = [t for t in trials if trial is None or trial.lower() in t.name.lower()]
+            if not matches:
+                raise ValueError(f"{path}: no trial matching {trial!r} (has {[t.name for t in trials]})")
             loaded = matches[0]
         elif path.is_file():
             from kneecast.gait.generic import load_text, load_uci_lowerlimb

@@ -192,13 +192,13 @@ def outlet_description(info) -> dict:
 
 def bench(recording: str = "synthetic", seconds: float = 20.0, model: str | None = None, stride: int = 10,
           model_repository: Path = REPO_MODELS, seed: int = 0, drift_minutes: float = 10.0,
-          max_wait_ms: float | None = None) -> dict:
+          max_wait_ms: float | None = None, fmt: str | None = None) -> dict:
     """Run the loop once and measure every goal; returns the figures (docs/lsl.md). The server runs in
     its own process (`kneecast serve`), as a lab would run it, so the bridge does not share its GIL."""
     from kneecast.loadtest.server_process import ServerProcess
 
     prefix = f"kneecast-bench-{secrets.token_hex(3)}"
-    published = load_published(recording, prefix=prefix, seconds=seconds, seed=seed)
+    published = load_published(recording, prefix=prefix, seconds=seconds, seed=seed, fmt=fmt)
     if not any(published.target and published.target in s.channels for s in published.streams):
         raise ValueError(f"{recording}: no stream carries the knee angle the forecasts are scored against")
     serve_args = ["--model-repository", str(model_repository), *(["--model", model] if model else [])]

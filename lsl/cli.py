@@ -46,6 +46,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                                           "bridge's latency, the alignment error, the accuracy through the bridge against the "
                                           "offline evaluation, and a simulated 100 ppm drift (docs/lsl.md).")
     b.add_argument("--recording", default="synthetic", help="as lsl-replay's RECORDING (default synthetic)")
+    b.add_argument("--format", dest="fmt", help="the recording's format, as lsl-replay's --format")
     b.add_argument("--model", help="served model (default: the repository's default)")
     b.add_argument("--models", type=Path, help="model repository (default: the bundled models/)")
     b.add_argument("--seconds", type=float, default=20.0, help="seconds of the recording to replay (default 20)")
@@ -110,7 +111,7 @@ def _bench(args: argparse.Namespace) -> int:
 
     figures = bench(args.recording, seconds=args.seconds, model=args.model, stride=args.stride,
                     model_repository=args.models or REPO_MODELS, drift_minutes=args.drift_minutes,
-                    max_wait_ms=args.max_wait_ms)  # fmt: skip
+                    max_wait_ms=args.max_wait_ms, fmt=args.fmt)  # fmt: skip
     acc, lat, align, drift = figures["accuracy"], figures["bridge_latency_ms"], figures["alignment"], figures["drift"]
     print(f"loop: {figures['recording']} ({figures['trial']}, {figures['seconds']:.1f} s, streams {figures['streams']}) "
           f"-> bridge -> {figures['model']} -> KneeForecast outlet: {figures['frames_sent']} frames, "

@@ -112,13 +112,6 @@ def load_xdf(path: Path, prefix: str, seconds: float | None) -> Recording:
 
 
 def load_trial(recording: str, *, fmt: str | None, trial: str | None):
-    path = Path(recording)
-    if path.suffix.lower() == ".c3d":
-        from kneecast.gait.c3d import load_c3d
-
-        if fmt is None:
-            raise ValueError(f"{path}: a C3D recording needs --format (a C3D format file or a bundled name, e.g. biomechzoo)")
-        return load_c3d([path], fmt)[0]
     from kneecast.clients.replay import load_recording
 
     return load_recording(recording, fmt=fmt, trial=trial)
