@@ -7,7 +7,8 @@ rule that chose the served variant on validation data.
 A block in accuracy.md is the lines between `<!-- tables.py BLOCK -->` and `<!-- end -->`, where BLOCK
 is `design`, a results folder's name (its MAE table), `floors FOLDER ARCH` (the per-seed floor check),
 `ablation SET` (the served variant with and without the sensors), `card PATH` (a bundled model's card),
-`manifest FOLDER` (a bundled model's manifest metrics) or `readme` (the README's rows).
+`manifest FOLDER` (a bundled model's manifest metrics), `defaults PATH` (a `kneecast train` run with
+no tuning flag) or `readme` (the README's rows).
 
 The rule, fixed before the design runs: on each set, a candidate's score is its MAE at each horizon
 divided by the better floor's there, averaged over the seven horizons; the served variant has the lowest
@@ -141,6 +142,37 @@ def manifest_table(folder: str) -> str:
     return "\n".join(lines)
 
 
+def defaults_table(path: str) -> str:
+    """A `kneecast train` run with no tuning flag (its JSON output, committed): the model's test MAE
+    beside both floors', and the issue's bar (never worse than a floor; 20% under constant velocity at
+    60 and 100 ms)."""
+    run = json.loads((REPO / path).read_text())
+    test, data, origin = run["test_mae_at_step_h"], run["data"], run["provenance"]
+    horizons = [h for h in HORIZONS if h in test["model"]]
+    arch = run.get("arch") or "the default architecture"
+    lines = [f"| test split, {data['windows']['test']} windows | " + " | ".join(f"{h} ms" for h in horizons) + " |",
+             "|---|" + "---:|" * len(horizons)]
+    for name, label in (("model", f"{arch} (served)"), ("persistence", "persistence (floor)"),
+                        ("constant-velocity", "constant velocity (floor)")):
+        lines.append(f"| {label} | " + " | ".join(f"{test[name][h]:.3f}" for h in horizons) + " |")
+    lines.append("| served vs constant velocity | " + " | ".join(
+        f"{100 * (test['model'][h] / test['constant-velocity'][h] - 1):+.0f}%" for h in horizons) + " |")
+    worse = [h for h in horizons if any(test["model"][h] > test[f][h] + 1e-4 for f in FLOORS)]
+    under = all(test["model"][h] <= 0.8 * test["constant-velocity"][h] for h in ("60", "100"))
+    runs = data["training"]["runs"]
+    stopped = ", ".join(f"{r.get('stopped', '?')} after {r['epochs']} epochs" for r in runs)
+    splits = "; ".join(f"{name}: {len(trials)} trial(s)" for name, trials in data["trials_per_split"].items())
+    val_worse = sorted({w["horizon_ms"] for w in run["worse_than_floor"]}, key=int)
+    lines += ["", f"Data: {data['source']}, protocol {data['protocol']}, people {', '.join(data['subjects'])}; {splits}. "
+              f"Training stopped: {stopped}, {data['training']['seconds'] / 60:.1f} min. Never worse than a floor on "
+              f"test: {'yes' if not worse else 'no (at ' + ', '.join(worse) + ' ms)'}; at least 20% under constant "
+              f"velocity at 60 and 100 ms: {'yes' if under else 'no'}. On its own validation data ("
+              f"{run['data']['windows']['val']} windows) `kneecast train` warned: "
+              + (f"worse than a floor at {', '.join(val_worse)} ms" if val_worse else "nothing") + ". Measured on {origin['cpu']}, {origin['date'][:10]}, "
+              f"commit {(origin['commit'] or 'none')[:12]}: `{origin['command']}`."]
+    return "\n".join(lines)
+
+
 def floor_check(target: str, arch: str) -> str:
     """Per seed: the horizons where `arch` is worse than the better floor (by more than float rounding)."""
     rows = load(target)["summary"]
@@ -176,6 +208,8 @@ def render(block: str) -> str:
         return card_table(*rest)
     if kind == "manifest":
         return manifest_table(*rest)
+    if kind == "defaults":
+        return defaults_table(*rest)
     if kind == "readme":
         return readme_table(served())
     return mae_table(kind)
