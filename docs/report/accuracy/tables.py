@@ -8,7 +8,7 @@ A block in accuracy.md is the lines between `<!-- tables.py BLOCK -->` and `<!--
 is `design`, a results folder's name (its MAE table), `floors FOLDER ARCH` (the per-seed floor check),
 `ablation SET` (the served variant with and without the sensors), `card PATH` (a bundled model's card),
 `manifest FOLDER` (a bundled model's manifest metrics), `defaults PATH` (a `kneecast train` run with
-no tuning flag) or `readme` (the README's rows).
+no tuning flag), `experiment PATH` (a `kneecast experiment` run's results.json) or `readme` (the README's rows).
 
 The rule, fixed before the design runs: on each set, a candidate's score is its MAE at each horizon
 divided by the better floor's there, averaged over the seven horizons; the served variant has the lowest
@@ -173,6 +173,24 @@ def defaults_table(path: str) -> str:
     return "\n".join(lines)
 
 
+def experiment_table(path: str) -> str:
+    """A `kneecast experiment` run with its defaults (its results.json, committed): every model's test
+    MAE per horizon, how its training stopped, and the run's wall time."""
+    run = json.loads((REPO / path).read_text())
+    models, origin = run["models"], run["provenance"]
+    horizons = [h for h in HORIZONS if h in next(iter(models.values()))["metrics"]["at"]]
+    lines = ["| model | " + " | ".join(f"{h} ms" for h in horizons) + " | training |", "|---|" + "---:|" * len(horizons) + "---|"]
+    for arch, m in models.items():
+        runs = m["training"].get("runs", []) if isinstance(m["training"], dict) else []
+        how = ", ".join(f"{r['epochs']} epochs, stopped by {r.get('stopped')}" for r in runs if r.get("stopped")) or "none (a floor)"
+        lines.append(f"| {arch} | " + " | ".join(f"{m['metrics']['at'][h]['mae']:.2f}" for h in horizons) + f" | {how} |")
+    lines += ["", f"Wall time {run['wall_seconds_this_invocation'] / 60:.1f} min for the whole experiment "
+              f"(budget {run['config']['budget_min']:g} min). Measured on {origin['cpu']}, {origin['cores']} cores, "
+              f"load average {origin['load_average'][1]} over the last 5 minutes, {origin['date'][:10]}, commit "
+              f"{(origin['commit'] or 'none')[:12]}: `{origin['command']}`."]
+    return "\n".join(lines)
+
+
 def floor_check(target: str, arch: str) -> str:
     """Per seed: the horizons where `arch` is worse than the better floor (by more than float rounding)."""
     rows = load(target)["summary"]
@@ -210,6 +228,8 @@ def render(block: str) -> str:
         return manifest_table(*rest)
     if kind == "defaults":
         return defaults_table(*rest)
+    if kind == "experiment":
+        return experiment_table(*rest)
     if kind == "readme":
         return readme_table(served())
     return mae_table(kind)
