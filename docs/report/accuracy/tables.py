@@ -161,7 +161,11 @@ def defaults_table(path: str) -> str:
     under = all(test["model"][h] <= 0.8 * test["constant-velocity"][h] for h in ("60", "100"))
     runs = data["training"]["runs"]
     stopped = ", ".join(f"{r.get('stopped', '?')} after {r['epochs']} epochs" for r in runs)
-    splits = "; ".join(f"{name}: {len(trials)} trial(s)" for name, trials in data["trials_per_split"].items())
+    per_split = data["trials_per_split"]
+    if per_split["train"] == per_split["val"] == per_split["test"]:  # the paper protocol: each trial split in time
+        splits = f"trials {', '.join(per_split['train'])}, each split in time"
+    else:
+        splits = "; ".join(f"{name}: {', '.join(trials)}" for name, trials in per_split.items())
     val_worse = sorted({w["horizon_ms"] for w in run["worse_than_floor"]}, key=int)
     lines += ["", f"Data: {data['source']}, protocol {data['protocol']}, people {', '.join(data['subjects'])}; {splits}. "
               f"Training stopped: {stopped}, {data['training']['seconds'] / 60:.1f} min. Never worse than a floor on "
