@@ -115,9 +115,10 @@ class TrainConfig:
 
 @dataclass(frozen=True)
 class ExperimentConfig:
-    # Every window can train (3200 random ones per epoch), and scored windows are every 7th: strides prime to a
-    # held slow channel's period (10 frames for a 100 Hz knee), so no phase of the hold is left out.
-    data_config: DataConfig = DataConfig(train_stride=1, eval_stride=7)
+    # Every window can train (3200 random ones per epoch) and be scored: validation and test take up to
+    # max_val_windows / test_windows of them, evenly spaced, so a long recording stays cheap and a short one's
+    # validation part keeps all its windows (a stride of 7 left 49 on UCI: too few to stop a model on).
+    data_config: DataConfig = DataConfig(train_stride=1, eval_stride=1)
     spec: WindowSpec = WindowSpec(128, 64, 100)
     preset: str = option("compact", "model size preset: compact | paper")
     archs: tuple[str, ...] = option(tuple(ARCHITECTURES), "architectures to compare (space- or comma-separated)",
