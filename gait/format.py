@@ -84,6 +84,10 @@ def load_format(name_or_path: str | Path, **overrides):
     return construct(TextFormat, path, data, overrides)
 
 
+class NoFileMatches(ValueError):
+    """A subject rule that matches none of the files: the format's error, which callers name the format for."""
+
+
 class SubjectRule:
     """Which person (and mode) each file is, from a format's `subject` (see the module docstring)."""
 
@@ -102,7 +106,7 @@ class SubjectRule:
             raise ValueError(f"subject regex {rule!r} has no named group (?P<subject>...)")
 
     def assign(self, paths: list[Path], default_mode: str) -> tuple[dict[Path, tuple[str, str]], dict[Path, str]]:
-        """({file: (subject, mode)}, {file skipped: why}); ValueError when the rule matches no file."""
+        """({file: (subject, mode)}, {file skipped: why}); NoFileMatches when the rule matches no file."""
         got, skipped = {}, {}
         for path in paths:
             if self.pattern is not None:
@@ -121,7 +125,7 @@ class SubjectRule:
             else:
                 got[path] = (path.resolve().parent.name or "subject", default_mode)
         if paths and not got:
-            raise ValueError(f"the format's subject rule \"{self.rule}\" matches none of the {len(paths)} file(s) "
+            raise NoFileMatches(f"the format's subject rule \"{self.rule}\" matches none of the {len(paths)} file(s) "
                              f"(e.g. {paths[0].stem!r})")
         return got, skipped
 

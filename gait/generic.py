@@ -68,7 +68,10 @@ class TextFormat:
         return fmt
 
 
-def _split(line: str, delimiter: str | None) -> list[str]:
+TEXT_SUFFIXES = (".txt", ".csv", ".tsv", ".dat")  # what a folder of delimited-text recordings holds
+
+
+def split_fields(line: str, delimiter: str | None) -> list[str]:
     return [f.strip() for f in (line.split(delimiter) if delimiter else line.split())]
 
 
@@ -83,10 +86,10 @@ def load_text(path: str | Path, fmt: TextFormat | str | Path, subject: str | Non
         lines = f.read().splitlines()
     if len(lines) <= fmt.header_lines:
         raise ValueError(f"{path}: no data after {fmt.header_lines} header lines")
-    names = _split(lines[fmt.names_line], fmt.delimiter) if fmt.names_line is not None else None
+    names = split_fields(lines[fmt.names_line], fmt.delimiter) if fmt.names_line is not None else None
     body = lines[fmt.header_lines:]
-    width = len(names) if names else len(_split(body[0], fmt.delimiter))
-    complete = [len(r) == width and all(r) for r in (_split(line, fmt.delimiter) for line in body)]
+    width = len(names) if names else len(split_fields(body[0], fmt.delimiter))
+    complete = [len(r) == width and all(r) for r in (split_fields(line, fmt.delimiter) for line in body)]
     last = max((i for i, ok in enumerate(complete) if ok), default=-1)
     if last < 0:
         raise ValueError(f"{path}: no complete data row of {width} columns")

@@ -18,8 +18,8 @@ from pathlib import Path
 import numpy as np
 
 from kneecast.gait.c3d import UNITS, C3DFile
+from kneecast.gait.generic import TEXT_SUFFIXES, split_fields
 
-TEXT_SUFFIXES = (".txt", ".csv", ".tsv", ".dat")
 LOW_RATIO = 0.1  # a channel below 10% of the median level of its kind is flagged (likely not connected)
 DELIMITERS = {"\t": "tab", ",": "comma", ";": "semicolon", None: "whitespace"}
 
@@ -103,27 +103,23 @@ def _is_number(token: str) -> bool:
     return True
 
 
-def _split(line: str, delimiter: str | None) -> list[str]:
-    return [t.strip() for t in (line.split(delimiter) if delimiter else line.split())]
-
-
 def inspect_text(path: Path) -> FileReport:
     """Delimiter, header and columns of a delimited-text recording, found from its first rows."""
     try:
         lines = path.read_text(encoding="utf-8", errors="replace").splitlines()
     except OSError as error:
         raise ValueError(f"{path}: cannot be read ({error})") from None
-    numeric = lambda line, d: bool(line.strip()) and all(_is_number(t) for t in _split(line, d) if t)  # noqa: E731
+    numeric = lambda line, d: bool(line.strip()) and all(_is_number(t) for t in split_fields(line, d) if t)  # noqa: E731
     delimiter = next((d for d in ("\t", ",", ";") if any(d in line and numeric(line, d) for line in lines[:200])), None)
     first = next((i for i, line in enumerate(lines) if numeric(line, delimiter)), None)
     if first is None:
         raise ValueError(f"{path}: no numeric rows found (is it a delimited-text recording?)")
-    body = [_split(line, delimiter) for line in lines[first:] if line.strip()]
+    body = [split_fields(line, delimiter) for line in lines[first:] if line.strip()]
     width = max(set(len(r) for r in body[:1000]), key=[len(r) for r in body[:1000]].count)
     rows = np.array([[float(t) for t in r] for r in body if len(r) == width and all(_is_number(t) for t in r)])
-    names_line = next((i for i in range(first - 1, -1, -1) if len(_split(lines[i], delimiter)) == width
+    names_line = next((i for i in range(first - 1, -1, -1) if len(split_fields(lines[i], delimiter)) == width
                        and not numeric(lines[i], delimiter)), None)
-    names = _split(lines[names_line], delimiter) if names_line is not None else [f"#{k}" for k in range(width)]
+    names = split_fields(lines[names_line], delimiter) if names_line is not None else [f"#{k}" for k in range(width)]
     described = _described(lines[:first], width) if names_line is None else None  # loggers' "Channel 1: 'RF' ... mV"
     time_col = next((k for k, n in enumerate(names) if re.fullmatch(r"(?i)t|time|time_?s|timestamp|seconds?", n)), None)
     rate = None

@@ -69,7 +69,9 @@ def load_published(recording: str, *, prefix: str = "kneecast-replay", seconds: 
     elif Path(recording).suffix.lower() == ".xdf":
         return load_xdf(Path(recording), prefix, seconds)
     else:
-        loaded = load_trial(recording, fmt=fmt, trial=trial)
+        from kneecast.clients.replay import load_recording
+
+        loaded = load_recording(recording, fmt=fmt, trial=trial)
         groups = trial_groups(loaded)
         name, target = loaded.name, loaded.schema.target
     streams = [PublishedStream(f"{prefix}-{group}", LSL_TYPES[group], f"{prefix}-{group}-{name}", float(rate), channels,
@@ -109,12 +111,6 @@ def load_xdf(path: Path, prefix: str, seconds: float | None) -> Recording:
                                        *cut(stamps - origin, s["time_series"], seconds)))  # fmt: skip
     target = "knee_sagittal" if any("knee_sagittal" in s.channels for s in streams) else ""
     return Recording(path.stem, streams, target)
-
-
-def load_trial(recording: str, *, fmt: str | None, trial: str | None):
-    from kneecast.clients.replay import load_recording
-
-    return load_recording(recording, fmt=fmt, trial=trial)
 
 
 def trial_groups(loaded) -> list[tuple]:

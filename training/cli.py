@@ -15,11 +15,11 @@ WINDOW_HELP = {"seq_len": "input frames per window", "label_len": "decoder overl
 
 def _train(args) -> int:
     import json
+    import sys
     from dataclasses import replace
 
     from kneecast.gait.windows import WindowSpec
-    import sys
-
+    from kneecast.provenance import provenance
     from kneecast.training.config import DataConfig, TrainConfig, given
     from kneecast.training.data import load_trials
     from kneecast.training.evaluate import floor_table
@@ -38,8 +38,6 @@ def _train(args) -> int:
     for worse in validation["worse_than_floor"]:
         print(f"WARNING: {args.arch} IS WORSE THAN {worse['floor'].upper()} AT {worse['horizon_ms']} MS ON ITS OWN "
               f"VALIDATION DATA ({worse['model_mae_deg']:.3f} vs {worse['floor_mae_deg']:.3f} deg)", file=sys.stderr)
-    from kneecast.provenance import provenance
-
     print(json.dumps({"provenance": provenance(), "arch": args.arch, "checkpoint": args.out, "data": checkpoint.data_summary,
                       "validation_mae_at_step_h": validation["mae_at_deg"],
                       "worse_than_floor": validation["worse_than_floor"],

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from kneecast.gait.generic import TEXT_SUFFIXES
 from kneecast.gait.schema import KNEE_FLEXION_POSITIVE, ChannelSchema
 from kneecast.gait.windows import Normalizer, Split, WindowSet, WindowSpec, chronological_split, leave_one_subject_out
 from kneecast.training.config import PROTOCOLS, DataConfig
@@ -107,9 +108,6 @@ def build_dataset(trials: list, spec: WindowSpec, config: DataConfig = DataConfi
     return Dataset(schema, replace(spec, stride=1), normalizer, sets["train"], sets["val"], sets["test"], summary)
 
 
-TEXT_SUFFIXES = (".txt", ".csv", ".tsv", ".dat")
-
-
 def load_trials(config: DataConfig = DataConfig()) -> list:
     """The trials `config.data` names: "synthetic" (the fixed-seed generator: `subjects` x `minutes` of
     every mode), or any mix of recording files and directories (a Camargo-layout tree, a folder of C3D
@@ -181,13 +179,13 @@ def _format(paths: list[Path], config: DataConfig, kind: str):
 
 
 def _load_text_files(paths: list[Path], config: DataConfig) -> list:
-    from kneecast.gait.format import SubjectRule
+    from kneecast.gait.format import NoFileMatches, SubjectRule
     from kneecast.gait.generic import load_text
 
     fmt = _format(paths, config, "delimited-text")
     try:
         assigned, skipped = SubjectRule(fmt.subject).assign(sorted(paths), default_mode="generic")
-    except ValueError as error:
+    except NoFileMatches as error:  # the rule is the format's: say which file holds it
         raise ValueError(f"--format {config.format}: {error}") from None
     for path, why in skipped.items():
         log.warning("%s: skipped: %s", path, why)
@@ -201,10 +199,10 @@ def _load_c3d(paths: list[Path], config: DataConfig) -> list:
         if error.name != "kneecast.gait.c3d":
             raise ValueError(f"--data {paths[0]}: reading C3D files needs the {error.name!r} package") from None
         raise ValueError(f"--data {paths[0]}: this kneecast has no C3D loader (kneecast.gait.c3d)") from None
+    from kneecast.gait.format import NoFileMatches
+
     fmt = _format(paths, config, "C3D")
     try:
         return load_c3d(paths, fmt)
-    except ValueError as error:
-        if "subject rule" in str(error):  # the rule is the format's: say which file holds it
-            raise ValueError(f"--format {config.format}: {error}") from None
-        raise
+    except NoFileMatches as error:  # the rule is the format's: say which file holds it
+        raise ValueError(f"--format {config.format}: {error}") from None

@@ -122,14 +122,17 @@ def evaluate(model: torch.nn.Module, dataset, split: str = "test", horizons_ms=N
 WORSE_TOLERANCE_DEG = 1e-4
 
 
-def against_floors(model: torch.nn.Module, dataset, split: str = "val", limit: int | None = None) -> dict:
+def against_floors(model: torch.nn.Module, dataset, split: str = "val", limit: int | None = None,
+                   model_metrics: dict | None = None) -> dict:
     """MAE at step h (degrees) on `split` of the model and of both floors, and every (horizon, floor)
     where the model is worse: what `kneecast train` prints and `kneecast export` warns about. The
-    default split is validation, so the check never touches the test people."""
+    default split is validation, so the check never touches the test people. `model_metrics`: the
+    model's own `evaluate` metrics on that split and limit, when the caller has them already."""
     from kneecast.training.zoo import FLOORS, build
 
     rows = {"model": model, **{floor: build(floor, dataset.shape) for floor in FLOORS}}
-    mae = {name: {h: m["mae"] for h, m in evaluate(m_, dataset, split, limit=limit)[0]["at"].items()}
+    mae = {name: {h: m["mae"] for h, m in (model_metrics if name == "model" and model_metrics is not None
+                                           else evaluate(m_, dataset, split, limit=limit)[0])["at"].items()}
            for name, m_ in rows.items()}
     worse = [{"horizon_ms": h, "floor": floor, "model_mae_deg": mae["model"][h], "floor_mae_deg": mae[floor][h]}
              for h in mae["model"] for floor in FLOORS if mae["model"][h] > mae[floor][h] + WORSE_TOLERANCE_DEG]

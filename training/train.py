@@ -187,7 +187,7 @@ def train_model(arch: str, trials: list, spec: WindowSpec = WindowSpec(), preset
     model, log = fit(arch, dataset, preset, config, state_path)
     validation = against_floors(model, dataset, "val", limit=config.max_val_windows)
     test_metrics, _, _ = evaluate(model, dataset, "test", limit=eval_limit)
-    test_floors = against_floors(model, dataset, "test", limit=eval_limit)  # reported, never used to choose
+    test_floors = against_floors(model, dataset, "test", limit=eval_limit, model_metrics=test_metrics)  # reported, never used to choose
     checkpoint = Checkpoint(
         arch=arch, preset=preset, overrides=dict(config.overrides), schema=dataset.schema, spec=dataset.spec,
         normalizer=dataset.normalizer, state_dict=model.state_dict(),
