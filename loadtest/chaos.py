@@ -55,7 +55,7 @@ from kneecast.loadtest import report
 from kneecast.loadtest.load_generator import (
     FramePayloads, LoadConfig, Phase, Timeline, latency_split, new_histogram, run_session, summarise,
 )
-from kneecast.loadtest.server_process import CpuMeter, cpu_seconds, machine_cpu_ticks, process_tree
+from kneecast.loadtest.server_process import CpuMeter, cpu_seconds, machine_cpu_ticks
 from kneecast.loadtest.stream_load import cpu_per_forecast, delivered, main_thread_cpu_seconds, measure, stream_frames, target
 
 # The issue's mix: how many of each actor run at once.
@@ -376,17 +376,10 @@ def newcomer_figures(rows: list[dict]) -> dict:
 
 
 def process_memory(pid: int) -> tuple[float, int]:
-    """(RSS in MiB, open file descriptors) of a process and its live descendants (the server's probation
-    processes, server_process.process_tree), from /proc."""
-    rss_kib = fds = 0
-    for member in process_tree(pid):
-        try:
-            with open(f"/proc/{member}/status") as f:
-                rss_kib += next(int(line.split()[1]) for line in f if line.startswith("VmRSS:"))
-            fds += len(os.listdir(f"/proc/{member}/fd"))
-        except FileNotFoundError:  # exited meanwhile
-            continue
-    return rss_kib / 1024.0, fds
+    """(RSS in MiB, open file descriptors) of a process, from /proc."""
+    with open(f"/proc/{pid}/status") as f:
+        rss_kib = next(int(line.split()[1]) for line in f if line.startswith("VmRSS:"))
+    return rss_kib / 1024.0, len(os.listdir(f"/proc/{pid}/fd"))
 
 
 class Sampler(threading.Thread):
@@ -681,7 +674,7 @@ def chaos_markdown(result: dict) -> str:
               "", f"Internal errors: {result['internal_errors']}.",
               f"Readiness: {result['ready_fraction']:.1%} of {len(result['samples'])} samples ready."]
     if rss:
-        lines.append(f"Server RSS, its probation processes' included, {min(rss):.1f}-{max(rss):.1f} MiB (growth after the {result['warmup_s']:g} s warm-up: "
+        lines.append(f"Server RSS {min(rss):.1f}-{max(rss):.1f} MiB (growth after the {result['warmup_s']:g} s warm-up: "
                      f"{report.fmt(result['rss_growth'] and 100 * result['rss_growth'])} %); open fds {min(fds)}-{max(fds)}.")
     return "\n".join(lines) + "\n"
 
@@ -711,7 +704,7 @@ def server_plot(samples: list[dict], mix_windows_s: list[tuple[float, float]], p
     fig, rss = plt.subplots(figsize=(12, 4))
     t = [s["t_s"] for s in samples]
     if any("rss_mib" in s for s in samples):
-        rss.plot(t, [s.get("rss_mib") for s in samples], label="server RSS (and its probation processes'), MiB", color="tab:blue")
+        rss.plot(t, [s.get("rss_mib") for s in samples], label="server RSS, MiB", color="tab:blue")
         fds = rss.twinx()
         fds.plot(t, [s.get("open_fds") for s in samples], label="open fds", color="tab:orange")
         fds.set_ylabel("open file descriptors")

@@ -151,7 +151,7 @@ def peer_variants(tmp: Path, label: str, params: int, fp32: Path, heads: int, d_
     """What the service does not serve, for comparison: onnxruntime's transformer optimizer on the fp32
     graph (attention, LayerNorm and GELU fusion), dynamic int8 (batch-dependent), OpenVINO int8 from
     NNCF (transformer preset); with `int8_sweep`, the static QDQ options export/quantize.py chose between."""
-    from kneecast.export.quantize import StaticOptions, quantize_int8
+    from kneecast.export.quantize import quantize_int8
 
     stem = tmp / fp32.stem
     fused = stem.with_suffix(".fused.onnx")

@@ -22,21 +22,6 @@ REPO_ROOT = Path(__file__).resolve().parent.parent
 CLOCK_TICKS = os.sysconf("SC_CLK_TCK")
 
 
-def process_tree(pid: int) -> list[int]:
-    """A process and its live descendants (the server's probation processes), from /proc; the pids of
-    those that exit meanwhile are left out."""
-    tree, i = [pid], 0
-    while i < len(tree):
-        try:
-            for task in os.listdir(f"/proc/{tree[i]}/task"):
-                with open(f"/proc/{tree[i]}/task/{task}/children") as f:
-                    tree.extend(int(child) for child in f.read().split())
-        except FileNotFoundError:
-            pass
-        i += 1
-    return tree
-
-
 def stat_fields(pid: int) -> list[str] | None:
     """/proc/PID/stat after the ")" that ends the command name (field 3, the state, is index 0); None
     once the process is gone."""
@@ -47,23 +32,13 @@ def stat_fields(pid: int) -> list[str] | None:
         return None
 
 
-def running(pid: int) -> bool:
-    """Has the process not exited? (A zombie, exited and not yet reaped by its parent, has.)"""
-    fields = stat_fields(pid)
-    return fields is not None and fields[0] != "Z"
-
-
 def cpu_seconds(pid: int) -> float:
-    """User + system CPU time of a process, all its threads and its children, from /proc/PID/stat: the
-    reaped children's times and the live ones' (process_tree), so that a server is charged for the
-    processes it runs (its probation processes) too."""
-
-    ticks = 0
-    for member in process_tree(pid):
-        fields = stat_fields(member)
-        if fields is not None:  # one that exited meanwhile is in its parent's reaped children's time
-            ticks += sum(int(v) for v in fields[11:15])  # field 14 (utime) is index 11, then stime, cutime, cstime
-    return ticks / CLOCK_TICKS
+    """User + system CPU time of a process, all its threads and its reaped children, from /proc/PID/stat
+    (0 once the process is gone)."""
+    fields = stat_fields(pid)
+    if fields is None:
+        return 0.0
+    return sum(int(v) for v in fields[11:15]) / CLOCK_TICKS  # field 14 (utime) is index 11, then stime, cutime, cstime
 
 
 def machine_cpu_ticks() -> tuple[int, int] | None:

@@ -42,8 +42,7 @@ def main_thread_cpu_seconds(pid: int) -> float:
 
 
 def cpu_per_forecast(cpu: dict, event_loop_s: float, forecasts: int) -> dict:
-    """Server CPU ms per forecast delivered, split event loop / other threads (its probation processes
-    counted among them): a ratio that holds up on busy cores, where latency does not (each forecast's
+    """Server CPU ms per forecast delivered, split event loop / other threads: a ratio that holds up on busy cores, where latency does not (each forecast's
     share of the frames it needed included)."""
     per = 1e3 / max(1, forecasts)
     return {"total": cpu["cpu_seconds"] * per, "event_loop": event_loop_s * per,

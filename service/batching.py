@@ -21,17 +21,17 @@ class Queued(Protocol):
     cancelled: bool
 
 
-def takes(item: Queued, established: bool, probation: bool) -> bool:
-    """Is `item` of a kind the worker takes (windows of established sessions, windows on probation)?"""
-    return probation if item.probation else established
+def takes(item: Queued, probation: bool) -> bool:
+    """Does the worker take `item`? Every worker takes established sessions' windows; windows on
+    probation only when `probation` (batching.probation_allowed)."""
+    return probation or not item.probation
 
 
-def wait_s(queue: deque[Queued], max_batch: int, max_queue_delay_s: float, now: float, established: bool = True,
-           probation: bool = True) -> float:  # fmt: skip
+def wait_s(queue: deque[Queued], max_batch: int, max_queue_delay_s: float, now: float, probation: bool = True) -> float:
     """Seconds the worker should still wait before forming a batch: inf when nothing it takes is
     queued, 0 when a batch should start now (a full batch is queued, or the oldest item has waited
-    max_queue_delay_s). `established` / `probation` False: items of that kind are not the worker's."""
-    eligible = queue if established and probation else [item for item in queue if takes(item, established, probation)]
+    max_queue_delay_s). `probation` False: windows on probation are not the worker's."""
+    eligible = queue if probation else [item for item in queue if takes(item, probation)]
     if not eligible:
         return math.inf
     if max_queue_delay_s <= 0 or sum(item.n for item in eligible) >= max_batch:
@@ -39,29 +39,27 @@ def wait_s(queue: deque[Queued], max_batch: int, max_queue_delay_s: float, now: 
     return max(0.0, eligible[0].t_enqueued + max_queue_delay_s - now)
 
 
-def probation_allowed(probation_batches: int, workers: int, now: float, established_until: float, isolated: bool = False) -> bool:
+def probation_allowed(probation_batches: int, workers: int, now: float, established_until: float) -> bool:
     """May one of the engine's workers take windows on probation? With nobody established (`now` at or
     after `established_until`: a cold start, everyone reconnecting) every worker may. While established
-    sessions stream, none may when the probation process runs them (`isolated`, engine's probation
-    lane); without it, one worker of several is kept for the established sessions: the others may run
-    probation batches, it may not. Either way a running controller's window never waits behind a
-    newcomer's inference."""
+    sessions stream, one worker of several is kept for them: the others may run probation batches, it
+    may not, so a running controller's window never waits behind a newcomer's inference."""
     if now >= established_until:
         return True
-    return not isolated and probation_batches < max(1, workers - 1)
+    return probation_batches < max(1, workers - 1)
 
 
-def next_batch(queue: deque[Queued], max_batch: int, established: bool = True, probation: bool = True) -> list[Queued]:
+def next_batch(queue: deque[Queued], max_batch: int, probation: bool = True) -> list[Queued]:
     """Pop the next batch: items while their windows fit in max_batch (an item larger than max_batch
     goes alone), those not on probation first, each kind in arrival order. So a session's first seconds
     run on what the established sessions leave, and connection churn (a flood, a reconnect loop) never
-    queues ahead of a running controller. A kind the worker does not take (`established` /
-    `probation` False) stays queued, where its sessions may still replace it with fresher windows.
+    queues ahead of a running controller. Windows on probation the worker may not take (`probation`
+    False) stay queued, where their sessions may still replace them with fresher windows.
     Cancelled items (closed sessions, abandoned requests) are popped and dropped before they cost any
     inference."""
     batch, total = [], 0
     for item in sorted(queue, key=lambda item: item.probation):  # stable: arrival order within each kind
-        if not item.cancelled and not takes(item, established, probation):
+        if not item.cancelled and not takes(item, probation):
             continue
         if not item.cancelled and batch and total + item.n > max_batch:
             break

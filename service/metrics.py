@@ -54,10 +54,6 @@ class Metrics:
         self.connections_refused.labels("rate")
         self.sessions = Gauge("kneecast_active_sessions", "Open WebSocket sessions, by the model they stream to", MODEL, registry=registry)
         self.info = Gauge("kneecast_model_info", "A served model (value 1)", ["model", "version", "variant"], registry=registry)
-        self.probation_process_up = Gauge(
-            "kneecast_probation_process_up", "1 while new sessions' windows run in the model's probation process (SCHED_IDLE)", MODEL,
-            registry=registry,
-        )  # fmt: skip
         self.export_error_codes(NO_MODEL)
 
     def export_error_codes(self, labels: tuple[str, str]) -> None:
@@ -85,7 +81,6 @@ class ModelMetrics:
                            metrics.batch_size, metrics.frames, metrics.stale, metrics.sessions)
         )  # fmt: skip
         self.observer_dropped = metrics.observer_dropped.labels(*self.labels)
-        self.probation_process_up = metrics.probation_process_up.labels(*self.labels)
         self.stream_predictions = metrics.predictions.labels(*self.labels, "stream")
         self.predict_predictions = metrics.predictions.labels(*self.labels, "predict")
 

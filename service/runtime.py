@@ -45,8 +45,7 @@ class ModelRuntime:
         serving = self.serving
         self.preprocessing = model.manifest.preprocessing
         self.new_transform()  # a bad preprocessing spec refuses the start, like any bad artifact
-        self.engine = InferenceEngine(model, self.metrics, serving.max_batch, serving.max_queue_delay_ms / 1000, serving.inference_workers,
-                                      serving if settings.probation_process else None)  # fmt: skip
+        self.engine = InferenceEngine(model, self.metrics, serving.max_batch, serving.max_queue_delay_ms / 1000, serving.inference_workers)
 
     def __str__(self) -> str:
         return f"{self.model.name!r} version {self.model.version}"
@@ -169,10 +168,7 @@ class Runtime:
         return served.engine.ready and not self.draining
 
     def startup(self) -> None:
-        """Warm every model up, then start its workers: only then is the service ready. The probation
-        processes open their models meanwhile."""
-        for served in self.models:
-            served.engine.spawn_probation_process()
+        """Warm every model up, then start its workers: only then is the service ready."""
         for served in self.models:
             served.engine.warmup(self.settings.warmup_runs)
             served.engine.start()

@@ -65,12 +65,6 @@ class Settings(BaseSettings):
         5.0, ge=0, description="a streaming session's windows yield to those of older sessions for this long after its start, so connection churn never delays a running controller"
     )
 
-    # Off by default: beside a hostile mix it cost a legitimate newcomer a fifth of its first 5 s of
-    # forecasts and did not lower the established sessions' p99 (docs/deploy.md, 2026-12-22 05:00).
-    probation_process: bool = Field(
-        False, description="while established sessions stream, run the windows of sessions on probation in a child process per model under SCHED_IDLE (Linux), on CPU time the running controllers leave (about 62 MB of RSS per model); off, or where it cannot start: one inference worker of several is kept from them"
-    )
-
     # Limits.
     max_sessions: int = Field(64, ge=1)
     max_message_bytes: int = Field(1 << 20, ge=64)

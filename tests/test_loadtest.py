@@ -7,20 +7,14 @@ from __future__ import annotations
 import json
 import os
 import re
-import signal
 import struct
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from kneecast.cli import main as kneecast
-from kneecast.loadtest.chaos import process_memory
 from kneecast.loadtest.server_metrics import bucket_quantile
-from kneecast.loadtest.server_process import cpu_seconds, process_tree, running
 from kneecast.loadtest.load_generator import FramePayloads, LoadConfig
 
 REPO = Path(__file__).resolve().parent.parent
@@ -158,22 +152,3 @@ def test_aligned_sessions_start_on_the_same_clock(server_args, tmp_path):
     assert report["config"]["aligned"] is True and report["errors"] == {} and report["forecasts"] > 0
 
 
-def test_a_servers_cpu_time_and_memory_count_its_live_child_processes():
-    """The server's probation processes compute beside it: its CPU time (server_process.cpu_seconds)
-    and the chaos soak's RSS and fds (chaos.process_memory) include every live descendant."""
-    busy_child = "import time\nend = time.process_time() + 1.0\nwhile time.process_time() < end: pass\ntime.sleep(30)"
-    parent = subprocess.Popen([sys.executable, "-c", f"import subprocess, sys, time\nsubprocess.Popen([sys.executable, '-c', {busy_child!r}])\ntime.sleep(30)"])
-    try:
-        deadline = time.monotonic() + 20
-        while time.monotonic() < deadline and (len(process_tree(parent.pid)) < 2 or cpu_seconds(parent.pid) < 0.9):
-            time.sleep(0.1)
-        tree = process_tree(parent.pid)
-        assert len(tree) == 2 and all(running(pid) for pid in tree)
-        assert cpu_seconds(parent.pid) >= 0.9  # the child's busy second; the parent itself only sleeps
-        rss_mib, fds = process_memory(parent.pid)
-        own_rss_mib, own_fds = process_memory(tree[1])
-        assert rss_mib > own_rss_mib > 1 and fds > own_fds
-    finally:
-        for pid in reversed(process_tree(parent.pid)):
-            os.kill(pid, signal.SIGKILL)
-        parent.wait()

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from kneecast.service.batching import next_batch, probation_allowed, takes, wait_s
+from kneecast.service.batching import next_batch, probation_allowed, wait_s
 from kneecast.service.engine import InferenceEngine, WindowContext, WorkItem
 from kneecast.service.metrics import Metrics
 from kneecast.service.repository import ModelRepository
@@ -95,23 +95,6 @@ def test_while_established_sessions_stream_one_worker_is_kept_from_probation():
     assert probation_allowed(1, 3, **streaming) and not probation_allowed(2, 3, **streaming)
     assert probation_allowed(0, 1, **streaming)  # a single worker is never kept: newcomers would starve
     assert probation_allowed(1, 2, **idle) and probation_allowed(2, 2, **idle)  # nobody established: every worker
-
-
-def test_with_a_probation_process_no_worker_takes_probation_while_established_sessions_stream():
-    assert not probation_allowed(0, 2, now=1.0, established_until=2.0, isolated=True)
-    assert not probation_allowed(0, 1, now=1.0, established_until=2.0, isolated=True)  # the lane serves newcomers
-    assert probation_allowed(0, 2, now=3.0, established_until=2.0, isolated=True)  # nobody established: every worker
-
-
-def test_the_probation_lane_takes_only_windows_on_probation_and_leaves_the_rest_queued(loop):
-    queue = items(loop, 1, 1, 1, t=1.0)
-    newcomer, established, later = queue
-    newcomer.probation = later.probation = True
-    assert [takes(item, established=False, probation=True) for item in queue] == [True, False, True]
-    assert wait_s(queue, 2, 0.002, now=1.0, established=False) == 0.0  # two newcomers' windows fill a batch of 2
-    assert next_batch(queue, 2, established=False) == [newcomer, later] and list(queue) == [established]
-    assert wait_s(queue, 2, 0.0, now=1.0, established=False) == math.inf  # nothing it takes: sleep until notified
-    assert next_batch(queue, 2, established=False) == [] and not established.taken
 
 
 def test_a_worker_kept_from_probation_takes_only_the_established_and_waits_for_them(loop):

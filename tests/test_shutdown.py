@@ -23,7 +23,7 @@ import pytest
 from kneecast.clients.stream import Backoff, FrameHistory, KneecastError, Prediction, StreamClient
 from kneecast.loadtest.load_generator import LoadConfig, frame_data
 from kneecast.loadtest.replicas import realtime_sessions
-from kneecast.loadtest.server_process import ServerProcess, process_tree, running
+from kneecast.loadtest.server_process import ServerProcess
 
 REPO = Path(__file__).resolve().parent.parent
 MODELS = Path(os.environ.get("KNEECAST_TEST_MODELS", REPO / "models"))
@@ -108,17 +108,14 @@ class SessionUnderSignal:
         return set(range(self.seq_len - 1, self.sent_before_signal, 10))
 
 
-@pytest.mark.parametrize("probation", ["--no-probation-process", "--probation-process"])
-def test_sigterm_under_load_delivers_in_flight_forecasts_and_closes_1001(server_args, frames, probation):
-    children: list[int] = []
-    with ServerProcess([*server_args, probation]) as server:
+def test_sigterm_under_load_delivers_in_flight_forecasts_and_closes_1001(server_args, frames):
+    with ServerProcess(server_args) as server:
         sessions = [SessionUnderSignal(server.ws_url, frames) for _ in range(4)]
 
         async def main() -> float:
             signalled = asyncio.Event()
             running = [asyncio.create_task(s.run(signalled)) for s in sessions]
             await asyncio.sleep(2.0)
-            children.extend(process_tree(server.pid)[1:])  # its probation processes
             os.kill(server.pid, signal.SIGTERM)  # between two sends of every session: this loop runs them all
             signalled.set()
             signalled_at = time.perf_counter()
@@ -131,8 +128,6 @@ def test_sigterm_under_load_delivers_in_flight_forecasts_and_closes_1001(server_
         # uvicorn re-raises the SIGTERM it handled once the graceful stop is done (shell status 143)
         assert server.process.returncode in (0, -signal.SIGTERM)
     assert exited_after < GRACE_S
-    assert bool(children) == (probation == "--probation-process")
-    assert not [pid for pid in children if running(pid)]  # the server's drain ended its probation processes
     for s in sessions:
         due = s.due_before_signal()
         assert len(due) >= 10  # (about 185 in 2 s when the machine keeps up: no speed is asserted)

@@ -47,7 +47,7 @@ spec:
           resources:
             # Requests = limits, whole cores: Guaranteed QoS, and the static CPU manager may pin the two
             # cores (the event loop and the two inference workers share them, docs/serving.md).
-            requests: {cpu: "2", memory: 512Mi}  # RSS ~110 MB idle with both bundled models (+62 MB per model with --probation-process)
+            requests: {cpu: "2", memory: 512Mi}  # RSS ~110 MB idle with both bundled models
             limits: {cpu: "2", memory: 512Mi}
           startupProbe:  # the port opens only once every model is warm: allow up to 60 s for that
             httpGet: {path: /v2/health/live, port: http}
