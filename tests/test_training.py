@@ -62,13 +62,13 @@ def test_floors_have_no_parameters_and_training_skips_them():
 
 def test_keep_untrained_never_ends_worse_than_the_floor_the_model_starts_as():
     """A diverging lr wrecks the anchored model; with epoch 0 in the selection the untrained model, which
-    is constant velocity, is what comes back, and without it the wrecked one does."""
+    is persistence, is what comes back, and without it the wrecked one does."""
     dataset = build_dataset([sine_trial()], SPEC, DataConfig(train_stride=50, eval_stride=50))
     tiny = dict(d_model=16, n_heads=2, d_ff=32, e_layers=1)
     wild = dict(epochs=1, lr=10.0, max_train_windows=64, progress=False, overrides=tiny)
-    floor, _ = fit("constant-velocity", dataset, config=TrainConfig(progress=False))
-    kept, log = fit("focalgatednet-anchored", dataset, config=TrainConfig(keep_untrained=True, **wild))
-    wrecked, _ = fit("focalgatednet-anchored", dataset, config=TrainConfig(keep_untrained=False, **wild))
+    floor, _ = fit("persistence", dataset, config=TrainConfig(progress=False))
+    kept, log = fit("focalgatednet-anchored-slope", dataset, config=TrainConfig(keep_untrained=True, **wild))
+    wrecked, _ = fit("focalgatednet-anchored-slope", dataset, config=TrainConfig(keep_untrained=False, **wild))
     x = torch.from_numpy(dataset.test.batch(list(range(8)))[0])
     with torch.no_grad():
         torch.testing.assert_close(kept(x), floor(x), atol=1e-5, rtol=0)

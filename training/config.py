@@ -98,7 +98,7 @@ class TrainConfig:
     batch_size: int = option(32, "windows per step")
     runs: int = option(1, "independent seeds; the best by validation loss is kept (paper: 10)")
     keep_untrained: bool = option(True, "model selection includes the untrained model (epoch 0): a model that starts "
-                                  "as a floor (focalgatednet-anchored*) then never ends worse than it on validation")
+                                  "as a floor (focalgatednet-anchored-slope: persistence) then never ends worse than it on validation")
     seed: int = option(0, "training seed")
     max_train_windows: int | None = option(4096, "a fresh random subset of this many windows per epoch (0: all)")
     max_val_windows: int | None = option(1024, "a fixed evenly spaced subset for validation (0: all)")

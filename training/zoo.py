@@ -21,15 +21,9 @@ ARCHITECTURES: dict[str, str] = {
     "focalgatednet-dcf-only": "kneecast.training.models.focalgatednet:build_dcf_only",
     "focalgatednet-glu-only": "kneecast.training.models.focalgatednet:build_glu_only",
     "transformer": "kneecast.training.models.focalgatednet:build_transformer",
-    # FocalGatedNet as a correction over a floor (training/models/anchored.py): issue 10's fix.
-    "focalgatednet-anchored": "kneecast.training.models.anchored:build_anchored",
-    "focalgatednet-anchored-persistence": "kneecast.training.models.anchored:build_anchored_persistence",
-    # Levers measured for the last gaps (records/2026-12-accuracy-interpolated/accuracy.md, section 2): step 1 exactly at the floor.
-    "focalgatednet-anchored-step1": "kneecast.training.models.anchored:build_anchored_step1",
-    "focalgatednet-anchored-free-blend": "kneecast.training.models.anchored:build_anchored_free_blend",
+    # FocalGatedNet as a correction over persistence plus a learned slope (training/models/anchored.py):
+    # the variant chosen on validation data, the one served.
     "focalgatednet-anchored-slope": "kneecast.training.models.anchored:build_anchored_slope",
-    "focalgatednet-anchored-slope-ramp20": "kneecast.training.models.anchored:build_anchored_slope_ramp20",
-    "focalgatednet-anchored-slope-cv1": "kneecast.training.models.anchored:build_anchored_slope_cv1",
     # The paper's comparison set.
     "informer": "kneecast.training.models.informer:build_informer",
     "autoformer": "kneecast.training.models.autoformer:build_autoformer",

@@ -10,7 +10,7 @@ Each (fold, arch, seed) result is stored as it completes (`runs/*.json`) under a
 (the source of kneecast.gait, .training and this script) and every argument that shapes a run, so
 a re-run with the same code and arguments resumes, and a change to either trains afresh.
 
-    python docs/report/accuracy/compare.py --data synthetic --archs focalgatednet-anchored,... \
+    python docs/report/accuracy/compare.py --data synthetic --archs focalgatednet-anchored-slope,... \
         --seeds 0,1,2 --lr 1e-3 --out docs/report/accuracy/synthetic
     python docs/report/accuracy/compare.py --data ../shared/data/real/biomechzoo --protocol loso \
         --held-out HC030,HC038,HC044 ...

@@ -19,7 +19,9 @@ TINY_ARGS=""
 [ -n "$TINY" ] && TINY_ARGS="--epochs 1 --max-train-windows 32 --test-windows 64 --synthetic-minutes 0.1 --seeds 0"
 # The served variant, chosen on the validation data of every set (docs/report/accuracy.md, "Choosing the variant").
 SERVED=focalgatednet-anchored-slope
-CANDIDATES=persistence,constant-velocity,focalgatednet-anchored-step1,focalgatednet-anchored-slope,focalgatednet-anchored-slope-cv1,focalgatednet-anchored,focalgatednet-anchored-free-blend,focalgatednet,nlinear,lstm
+# The design candidates still in the zoo; the anchored variants that lost (their rows in the committed design
+# tables) were deleted after the design runs: `git checkout` the commit in those tables' provenance to rerun them.
+CANDIDATES=persistence,constant-velocity,$SERVED,focalgatednet,nlinear,lstm
 FINAL=persistence,constant-velocity,$SERVED,focalgatednet
 # Test people drawn before any run of this round among those no earlier report scored; validation people the rest
 # of the earlier design folds. Strides prime to the held knee's period (10 frames at 100 Hz, 20 at 50 Hz).

@@ -172,7 +172,7 @@ def defaults_table(path: str) -> str:
               f"test: {'yes' if not worse else 'no (at ' + ', '.join(worse) + ' ms)'}; at least 20% under constant "
               f"velocity at 60 and 100 ms: {'yes' if under else 'no'}. On its own validation data ("
               f"{run['data']['windows']['val']} windows) `kneecast train` warned: "
-              + (f"worse than a floor at {', '.join(val_worse)} ms" if val_worse else "nothing") + ". Measured on {origin['cpu']}, {origin['date'][:10]}, "
+              + (f"worse than a floor at {', '.join(val_worse)} ms" if val_worse else "nothing") + f". Measured on {origin['cpu']}, {origin['cores']} cores, {origin['date'][:10]}, "
               f"commit {(origin['commit'] or 'none')[:12]}: `{origin['command']}`."]
     return "\n".join(lines)
 
