@@ -8,13 +8,17 @@ FROM python:3.11-slim
 ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_DISABLE_PIP_VERSION_CHECK=1
 WORKDIR /app
 
-# serving-install:begin  tests/test_service_install.py replays exactly these steps in a fresh venv.
+# serving-install:begin  tests/system/test_service_install.py replays exactly these steps in a fresh venv.
+# The dependencies come from the lock (`make lock` writes it from pyproject.toml), hashes checked; the
+# package itself adds none.
+COPY deploy/requirements.lock deploy/
+RUN python -m pip install --no-cache-dir --no-compile --require-hashes -r deploy/requirements.lock
 COPY pyproject.toml setup.py README.md ./
 COPY kneecast/ kneecast/
 COPY gait/ gait/
 COPY service/ service/
 COPY clients/ clients/
-RUN python -m pip install --no-cache-dir --no-compile .
+RUN python -m pip install --no-cache-dir --no-compile --no-deps . && python -m pip check
 # serving-install:end
 
 COPY models/ models/

@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 HOST ?= 127.0.0.1
 PORT ?= 8000
 
-.PHONY: serve test chromium haproxy model model-biomechzoo experiment bench loadtest clean
+.PHONY: serve test test-fast system-packages model model-biomechzoo experiment bench loadtest lock clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -16,28 +16,41 @@ $(VENV)/.serve-installed: pyproject.toml setup.py | $(BIN)/python
 	$(BIN)/pip install --quiet -e .
 	touch $@
 
-# Everything the tests need: training (torch==2.13.0, CPU build from local disk) and dev tools.
+# Everything the tests need: training and dev tools. torch first, alone, from PyTorch's CPU wheel index:
+# PyPI's Linux torch is the multi-GB CUDA build, and the CPU build (2.13.0+cpu) satisfies the pin, so the
+# second step takes torch's dependencies from PyPI and leaves torch be. Where that index cannot be reached,
+# pip warns and takes a CPU wheel from its configured local sources, if any.
+TORCH := $(shell sed -n 's/^ *"\(torch==[^"]*\)".*/\1/p' pyproject.toml)
+TORCH_INDEX ?= https://download.pytorch.org/whl/cpu
 $(VENV)/.dev-installed: pyproject.toml setup.py | $(BIN)/python
+	$(BIN)/pip install --quiet --no-deps --extra-index-url $(TORCH_INDEX) '$(TORCH)'
 	$(BIN)/pip install --quiet -e '.[dev]'
 	touch $@ $(VENV)/.serve-installed
 
 serve: $(VENV)/.serve-installed
 	$(BIN)/kneecast serve --host $(HOST) --port $(PORT)
 
-test: $(VENV)/.dev-installed chromium haproxy
+test: $(VENV)/.dev-installed system-packages
 	$(BIN)/python -m pytest
 
-# Headless Chromium for tests/test_ui.py (Debian package; needs root). Without it that test skips, saying why.
-chromium:
-	@command -v chromium >/dev/null || { [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null \
-		&& DEBIAN_FRONTEND=noninteractive apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium; } \
-		|| echo "chromium not installed (needs root and apt-get): tests/test_ui.py's browser test will skip"
+# The unit tier: pure functions and in-process code, no server, no subprocess (under a minute).
+test-fast: $(VENV)/.dev-installed
+	$(BIN)/python -m pytest tests/unit
 
-# HAProxy for the multi-replica run (`kneecast loadtest --replicas`, tests/test_replicas.py; Debian package, needs root).
-haproxy:
-	@command -v haproxy >/dev/null || { [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null \
-		&& DEBIAN_FRONTEND=noninteractive apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq haproxy; } \
-		|| echo "haproxy not installed (needs root and apt-get): tests/test_replicas.py will skip"
+# Debian packages two test files need: chromium (tests/service/test_ui.py's browser check) and haproxy
+# (tests/system/test_replicas.py). Installed as root with one apt-get update; without root or apt-get,
+# `make test` stops here and says what to do. NO_SYSTEM_PACKAGES=1 runs the tests without them (those
+# two skip, saying why).
+SYSTEM_PACKAGES := chromium haproxy
+system-packages:
+	@missing=""; for p in $(SYSTEM_PACKAGES); do command -v $$p >/dev/null || missing="$$missing $$p"; done; \
+	if [ -z "$$missing" ]; then exit 0; fi; \
+	if [ -n "$(NO_SYSTEM_PACKAGES)" ]; then echo "NO_SYSTEM_PACKAGES set: not installing$$missing; the tests that need them skip"; exit 0; fi; \
+	if [ "$$(id -u)" != 0 ] || ! command -v apt-get >/dev/null; then \
+		echo "make test needs the Debian packages$$missing: run 'sudo apt-get install$$missing'," >&2; \
+		echo "or 'make test NO_SYSTEM_PACKAGES=1' to skip the tests that need them." >&2; exit 1; fi; \
+	echo "installing Debian packages$$missing (apt-get update, then apt-get install)"; \
+	DEBIAN_FRONTEND=noninteractive apt-get update && DEBIAN_FRONTEND=noninteractive apt-get install -y $$missing
 
 # Rebuild the bundled default model bit-for-bit (see docs/models.md, "The bundled model").
 model: $(VENV)/.dev-installed
@@ -57,6 +70,13 @@ bench: $(VENV)/.dev-installed
 
 loadtest: $(VENV)/.dev-installed
 	$(BIN)/kneecast loadtest --sessions 8 --duration 30 --out reports/loadtest
+
+# The serving image's dependency lock (the Dockerfile installs it): the serving install's dependencies
+# from pyproject.toml, pinned with their hashes, for Linux and Python 3.11 (the image's).
+lock: $(VENV)/.dev-installed
+	$(BIN)/pip install --quiet pip-tools
+	$(BIN)/pip-compile --quiet --strip-extras --generate-hashes --no-emit-index-url --no-emit-find-links \
+		--output-file deploy/requirements.lock pyproject.toml
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache

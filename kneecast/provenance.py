@@ -2,7 +2,7 @@
 
 Every report a measuring command writes carries `provenance()` at its top level, so a figure quoted in
 the README or docs/ can be traced to the machine, the code and the command line that produced it
-(docs/results/, tests/test_readme_results.py). Standard library only: the serving install imports it.
+(docs/results/, tests/unit/test_readme_results.py). Standard library only: the serving install imports it.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """The live page's figures (docs/ui.md): `kneecast loadtest --page` and `kneecast loadtest --observer-cost N`.
 
---page plays the page in headless Chromium (kneecast.service.ui_check) against a server subprocess
+--page plays the page in headless Chromium (kneecast.loadtest.headless_page) against a server subprocess
 and reports what the page measured itself: send lag, frames behind, forecasts, latency, MAE.
 --observer-cost runs one real-time session (the load generator) without and with N read-only
 observers, in interleaved rounds, and compares its p99.
@@ -22,7 +22,7 @@ from kneecast.loadtest.stream_load import stream_frames
 
 def page(seconds: float, horizons_ms: str, out_dir: Path, server_args: list[str]) -> dict:
     """One run of the page; its final screenshot goes to out_dir/ui.png."""
-    from kneecast.service.ui_check import play_page
+    from kneecast.loadtest.headless_page import play_page
 
     out_dir.mkdir(parents=True, exist_ok=True)
     with ServerProcess(extra_args=server_args, log_path=out_dir / "server.log") as server:

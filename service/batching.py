@@ -1,7 +1,7 @@
 """Batch formation for the engine's queue, as pure functions: no threads, no clock, no onnxruntime.
 
 Modelled on TGI's router (`queue.rs`, `next_batch`): the worker thread asks `wait_s` how long to
-wait for more windows, then `next_batch` pops what it will run. Tested in tests/test_service_batching.py.
+wait for more windows, then `next_batch` pops what it will run. Tested in tests/unit/test_service_batching.py.
 """
 
 from __future__ import annotations

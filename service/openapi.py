@@ -2,7 +2,7 @@
 
 /predict and the KServe infer routes parse their own bodies (so refusals carry the protocol's codes,
 rendered each API's way), which FastAPI cannot see: these helpers declare them, so that clients
-generated from /openapi.json are right (tests/test_service_fuzz.py checks it with schemathesis).
+generated from /openapi.json are right (tests/service/test_service_fuzz.py checks it with schemathesis).
 """
 
 from __future__ import annotations

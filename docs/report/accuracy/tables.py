@@ -13,7 +13,7 @@ no tuning flag), `experiment PATH` (a `kneecast experiment` run's results.json) 
 The rule, fixed before the design runs: on each set, a candidate's score is its MAE at each horizon
 divided by the better floor's there, averaged over the seven horizons; the served variant has the lowest
 mean score over the three sets. Only validation data (validation people, or the validation part of
-one person's recording) enters it. tests/test_accuracy_tables.py checks that accuracy.md holds exactly
+one person's recording) enters it. tests/unit/test_accuracy_tables.py checks that accuracy.md holds exactly
 these tables and that run_all.sh serves the chosen variant.
 """
 
