@@ -43,7 +43,7 @@ def register(subparsers) -> None:
                       help="server CPU per 1000 frames of the per-frame path, streamed flat out (its own server only)")
     load.add_argument("--frames", type=int, default=200_000, help="--frames-cost: frames per run (default 200000)")
     load.add_argument("--page", action="store_true",
-                      help="play the live page /ui/ in headless Chromium (`make chromium`) for --duration s against its own "
+                      help="play the live page /ui/ in headless Chromium (`make system-packages`) for --duration s against its own "
                            "server: the page's own send lag, forecasts, latency and MAE (page.json, ui.png)")
     load.add_argument("--observer-cost", type=int, metavar="N",
                       help="one session's p99 without and with N read-only observers, --rounds interleaved (its own server)")
@@ -72,7 +72,7 @@ def register(subparsers) -> None:
                       help="--chaos: no healthy load; each actor of --mix alone for --duration s against a fresh server, "
                            "its server CPU (actor-cost.*)")
     load.add_argument("--replicas", type=int, metavar="N",
-                      help="N `kneecast serve` replicas behind HAProxy (`make haproxy`); --kill-at s into the run one "
+                      help="N `kneecast serve` replicas behind HAProxy (`make system-packages`); --kill-at s into the run one "
                            "replica is killed with SIGKILL and its clients reconnect (replicas.*)")
     load.add_argument("--kill-at", type=float, help="--replicas: seconds into the run to kill a replica (default: half of --duration)")
     load.set_defaults(handler=run_loadtest)

@@ -128,7 +128,7 @@ async def open_page(browser: Chromium, base_url: str, token: str | None, fields:
 def chromium_binary(chromium: str | None) -> str:
     binary = chromium or find_chromium()
     if binary is None:
-        raise RuntimeError(f"no Chromium found (looked for {', '.join(BROWSERS)}); `make chromium` installs it")
+        raise RuntimeError(f"no Chromium found (looked for {', '.join(BROWSERS)}); `make system-packages` installs it")
     return binary
 
 

@@ -156,7 +156,7 @@ def haproxy_config(template: str, frontend_port: int, backend_ports: list[int]) 
 def haproxy_missing() -> str | None:
     """Why HAProxy cannot run here, or None."""
     if shutil.which("haproxy") is None:
-        return "haproxy is not installed (`make haproxy` installs the Debian package; it needs root and apt-get)"
+        return "haproxy is not installed (`make system-packages` installs the Debian package; it needs root and apt-get)"
     return None
 
 

@@ -7,10 +7,7 @@ import asyncio
 import base64
 import io
 import json
-import os
-import shutil
 import struct
-import subprocess
 import time
 import urllib.error
 import urllib.request
@@ -39,16 +36,10 @@ def server():
 
 @pytest.fixture(scope="module")
 def chromium():
-    """The Debian package `chromium`, installed here when missing and possible (what `make chromium` does)."""
+    """The Debian package `chromium` (`make test` installs it, loudly, or stops and says so)."""
     found = find_chromium()
-    if found is None and os.geteuid() == 0 and shutil.which("apt-get"):
-        for command in (["apt-get", "update", "-qq"], ["apt-get", "install", "-y", "-qq", "chromium"]):
-            done = subprocess.run(command, capture_output=True, text=True, timeout=900, env={**os.environ, "DEBIAN_FRONTEND": "noninteractive"})
-            if done.returncode != 0:
-                pytest.skip(f"cannot install chromium: {' '.join(command)} failed: {done.stderr.strip()[-300:]}")
-        found = find_chromium()
     if found is None:
-        pytest.skip("no Chromium and no way to install it here (needs root and apt-get); run `make chromium`")
+        pytest.skip("no Chromium: `make system-packages` installs it (needs root and apt-get)")
     return found
 
 

@@ -1,6 +1,6 @@
 """`kneecast loadtest --replicas 3`: three real `kneecast serve` replicas behind a real HAProxy
 (deploy/haproxy/haproxy.cfg), six reconnecting real-time sessions, one replica killed with SIGKILL
-mid-run. Skips only when HAProxy is not installed (`make haproxy`, which `make test` runs).
+mid-run. Skips only when HAProxy is not installed (`make system-packages`, which `make test` runs).
 
 Checks the issue's goals: the balancer spread the sessions (least connections: 2 per replica), the
 surviving replicas' sessions lost nothing and never reconnected, the killed replica's clients

@@ -4,6 +4,7 @@ drain time, the metric the HPA scales on)."""
 
 from __future__ import annotations
 
+import json
 import re
 
 import httpx
@@ -87,11 +88,14 @@ def test_grace_period_covers_the_drain(container, monkeypatch):
 
 
 def test_cpu_and_scaling_target_match_the_two_core_figures(container):
-    """The sweep in docs/performance.md ran on 2 vCPUs: a pod gets exactly those, and the HPA keeps pods
-    at 75 % of the sessions that machine held (the soak's load level, issue 12)."""
-    performance = (REPO / "docs" / "performance.md").read_text()
-    assert "2 vCPUs" in performance
-    capacity = int(re.search(r"Maximum sessions holding the budget: \*\*(\d+)\*\*", performance).group(1))
+    """A pod gets the 2 whole cores the committed sweep ran on, and the HPA keeps pods at 75 % of the
+    2 sessions per core that every 2-vCPU machine measured so far held (docs/deploy.md, "Sizing"),
+    which the committed sweep must not contradict."""
+    sweep = json.loads((REPO / "docs" / "results" / "performance" / "sweep.json").read_text())
+    assert sweep["provenance"]["cores"] == 2
+    capacity = 2 * 2  # sessions per core x cores
+    assert sweep["max_sessions_within_budget"] >= capacity
+    assert "about 2 sessions per\ncore held everywhere" in (REPO / "docs" / "deploy.md").read_text()
     resources = container["resources"]
     assert resources["requests"] == resources["limits"] and resources["limits"]["cpu"] == "2"  # Guaranteed, whole cores
     (sessions,) = [m["pods"]["target"] for m in of_kind("HorizontalPodAutoscaler")["spec"]["metrics"] if m["type"] == "Pods"]

@@ -124,7 +124,7 @@ def card_table(path: str) -> str:
     lines.append("")
     lines.append(f"Trained on {', '.join(people['train'])}; validation (early stopping) {', '.join(people['validation'])}; "
                  f"never seen in any step: {', '.join(people['test'])}. Measured on {card['provenance']['cpu']}, "
-                 f"{card['provenance']['date'][:10]}, commit {card['provenance']['commit'][:12]}.")
+                 f"commit {card['provenance']['commit'][:12]} (the date and command are in the card's JSON).")
     return "\n".join(lines)
 
 
@@ -172,7 +172,7 @@ def defaults_table(path: str) -> str:
               f"test: {'yes' if not worse else 'no (at ' + ', '.join(worse) + ' ms)'}; at least 20% under constant "
               f"velocity at 60 and 100 ms: {'yes' if under else 'no'}. On its own validation data ("
               f"{run['data']['windows']['val']} windows) `kneecast train` warned: "
-              + (f"worse than a floor at {', '.join(val_worse)} ms" if val_worse else "nothing") + f". Measured on {origin['cpu']}, {origin['cores']} cores, {origin['date'][:10]}, "
+              + (f"worse than a floor at {', '.join(val_worse)} ms" if val_worse else "nothing") + f". Measured on {origin['cpu']}, {origin['cores']} cores, "
               f"commit {(origin['commit'] or 'none')[:12]}: `{origin['command']}`."]
     return "\n".join(lines)
 
@@ -190,7 +190,7 @@ def experiment_table(path: str) -> str:
         lines.append(f"| {arch} | " + " | ".join(f"{m['metrics']['at'][h]['mae']:.2f}" for h in horizons) + f" | {how} |")
     lines += ["", f"Wall time {run['wall_seconds_this_invocation'] / 60:.1f} min for the whole experiment "
               f"(budget {run['config']['budget_min']:g} min). Measured on {origin['cpu']}, {origin['cores']} cores, "
-              f"load average {origin['load_average'][1]} over the last 5 minutes, {origin['date'][:10]}, commit "
+              f"load average {origin['load_average'][1]} over the last 5 minutes, commit "
               f"{(origin['commit'] or 'none')[:12]}: `{origin['command']}`."]
     return "\n".join(lines)
 

@@ -4,7 +4,7 @@ It copies the bundled model's manifest (same name, channels, seq_len, pred_len, 
 graph for mean-over-time then one [channels, pred_len] MatMul (~8 kFLOP per window instead of 74 M), so
 `kneecast loadtest` against it measures what the event loop, the slots and the engine's batch loop cost
 per window when onnxruntime is nearly free: how many sessions the server holds once inference is cheap.
-Usage: python docs/report/sessions/null_model.py OUT_REPOSITORY [--models models]
+Usage: python -m kneecast.loadtest.null_model OUT_REPOSITORY [--models models]
 """
 
 from __future__ import annotations
