@@ -130,7 +130,7 @@ class ReplayLog:
 async def stream(url: str, frames: np.ndarray, *, realtime: bool, chunk: int, stride: int,
                  horizons_ms: list[float] | None, encoding: str, token: str | None = None,
                  status_every_s: float = 1.0, quiet: bool = False) -> tuple[ReplayLog, dict]:
-    """Send `frames` [T, N] (model channel order), collect predictions; returns (log, ready.raw)."""
+    """Send `frames` [T, N] (model channel order), collect predictions; returns (log, the ready message)."""
     n_messages = len(frames) // chunk
     log = ReplayLog(send_times=np.full(n_messages, np.nan), chunk=chunk)
     async with StreamClient(url, token=token) as client:
@@ -190,7 +190,7 @@ async def stream(url: str, frames: np.ndarray, *, realtime: bool, chunk: int, st
             pass
         if not quiet:
             print(log.status_line(time.perf_counter() - t0, len(frames)), flush=True)
-    return log, ready.raw
+    return log, ready.model_dump()
 
 
 def write_csv(path: Path, log: ReplayLog, knee: np.ndarray, sample_rate_hz: float, notes: list[str]) -> None:
@@ -208,7 +208,7 @@ def write_csv(path: Path, log: ReplayLog, knee: np.ndarray, sample_rate_hz: floa
                 index = p.seq + int(round(h * sample_rate_hz / 1000.0))
                 truth.append(f"{knee[index]:.4f}" if index < len(knee) else "")
             writer.writerow([p.seq, f"{p.seq / sample_rate_hz:.4f}", f"{latency:.3f}",
-                             f"{p.latency_ms.get('total', float('nan')):.3f}",
+                             f"{p.latency_ms.total:.3f}",
                              *[f"{v:.4f}" for v in p.knee_angle_deg], *truth])
 
 

@@ -16,7 +16,7 @@ import asyncio
 import json
 import random
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Sequence
 
 import numpy as np
@@ -25,7 +25,7 @@ from websockets.asyncio.client import ClientConnection, connect
 from websockets.exceptions import ConnectionClosed, InvalidHandshake
 
 from kneecast import protocol
-from kneecast.protocol import BINARY_HEADER, ServerMessage  # noqa: F401  (BINARY_HEADER: part of this module's API)
+from kneecast.protocol import BINARY_HEADER, Ready, ServerMessage  # noqa: F401  (BINARY_HEADER, Ready: part of this module's API)
 
 # The frame codec is the protocol's (the service decodes with the same module).
 encode_binary = protocol.encode_binary_frames
@@ -53,53 +53,18 @@ class KneecastError(Exception):
         self.raw = raw
 
 
-@dataclass(frozen=True)
-class Ready:
-    """The server's answer to `start`: the session's id and what it will do."""
+class Prediction(protocol.Prediction):
+    """One forecast as this client received it: knee angles (degrees, flexion positive) at
+    `horizons_ms` after frame `seq` (horizon h is the knee angle at frame `seq + h * sample_rate_hz /
+    1000`), with the protocol's fields, and `received_at`, `time.perf_counter()` when the message
+    arrived, so callers can measure latency against their own send clock. `stale_replaced` counts this
+    session's windows that the server's freshest-window-wins policy dropped since the previous one."""
 
-    session: str
-    model: str
-    version: int
-    variant: str
-    channels: list[str]  # the order the server expects values in
-    sample_rate_hz: float
-    seq_len: int
-    pred_len: int
-    stride: int
-    horizons_ms: list[float]
-    limits: dict  # max_message_bytes, max_frames_per_message, idle_timeout_s, max_gap_frames, ...
-    raw: dict = field(repr=False)
-
-
-@dataclass(frozen=True)
-class Prediction:
-    """One forecast: knee angles (degrees, flexion positive) at `horizons_ms` after frame `seq`.
-
-    The forecast for horizon h is the knee angle at frame `seq + h * sample_rate_hz / 1000`.
-    `received_at` is `time.perf_counter()` when the message arrived, so callers can measure latency
-    against their own send clock. `stale_replaced` counts this session's windows that the server's
-    freshest-window-wins policy dropped since the previous prediction.
-    """
-
-    seq: int
-    horizons_ms: list[float]
-    knee_angle_deg: list[float]
-    latency_ms: dict  # queue, inference, total (server side)
     received_at: float
-    batch_size: int = 1
-    stale_replaced: int = 0
-    trajectory: list[float] | None = None
-    raw: dict = field(default_factory=dict, repr=False)
 
 
-@dataclass(frozen=True)
-class Notice:
-    """Any other server message (`warming`, `gap`, ...): its type and the message as sent."""
-
-    type: str
-    raw: dict
-
-
+# Every other server message (`warming`, `gap`): the protocol's models, told apart by their `type`.
+Notice = protocol.Warming | protocol.Gap
 Message = Prediction | Notice
 
 
@@ -123,14 +88,11 @@ def parse_message(data: str | bytes, received_at: float) -> Ready | Prediction |
         message = ServerMessage.validate_json(data)
     except ValidationError as error:
         raise bad_server_message(error, f"server message {data[:80]!r}") from None
-    raw = json.loads(data)
     if isinstance(message, protocol.Error):
         raise error_from_message(message)
     if isinstance(message, protocol.Prediction):
-        return Prediction(**message.model_dump(exclude={"type"}), received_at=received_at, raw=raw)
-    if isinstance(message, protocol.Ready):
-        return Ready(**message.model_dump(exclude={"type", "trajectory", "encoding"}), raw=raw)
-    return Notice(type=message.type, raw=raw)
+        return Prediction(**dict(message), received_at=received_at)
+    return message
 
 
 class StreamClient:
@@ -383,7 +345,7 @@ class ReconnectingStream:
 
     async def start(self) -> Ready:
         self.client, self.ready = await self._open()
-        self.history = FrameHistory(self.ready.seq_len + self.ready.stride, self.ready.limits["max_gap_frames"])
+        self.history = FrameHistory(self.ready.seq_len + self.ready.stride, self.ready.limits.max_gap_frames)
         return self.ready
 
     async def _open(self) -> tuple[StreamClient, Ready]:

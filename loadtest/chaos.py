@@ -606,7 +606,7 @@ def server_limits(http_url: str, token: str | None) -> int:
 
     async def ask() -> int:
         async with StreamClient(http_url.replace("http", "ws", 1) + "/v1/stream", token=token) as client:
-            return (await client.start()).limits["max_message_bytes"]
+            return (await client.start()).limits.max_message_bytes
 
     return asyncio.run(ask())
 

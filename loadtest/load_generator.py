@@ -125,12 +125,11 @@ class PhaseTally:
     stale_replaced: int = 0
     errors: Counter = field(default_factory=Counter)
 
-    def record(self, latency_us: int, server_total_ms: float | None, stale_replaced: int) -> None:
+    def record(self, latency_us: int, server_total_ms: float, stale_replaced: int) -> None:
         self.histogram.record_value(latency_us)
-        if server_total_ms is not None:
-            in_server = int(server_total_ms * 1000.0)
-            self.in_server.record_value(max(HIST_MIN_US, in_server))
-            self.outside_server.record_value(max(HIST_MIN_US, latency_us - in_server))
+        in_server = int(server_total_ms * 1000.0)
+        self.in_server.record_value(max(HIST_MIN_US, in_server))
+        self.outside_server.record_value(max(HIST_MIN_US, latency_us - in_server))
         self.forecasts += 1
         self.stale_replaced += stale_replaced
 
@@ -240,9 +239,8 @@ async def run_session(config: LoadConfig, payloads: FramePayloads, t0: float, la
                 k = message.seq // config.chunk
                 value = max(HIST_MIN_US, int((message.received_at - starts[k]) * 1e6))
                 latency.record_value(value)
-                total = message.latency_ms.get("total")
-                if total is not None:
-                    server_latency.record_value(max(HIST_MIN_US, int(total * 1000.0)))
+                total = message.latency_ms.total
+                server_latency.record_value(max(HIST_MIN_US, int(total * 1000.0)))
                 result.forecasts += 1
                 result.stale_replaced += message.stale_replaced
                 if timeline and (tally := timeline.at(scheduled[k])):

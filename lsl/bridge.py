@@ -156,7 +156,7 @@ class Bridge:
             if started is not None:
                 started.set()
             try:
-                await self.pump(client, inputs, aligner, ready.limits["max_frames_per_message"], duration_s, idle_stop_s)
+                await self.pump(client, inputs, aligner, ready.limits.max_frames_per_message, duration_s, idle_stop_s)
                 await asyncio.sleep(0.5)  # the last forecasts
             finally:
                 correction.cancel()
@@ -221,7 +221,7 @@ class Bridge:
             if isinstance(message, Prediction):
                 outlet.push_sample(message.knee_angle_deg, message.seq / rate)
                 pushed = pylsl.local_clock()
-                total = message.latency_ms["total"]
+                total = message.latency_ms.total
                 newest = self.newest_before(message.seq)
                 if newest is not None:
                     self.stats.bridge_latency_ms.append((pushed - newest) * 1e3 - total)
@@ -229,8 +229,8 @@ class Bridge:
                 self.stats.forecasts += 1
                 self.stats.forecasts_log.append((message.seq, message.knee_angle_deg))
             elif isinstance(message, Notice) and message.type == "gap":
-                self.stats.events.append(message.raw)
-                log.warning("server: %s", message.raw)
+                self.stats.events.append(message.model_dump())
+                log.warning("server: %s", message.model_dump())
 
     def newest_before(self, seq: int) -> float | None:
         """The newest sample time when the message holding frame `seq` was sent."""

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import logging
 import threading
-from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
@@ -129,14 +128,3 @@ def check_export_parity(model: LoadedModel, runtime: str, variant: str) -> None:
         bound = f"worst MAE delta {r.worst_mae_delta_deg} deg > bound {r.mae_delta_bound_deg}" if r.worst_mae_delta_deg is not None \
             else f"max |diff| {r.max_abs_diff_deg} deg > tolerance {r.tolerance_deg}"
         raise BackendUnavailable(f"{model.path.parent / 'manifest.json'}: {runtime} {variant} failed its parity check at export ({bound})")
-
-
-@dataclass
-class ServedModel(LoadedModel):
-    """A verified model and the backend that runs it: what the engine calls."""
-
-    backend: Backend | None = None
-    runtime: str = "onnxruntime"
-
-    def run(self, windows: np.ndarray) -> np.ndarray:
-        return self.backend.run(windows)

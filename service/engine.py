@@ -18,13 +18,13 @@ import math
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from kneecast.manifest import ServingPolicy
 
-from .backends import VARIANT_FILES, ServedModel, open_backend, session_options, verify_only_options
+from .backends import VARIANT_FILES, open_backend, session_options, verify_only_options
 from .batching import next_batch, probation_allowed, wait_s
 from .metrics import ModelMetrics
 from .repository import LoadedModel, ModelRepository
@@ -35,24 +35,18 @@ from .settings import Settings, resolve_serving
 ESTABLISHED_STREAMING_S = 1.0
 
 
-def manifest_policy(repository: ModelRepository, name: str, version: int | None) -> ServingPolicy:
-    """A model's `serving` block, read before loading (its variant picks the file to verify and open).
-    The manifest model validates the block: a bad one is a ModelArtifactError naming the file."""
-    return repository.manifest(name, version).serving or ServingPolicy()
-
-
-def load_model(settings: Settings, name: str, version: int | None = None) -> ServedModel:
+def load_model(settings: Settings, name: str, version: int | None = None) -> LoadedModel:
     """One model, verified and opened with its serving config on its runtime (service.backends); raises
-    repository.ModelArtifactError naming file and problem. The manifest's serving block is read first:
-    its variant picks the file (bf16 runs the fp32 file), its runtime the backend."""
+    repository.ModelArtifactError naming file and problem. The manifest (read and validated once) comes
+    first: its serving block's variant picks the file (bf16 runs the fp32 file), its runtime the backend."""
     repository = ModelRepository(settings.model_repository)
-    serving = resolve_serving(settings, manifest_policy(repository, name, version))
+    manifest = repository.manifest(name, version)
+    serving = resolve_serving(settings, manifest.serving or ServingPolicy())
     options = session_options(serving.intra_op_threads, serving.inter_op_threads, serving.graph_optimization, serving.spinning) \
         if serving.runtime == "onnxruntime" else verify_only_options()  # fmt: skip
-    checked = repository.load(name, version, VARIANT_FILES[serving.variant], options)
+    checked = repository.open(manifest, VARIANT_FILES[serving.variant], options)
     backend = open_backend(serving.runtime, checked, serving.variant, serving.intra_op_threads, serving.inference_workers)
-    fields = {f: getattr(checked, f) for f in LoadedModel.__dataclass_fields__}
-    return ServedModel(**{**fields, "variant": serving.variant}, backend=backend, runtime=serving.runtime)
+    return replace(checked, variant=serving.variant, backend=backend, runtime=serving.runtime)
 
 
 @dataclass(frozen=True, slots=True)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import onnxruntime as ort
@@ -18,6 +19,9 @@ import onnxruntime as ort
 from kneecast.manifest import (
     MANIFEST_FILE, FileEntry, Manifest, ManifestError, ServingPolicy, Tensor, load_manifest, sha256_of,
 )
+
+if TYPE_CHECKING:
+    from .backends import Backend
 
 DEFAULT_ROOT = Path(__file__).resolve().parent.parent / "models"
 # onnxruntime's name for each manifest dtype.
@@ -30,7 +34,9 @@ class ModelArtifactError(Exception):
 
 @dataclass
 class LoadedModel:
-    """A verified model ready to run: its manifest, the chosen variant and its onnxruntime session."""
+    """A verified model ready to run: its manifest, the variant, its onnxruntime session (which checked
+    the graph against the manifest) and, once the service opened it (engine.load_model), the backend
+    that serves it on its runtime (service.backends)."""
 
     manifest: Manifest
     variant: str
@@ -38,6 +44,8 @@ class LoadedModel:
     session: ort.InferenceSession
     input_name: str
     output_name: str
+    backend: Backend | None = None  # None: run on the verifying session
+    runtime: str = "onnxruntime"
 
     @property
     def name(self) -> str:
@@ -95,6 +103,8 @@ class LoadedModel:
 
     def run(self, windows: np.ndarray) -> np.ndarray:
         """Raw windows float32 [B, seq_len, channels] -> knee angle in degrees [B, pred_len]."""
+        if self.backend is not None:
+            return self.backend.run(windows)
         return self.session.run([self.output_name], {self.input_name: windows})[0]
 
 
@@ -170,7 +180,17 @@ class ModelRepository:
         providers: list[str] | None = None,
     ) -> LoadedModel:
         """Verify and open one variant of a model. `session_options` is the caller's (threads etc.)."""
-        manifest = self.manifest(name, version)
+        return self.open(self.manifest(name, version), variant, session_options, providers)
+
+    def open(
+        self,
+        manifest: Manifest,
+        variant: str = "fp32",
+        session_options: ort.SessionOptions | None = None,
+        providers: list[str] | None = None,
+    ) -> LoadedModel:
+        """Verify and open one variant of the model whose validated manifest (`manifest()`) is given."""
+        name = manifest.name
         folder = self.resolve(name, manifest.version)
         if variant not in manifest.files:
             raise ModelArtifactError(

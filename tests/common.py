@@ -5,6 +5,7 @@ synthetic frames most service tests stream."""
 from __future__ import annotations
 
 import os
+import re
 from pathlib import Path
 
 import numpy as np
@@ -32,3 +33,14 @@ def require_models() -> Path:
     if not (MODELS / "focalgatednet").is_dir():
         pytest.skip(f"no model repository at {MODELS} (set KNEECAST_TEST_MODELS)")
     return MODELS
+
+
+def readme_commands(sections=("## Serving", "## Monitoring")) -> list[str]:
+    """The `curl` lines of the README's bash blocks in these sections, as written (the tests run them)."""
+    text = (REPO / "README.md").read_text()
+    commands = []
+    for section in sections:
+        body = text.split(section + "\n", 1)[1].split("\n## ", 1)[0]
+        for block in re.findall(r"```(?:bash|sh)\n(.*?)```", body, re.S):
+            commands += [line for line in block.splitlines() if line.startswith("curl ")]
+    return commands

@@ -27,7 +27,7 @@ from kneecast.cli import main as kneecast
 from kneecast.loadtest.server_process import ServerProcess
 from kneecast.service.background import free_port
 from kneecast.service.repository import ModelRepository
-from tests.common import MODELS, REPO, UCI, require_models, walking_frames
+from tests.common import MODELS, REPO, UCI, readme_commands, require_models, walking_frames
 
 EXAMPLES = REPO / "clients" / "examples"
 
@@ -69,7 +69,7 @@ def test_streamed_forecasts_equal_predict_on_the_same_windows(server, frames, en
     windows = np.stack([frames[p.seq - 127:p.seq + 1] for p in predictions])
     batch = predict(server.http_url, windows, horizons_ms=[20, 100])
     np.testing.assert_allclose([p.knee_angle_deg for p in predictions], batch.predictions, atol=1e-3)
-    assert all(p.latency_ms["total"] > 0 and p.stale_replaced == 0 for p in predictions)
+    assert all(p.latency_ms.total > 0 and p.stale_replaced == 0 for p in predictions)
 
 
 def test_server_errors_raise_with_their_code_and_the_session_survives(server, frames):
@@ -235,8 +235,6 @@ def test_example_bodies_work_and_agree(server):
 
 
 def test_readme_curl_lines_of_this_section_run_as_written(server):
-    from test_service_http import readme_commands  # the service tests' README parser, reused
-
     commands = readme_commands(("## Clients and replay",))
     assert len(commands) == 2
     for command in commands:

@@ -89,7 +89,7 @@ def test_real_server_messages_round_trip_through_the_client_parser(server):
         message = protocol.ServerMessage.validate_json(text)
         assert json.loads(message.model_dump_json(exclude_none=True)) == {k: v for k, v in json.loads(text).items() if v is not None}
     parsed = [client_stream.parse_message(text, 1.0) for text in texts[:-1]]
-    assert isinstance(parsed[0], Ready) and parsed[0].limits["max_gap_frames"] == 5
+    assert isinstance(parsed[0], Ready) and parsed[0].limits.max_gap_frames == 5
     assert isinstance(parsed[1], Prediction) and parsed[1].seq == 127 and len(parsed[1].trajectory) == parsed[0].pred_len
     assert [n.type for n in parsed[2:]] == ["gap", "gap", "warming"] and all(isinstance(n, Notice) for n in parsed[2:])
     with pytest.raises(KneecastError) as error:

@@ -14,7 +14,7 @@ from prometheus_client.parser import text_string_to_metric_families
 from kneecast.service.background import BackgroundServer
 from kneecast.service.repository import ModelRepository
 from kneecast.service.settings import Settings
-from tests.common import MODELS, REPO, walking_frames
+from tests.common import MODELS, REPO, readme_commands, walking_frames
 
 
 
@@ -162,16 +162,6 @@ def test_bearer_token_on_every_route_but_health(windows):
         denied = [s.value for family in text_string_to_metric_families(metrics) for s in family.samples
                   if s.name == "kneecast_http_requests_total" and s.labels["route"] == "/v1/models" and s.labels["status"] == "401"]  # fmt: skip
         assert denied == [2.0]
-
-
-def readme_commands(sections=("## Serving", "## Monitoring")) -> list[str]:
-    text = (REPO / "README.md").read_text()
-    commands = []
-    for section in sections:
-        body = text.split(section + "\n", 1)[1].split("\n## ", 1)[0]
-        for block in re.findall(r"```(?:bash|sh)\n(.*?)```", body, re.S):
-            commands += [line for line in block.splitlines() if line.startswith("curl ")]
-    return commands
 
 
 def test_readme_curl_examples_run_as_written(server):
