@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from kneecast.clients.stream import KneecastError, Notice, Prediction, StreamClient
+from kneecast.clients.stream import KneecastError, Notice, Prediction, StreamClient, read_messages
 from kneecast.gait.recording import Trial
 
 UCI_SIGNATURE = "Channel 1: 'RF'"
@@ -140,29 +140,21 @@ async def stream(url: str, frames: np.ndarray, *, realtime: bool, chunk: int, st
         answered = asyncio.Event()
         last_seq = n_messages * chunk - 1
 
-        async def receiver() -> None:
-            while True:
-                try:
-                    message = await client.recv()
-                except StopAsyncIteration:
-                    return
-                except KneecastError as error:
-                    log.errors[error.code] = log.errors.get(error.code, 0) + 1
-                    if not quiet:
-                        print(f"server error: {error}", flush=True)
-                    answered.set()
-                    if error.code == "connection_closed":
-                        return
-                    continue
-                if isinstance(message, Prediction):
-                    log.record(message)
-                    answered.set()
-                    if message.seq + stride > last_seq:
-                        return
-                elif isinstance(message, Notice) and message.type == "warming":
-                    answered.set()
+        def on_error(error: KneecastError) -> None:
+            log.errors[error.code] = log.errors.get(error.code, 0) + 1
+            if not quiet:
+                print(f"server error: {error}", flush=True)
+            answered.set()
 
-        receive_task = asyncio.create_task(receiver())
+        def on_message(message) -> bool:
+            if isinstance(message, Prediction) or (isinstance(message, Notice) and message.type == "warming"):
+                answered.set()
+            if isinstance(message, Prediction):
+                log.record(message)
+                return message.seq + stride > last_seq
+            return False
+
+        receive_task = asyncio.create_task(read_messages(client, on_message, on_error))
         t0 = time.perf_counter()
         next_status = t0 + status_every_s
         period = chunk / ready.sample_rate_hz

@@ -17,7 +17,7 @@ import json
 import random
 import time
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 from pydantic import ValidationError
@@ -93,6 +93,35 @@ def parse_message(data: str | bytes, received_at: float) -> Ready | Prediction |
     if isinstance(message, protocol.Prediction):
         return Prediction(**dict(message), received_at=received_at)
     return message
+
+
+async def read_messages(stream, on_message: Callable[[Any], bool | None], on_error: Callable[[KneecastError], None],
+                        ends_on: tuple[str, ...] = ("connection_closed",)) -> None:
+    """The one receive loop of replay, the load generators and the LSL bridge: each message of `stream`
+    (a StreamClient or a ReconnectingStream) goes to `on_message`, which returns True once it has what
+    it waited for; each recoverable error goes to `on_error`, and the session goes on. Ends then, when
+    the stream ends, or on an error whose code is in `ends_on`."""
+    while True:
+        try:
+            message = await stream.recv()
+        except StopAsyncIteration:
+            return
+        except KneecastError as error:
+            on_error(error)
+            if error.code in ends_on:
+                return
+            continue
+        if on_message(message):
+            return
+
+
+async def drain(receiving: asyncio.Task, timeout_s: float) -> None:
+    """Give a receive task `timeout_s` more to read the forecasts still in flight, then stop it."""
+    try:
+        await asyncio.wait_for(asyncio.shield(receiving), timeout_s)
+    except asyncio.TimeoutError:
+        receiving.cancel()
+    await asyncio.gather(receiving, return_exceptions=True)
 
 
 class StreamClient:

@@ -29,7 +29,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 from hdrh.histogram import HdrHistogram
 
-from kneecast.clients.stream import BINARY_HEADER, KneecastError, Prediction, StreamClient
+from kneecast.clients.stream import BINARY_HEADER, KneecastError, Prediction, StreamClient, drain, read_messages
 
 # HDR histogram range: 1 us .. 60 s at 3 significant digits.
 HIST_MIN_US, HIST_MAX_US, HIST_DIGITS = 1, 60_000_000, 3
@@ -224,37 +224,23 @@ async def run_session(config: LoadConfig, payloads: FramePayloads, t0: float, la
         except KneecastError as failure:
             error(failure.code)
 
-    async def receiver() -> None:
-        while True:
-            try:
-                message = await client.recv()
-            except StopAsyncIteration:
-                return
-            except KneecastError as failure:
-                error(failure.code)
-                if failure.code == "connection_closed":
-                    return
-                continue
-            if isinstance(message, Prediction):
-                k = message.seq // config.chunk
-                value = max(HIST_MIN_US, int((message.received_at - starts[k]) * 1e6))
-                latency.record_value(value)
-                total = message.latency_ms.total
-                server_latency.record_value(max(HIST_MIN_US, int(total * 1000.0)))
-                result.forecasts += 1
-                result.stale_replaced += message.stale_replaced
-                if timeline and (tally := timeline.at(scheduled[k])):
-                    tally.record(value, total, message.stale_replaced)
-                if message.seq + config.stride > last_seq:
-                    return  # the last forecast this session can produce
+    def on_message(message) -> bool:
+        if not isinstance(message, Prediction):
+            return False
+        k = message.seq // config.chunk
+        value = max(HIST_MIN_US, int((message.received_at - starts[k]) * 1e6))
+        latency.record_value(value)
+        total = message.latency_ms.total
+        server_latency.record_value(max(HIST_MIN_US, int(total * 1000.0)))
+        result.forecasts += 1
+        result.stale_replaced += message.stale_replaced
+        if timeline and (tally := timeline.at(scheduled[k])):
+            tally.record(value, total, message.stale_replaced)
+        return message.seq + config.stride > last_seq  # the last forecast this session can produce
 
-    receive_task = asyncio.create_task(receiver())
+    receive_task = asyncio.create_task(read_messages(client, on_message, lambda failure: error(failure.code)))
     await sender()
-    try:
-        await asyncio.wait_for(asyncio.shield(receive_task), config.drain_s)
-    except asyncio.TimeoutError:
-        receive_task.cancel()
-    await asyncio.gather(receive_task, return_exceptions=True)
+    await drain(receive_task, config.drain_s)
     await client.close()
     return result
 

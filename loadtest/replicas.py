@@ -27,7 +27,7 @@ import httpx
 import numpy as np
 from prometheus_client.parser import text_string_to_metric_families
 
-from kneecast.clients.stream import KneecastError, Prediction, ReconnectingStream, Reconnected
+from kneecast.clients.stream import KneecastError, Prediction, ReconnectingStream, Reconnected, drain, read_messages
 from kneecast.loadtest import report
 from kneecast.loadtest.load_generator import HIST_MIN_US, LoadConfig, new_histogram, summarise
 from kneecast.loadtest.server_process import REPO_ROOT, ServerProcess
@@ -81,42 +81,33 @@ async def realtime_session(url: str, config: LoadConfig, frames: np.ndarray, t0:
             slot = k % n_slots
             await stream.send_frames(frames[slot * config.chunk:(slot + 1) * config.chunk], seq=k * config.chunk)
 
-    async def receiver() -> None:
-        pending: dict | None = None  # the reconnect waiting for its first forecast
-        while True:
-            try:
-                message = await stream.recv()
-            except StopAsyncIteration:
-                return
-            except KneecastError as error:
-                log.errors[error.code] += 1
-                if error.code == "reconnect_failed":
-                    return
-                continue
-            if isinstance(message, Reconnected):
-                pending = {"noticed_at": time.perf_counter() - message.down_s, "down_s": message.down_s,
-                           "attempts": message.attempts, "replayed_frames": message.replayed_frames,
-                           "cause": message.error, "resumed_at": None, "first_seq": None}
-                log.reconnects.append(pending)
-            elif isinstance(message, Prediction):
-                log.forecast.add(message.seq)
-                log.stale_replaced += message.stale_replaced
-                log.latency.record_value(max(HIST_MIN_US, int((message.received_at - starts[message.seq // config.chunk]) * 1e6)))
-                if pending is not None:
-                    pending.update(resumed_at=message.received_at, first_seq=message.seq)
-                    pending = None
-                if message.seq + config.stride > last_seq:
-                    return
-            elif pending is not None and message.type == "warming":
-                log.warming_after_reconnect += 1
+    pending: dict | None = None  # the reconnect waiting for its first forecast
 
-    receiving = asyncio.create_task(receiver())
+    def on_message(message) -> bool:
+        nonlocal pending
+        if isinstance(message, Reconnected):
+            pending = {"noticed_at": time.perf_counter() - message.down_s, "down_s": message.down_s,
+                       "attempts": message.attempts, "replayed_frames": message.replayed_frames,
+                       "cause": message.error, "resumed_at": None, "first_seq": None}
+            log.reconnects.append(pending)
+        elif isinstance(message, Prediction):
+            log.forecast.add(message.seq)
+            log.stale_replaced += message.stale_replaced
+            log.latency.record_value(max(HIST_MIN_US, int((message.received_at - starts[message.seq // config.chunk]) * 1e6)))
+            if pending is not None:
+                pending.update(resumed_at=message.received_at, first_seq=message.seq)
+                pending = None
+            return message.seq + config.stride > last_seq
+        elif pending is not None and message.type == "warming":
+            log.warming_after_reconnect += 1
+        return False
+
+    def on_error(error: KneecastError) -> None:
+        log.errors[error.code] += 1
+
+    receiving = asyncio.create_task(read_messages(stream, on_message, on_error, ends_on=("reconnect_failed",)))
     await sender()
-    try:
-        await asyncio.wait_for(asyncio.shield(receiving), config.drain_s)
-    except asyncio.TimeoutError:
-        receiving.cancel()
-    await asyncio.gather(receiving, return_exceptions=True)
+    await drain(receiving, config.drain_s)
     await stream.close()
     return log
 

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from kneecast.clients.stream import KneecastError, Notice, Prediction, StreamClient
+from kneecast.clients.stream import KneecastError, Notice, Prediction, StreamClient, read_messages
 from kneecast.gait.alignment import Aligner, AlignmentEvent, StreamSpec
 
 from .mapping import Mapping, MappingError
@@ -207,17 +207,11 @@ class Bridge:
         """Forecasts -> the outlet, timestamped with their frame's LSL time; the bridge's own latency per forecast."""
         import pylsl
 
-        while True:
-            try:
-                message = await client.recv()
-            except StopAsyncIteration:
-                return
-            except KneecastError as error:
-                self.stats.errors[error.code] = self.stats.errors.get(error.code, 0) + 1
-                log.error("server: %s", error)
-                if error.code == "connection_closed":
-                    return
-                continue
+        def on_error(error: KneecastError) -> None:
+            self.stats.errors[error.code] = self.stats.errors.get(error.code, 0) + 1
+            log.error("server: %s", error)
+
+        def on_message(message) -> None:
             if isinstance(message, Prediction):
                 outlet.push_sample(message.knee_angle_deg, message.seq / rate)
                 pushed = pylsl.local_clock()
@@ -231,6 +225,8 @@ class Bridge:
             elif isinstance(message, Notice) and message.type == "gap":
                 self.stats.events.append(message.model_dump())
                 log.warning("server: %s", message.model_dump())
+
+        await read_messages(client, on_message, on_error)
 
     def newest_before(self, seq: int) -> float | None:
         """The newest sample time when the message holding frame `seq` was sent."""
