@@ -17,7 +17,8 @@ import onnxruntime as ort
 from kneecast.export.manifest import build_manifest, write_manifest
 from kneecast.export.onnx_export import DEFAULT_OPSET, RawUnitsModel, eager_forecast, export_onnx, onnx_forecast
 from kneecast.export.quantize import StaticOptions, accuracy_delta, quantize_int8
-from kneecast.training.evaluate import fitting_horizons
+from kneecast.export.intervals import calibrate
+from kneecast.training.evaluate import fitting_horizons, horizon_steps
 
 FP32_FILE = "model.onnx"
 INT8_FILE = "model.int8.onnx"
@@ -41,12 +42,16 @@ class ExportWindows:
     eval_future_deg: np.ndarray
     calibration: np.ndarray | None = None  # training windows, for static int8 calibration
     split: str = "test"
+    # Validation windows and futures (never the test people's), for the forecast intervals; None: none.
+    val_windows: np.ndarray | None = None
+    val_future_deg: np.ndarray | None = None
+    val_people: list[str] | None = None
 
 
 def windows_from_dataset(dataset, max_eval: int = 1024, max_calibration: int = 256) -> ExportWindows:
-    """Evenly spaced raw windows of a training.data.Dataset's test split (and calibration windows from
-    its training split). The dataset stores normalised windows; undoing the normaliser recovers the
-    raw units a client sends."""
+    """Evenly spaced raw windows of a training.data.Dataset's test and validation splits (and calibration
+    windows from its training split). The dataset stores normalised windows; undoing the normaliser
+    recovers the raw units a client sends."""
     mean, std = (np.asarray(v, np.float32) for v in (dataset.normalizer.mean, dataset.normalizer.std))
 
     def raw(windows, limit):
@@ -56,7 +61,8 @@ def windows_from_dataset(dataset, max_eval: int = 1024, max_calibration: int = 2
 
     eval_x, eval_y = raw(dataset.test, max_eval)
     calib_x, _ = raw(dataset.train, max_calibration)
-    return ExportWindows(eval_x, eval_y, calib_x, "test")
+    val_x, val_y = raw(dataset.val, max_eval) if len(dataset.val) else (None, None)
+    return ExportWindows(eval_x, eval_y, calib_x, "test", val_x, val_y, dataset.summary.get("validation_people"))
 
 
 def count_parameters(model) -> int:
@@ -137,10 +143,15 @@ def export_checkpoint(
     runtimes = openvino_parity(files, windows, reference, fp32, schema, spec, tolerance_deg)
     if runtimes:
         parity["runtimes"] = runtimes
+    intervals = None
+    if windows.val_windows is not None:
+        steps = {str(h): horizon_steps(h, schema.sample_rate_hz) for h in fitting_horizons(spec.pred_len, schema.sample_rate_hz)}
+        intervals = calibrate(onnx_forecast(fp32_session, windows.val_windows), windows.val_future_deg, fp32,
+                              windows.eval_future_deg, steps, windows.val_people)
     manifest = build_manifest(
         name=name, version=version, checkpoint=checkpoint, parameters=count_parameters(model),
         config=jsonable(asdict(model.config)) if hasattr(model, "config") else {}, files=files, folder=out_dir,
-        parity=parity, exporter=exporter_info, quantization=quantization, recipe=recipe,
+        parity=parity, exporter=exporter_info, quantization=quantization, recipe=recipe, intervals=intervals,
     )
     write_manifest(manifest, out_dir)
     return manifest.document()

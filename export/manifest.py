@@ -25,6 +25,7 @@ def build_manifest(
     exporter: dict,
     quantization: dict | None,
     recipe: dict | None = None,
+    intervals: dict | None = None,
 ) -> Manifest:
     """The manifest of one exported model (`checkpoint` is a training.checkpoint.Checkpoint); raises
     kneecast.manifest.ManifestError naming the file and the field when it would not load."""
@@ -60,6 +61,7 @@ def build_manifest(
         opset=exporter["opset"],
         exporter=exporter,
         quantization=quantization,
+        intervals=intervals,
         recipe=recipe,
     ), folder / MANIFEST_FILE)
 

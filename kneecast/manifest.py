@@ -5,7 +5,7 @@ import this module, which needs pydantic alone. The JSON Schema beside it (`mani
 generated from these models: `python -m kneecast.manifest` rewrites it, a test checks they agree.
 
 Unknown keys: refused in every block the service acts on (top level, channels, target, io, files,
-parity, quantization, serving), so a misspelt `serving` key is an error, not a silently ignored
+parity, quantization, intervals, serving), so a misspelt `serving` key is an error, not a silently ignored
 setting; allowed in the descriptive records (`training_data`, `exporter`) and in the free-form
 `config`, `metrics`, `recipe` and `preprocessing`. An optional field left out and one set to null mean
 the same, and `document()` writes neither.
@@ -160,6 +160,30 @@ class Exporter(Record):
     onnxruntime: str | None = None
 
 
+class CalibratedOn(Strict):
+    split: Literal["val"]
+    people: list[str] | None  # the validation people (--protocol loso); None: the later part of each trial
+    windows: int = Field(ge=1)
+
+
+class IntervalScores(Strict):
+    """The test windows' empirical coverage and the interval's width, per coverage and reported horizon."""
+
+    windows: int = Field(ge=1)
+    coverage: dict[str, dict[str, float]]
+    width_deg: dict[str, dict[str, float]]
+
+
+class Intervals(Strict):
+    """Forecast intervals calibrated at export (export/intervals.py): per coverage ("0.9"), the half
+    width in degrees of each output step, from the validation windows' absolute errors."""
+
+    method: str
+    calibrated_on: CalibratedOn
+    half_width_deg: dict[str, list[float]]
+    test: IntervalScores
+
+
 class Quantization(Strict):
     """How the int8 variant was made and what it costs in accuracy against the true future."""
 
@@ -204,6 +228,7 @@ class Manifest(Strict):
     opset: int = Field(ge=17)
     exporter: Exporter
     quantization: Quantization | None = None
+    intervals: Intervals | None = None  # absent from manifests exported before intervals were calibrated
     recipe: dict[str, Any] | None = None  # how to rebuild this artifact (the bundled model's recipe)
     serving: ServingPolicy | None = None
     preprocessing: list[dict[str, Any]] | None = None  # transform specs, interpreted by kneecast.gait.transforms
@@ -237,6 +262,9 @@ class Manifest(Strict):
             problems.append(f"duplicate channel names {sorted({n for n in names if names.count(n) > 1})}")
         if self.target.channel not in names:
             problems.append(f"target channel {self.target.channel!r} is not an input channel")
+        for coverage, widths in (self.intervals.half_width_deg.items() if self.intervals else ()):
+            if len(widths) != self.pred_len:
+                problems.append(f"intervals.half_width_deg[{coverage}] has {len(widths)} steps, not pred_len={self.pred_len}")
         if problems:
             raise ValueError("inconsistent manifest: " + "; ".join(problems))
         return self

@@ -121,6 +121,28 @@ def test_int8_accuracy_delta_is_recorded_and_reproducible(exported, windows):
     assert (out / "model.int8.onnx").stat().st_size < (out / "model.onnx").stat().st_size
 
 
+def test_intervals_are_calibrated_on_validation_windows_and_reproducible(exported, windows):
+    """The manifest's half widths are the conformal quantiles of the fp32 graph's errors on the
+    validation windows (never the test split), and its test coverage is recomputable from the files."""
+    out, manifest = exported
+    intervals = manifest["intervals"]
+    assert intervals["calibrated_on"] == {"split": "val", "people": None, "windows": len(windows.val_windows)}
+    fp32 = ort.InferenceSession(str(out / "model.onnx"), providers=["CPUExecutionProvider"])
+    val_error = np.abs(fp32.run(None, {"window": windows.val_windows})[0] - windows.val_future_deg.astype(np.float64))
+    n = len(val_error)
+    for c, half in intervals["half_width_deg"].items():
+        assert len(half) == SPEC.pred_len
+        k = int(np.ceil((n + 1) * float(c)))
+        np.testing.assert_allclose(half, np.sort(val_error, axis=0)[k - 1], atol=1e-5)
+    test_error = np.abs(fp32.run(None, {"window": windows.eval_windows})[0] - windows.eval_future_deg.astype(np.float64))
+    for c, by_horizon in intervals["test"]["coverage"].items():
+        assert set(by_horizon) == {"1", "20"}
+        for h, coverage in by_horizon.items():
+            k = int(h) - 1
+            assert coverage == pytest.approx(np.mean(test_error[:, k] <= intervals["half_width_deg"][c][k]), abs=2e-3)
+            assert intervals["test"]["width_deg"][c][h] == pytest.approx(2 * intervals["half_width_deg"][c][k], abs=1e-3)
+
+
 def test_int8_forecast_does_not_depend_on_batch_neighbours(exported, windows):
     """Static quantization: fixed activation scales, so batching (as the service does) changes nothing."""
     out, _ = exported

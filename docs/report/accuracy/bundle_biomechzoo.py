@@ -104,7 +104,8 @@ def main() -> None:
             "people": {"train": sorted(set(summary["subjects"]) - set(summary["held_out"]) - set(summary["validation_people"])),
                        "validation": summary["validation_people"], "test": summary["held_out"]},
             "never_seen": summary["held_out"], "test_windows": summary["windows"]["test"],
-            "test_mae_deg": {h: v["mae"] for h, v in at.items()}, "floors_test_mae_deg": floors}
+            "test_mae_deg": {h: v["mae"] for h, v in at.items()}, "floors_test_mae_deg": floors,
+            "intervals": {k: manifest["intervals"][k] for k in ("method", "calibrated_on", "test")}}
     Path(args.card).parent.mkdir(parents=True, exist_ok=True)
     Path(args.card).write_text(json.dumps(card, indent=1) + "\n")
 

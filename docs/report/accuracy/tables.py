@@ -120,12 +120,22 @@ def card_table(path: str) -> str:
     lines.append(f"| {card['architecture']} (served) | " + " | ".join(f"{card['test_mae_deg'][h]:.3f}" for h in horizons) + " |")
     for floor, mae in card["floors_test_mae_deg"].items():
         lines.append(f"| {floor} (floor) | " + " | ".join(f"{mae[h]:.3f}" for h in horizons) + " |")
+    lines += interval_rows(card["intervals"], horizons)
     people = card["people"]
     lines.append("")
     lines.append(f"Trained on {', '.join(people['train'])}; validation (early stopping) {', '.join(people['validation'])}; "
                  f"never seen in any step: {', '.join(people['test'])}. Measured on {card['provenance']['cpu']}, "
                  f"commit {card['provenance']['commit'][:12]} (the date and command are in the card's JSON).")
     return "\n".join(lines)
+
+
+def interval_rows(intervals: dict, horizons: list[str], coverage: str = "0.9") -> list[str]:
+    """Two table rows: the calibrated interval's empirical coverage on the test windows and its width."""
+    test = intervals["test"]
+    cov, width = test["coverage"][coverage], test["width_deg"][coverage]
+    label = f"{float(coverage):.0%} interval ({intervals['calibrated_on']['windows']} validation windows)"
+    return [f"| {label}: test coverage | " + " | ".join(f"{cov[h]:.1%}" if h in cov else "" for h in horizons) + " |",
+            f"| {label}: width, deg | " + " | ".join(f"{width[h]:.2f}" if h in width else "" for h in horizons) + " |"]
 
 
 def manifest_table(folder: str) -> str:
@@ -139,6 +149,7 @@ def manifest_table(folder: str) -> str:
     delta = manifest["quantization"]["accuracy"]["per_horizon_ms"]  # on the first 1024 test windows
     lines.append("| int8 MAE - fp32 MAE (1024 test windows) | "
                  + " | ".join(f"{delta[h]['mae_delta_deg']:+.3f}" if h in delta else "" for h in horizons) + " |")
+    lines += interval_rows(manifest["intervals"], horizons)
     return "\n".join(lines)
 
 
