@@ -174,14 +174,17 @@ class StreamClient:
     async def start(self, channels: Sequence[str] | None = None, *, stride: int | None = None,
                     horizons_ms: Sequence[float] | None = None, trajectory: bool = False,
                     encoding: str = "json", model: str | None = None, version: int | None = None,
-                    **extra: Any) -> Ready:
-        """Open the session; returns the server's `ready`. Unset options take the server's defaults."""
+                    intervals: Sequence[float] | None = None, **extra: Any) -> Ready:
+        """Open the session; returns the server's `ready`. Unset options take the server's defaults.
+        `intervals` (e.g. [0.9]): each prediction then carries `intervals[i].lower_deg` / `upper_deg`
+        per horizon at coverage `intervals[i]` (PROTOCOL.md 8)."""
         if encoding not in ("json", "binary"):
             raise ValueError(f"encoding must be 'json' or 'binary', got {encoding!r}")
         request: dict[str, Any] = {"type": "start", "encoding": encoding}
         optional = {"channels": list(channels) if channels is not None else None, "stride": stride,
                     "horizons_ms": list(horizons_ms) if horizons_ms is not None else None,
-                    "model": model, "version": version, **extra}
+                    "model": model, "version": version,
+                    "intervals": list(intervals) if intervals is not None else None, **extra}
         request.update({k: v for k, v in optional.items() if v is not None})
         if trajectory:
             request["trajectory"] = True

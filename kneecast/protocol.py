@@ -13,7 +13,7 @@ import struct
 from typing import Annotated, Literal, NamedTuple, Union
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, model_serializer
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, model_serializer, field_validator
 
 PROTOCOL_VERSION = 1
 BINARY_HEADER = struct.Struct("<QI")  # uint64 first_seq, uint32 n_frames; float32 values follow
@@ -44,6 +44,7 @@ ERROR_CODES: dict[str, ErrorCode] = {
     "too_many_frames": ErrorCode(None, 422),
     "bad_binary_header": ErrorCode(None, 422),
     "unknown_stream": ErrorCode(None, 422),  # v1.1: frames naming a sub-stream the start did not declare
+    "unsupported_interval": ErrorCode(None, 422),  # v1.2: a coverage the model's manifest did not calibrate
     "inference_failed": ErrorCode(None, 500),
     "message_too_large": ErrorCode(1009, 413),
     "unauthorized": ErrorCode(1008, 401),
@@ -158,6 +159,15 @@ class Start(Message):
     encoding: Literal["json", "binary"] = "json"
     model: str | None = None
     version: int | None = None
+    # v1.2: forecast intervals at these coverages (each calibrated in the model's manifest, e.g. 0.9)
+    intervals: list[float] | None = Field(None, min_length=1, max_length=3)
+
+    @field_validator("intervals")
+    @classmethod
+    def coverages_between_0_and_1(cls, coverages: list[float] | None) -> list[float] | None:
+        if coverages is not None and not all(0 < c < 1 for c in coverages):
+            raise ValueError(f"each coverage must be between 0 and 1 (e.g. 0.9), got {coverages}")
+        return coverages
 
 
 class Frames(Message):
@@ -200,6 +210,14 @@ class Ready(BaseModel):
     trajectory: bool
     encoding: Literal["json", "binary"]
     limits: Limits
+    intervals: list[float] | None = None  # v1.2: the coverages the start asked for; absent without them
+
+    @model_serializer(mode="wrap")
+    def _v1_without_intervals(self, handler):
+        data = handler(self)
+        if data.get("intervals") is None:
+            data.pop("intervals", None)
+        return data
 
 
 class Warming(BaseModel):
@@ -230,12 +248,21 @@ class Latency(BaseModel):
     total: float
 
 
+class Interval(BaseModel):
+    """v1.2: the forecast interval at one coverage, per horizon (the order of `horizons_ms`)."""
+
+    coverage: float
+    lower_deg: list[float]
+    upper_deg: list[float]
+
+
 class Prediction(BaseModel):
     type: Literal["prediction"] = "prediction"
     seq: int
     horizons_ms: list[float]
     knee_angle_deg: list[float]
     trajectory: list[float] | None = None
+    intervals: list[Interval] | None = None  # v1.2: one per coverage the start asked for
     latency_ms: Latency
     batch_size: int
     stale_replaced: int

@@ -16,6 +16,7 @@ LATENCY_BUCKETS = (
     0.005, 0.006, 0.007, 0.008, 0.01, 0.0125, 0.015, 0.02, 0.03, 0.05, 0.1, 0.25, 0.5, 1.0,
 )  # fmt: skip
 BATCH_BUCKETS = (1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 64, 128, 256)
+ERROR_DEG_BUCKETS = (0.1, 0.25, 0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0, 24.0, 32.0)
 MODEL = ["model", "version"]
 NO_MODEL = ("", "")  # labels of errors refused before a model was chosen (bad JSON before `start`, ...)
 
@@ -43,6 +44,18 @@ class Metrics:
         self.errors = Counter("kneecast_errors", "Errors sent to clients, by stable code", MODEL + ["code"], registry=registry)
         self.http = Counter(
             "kneecast_http_requests", "HTTP requests by route, method and status", ["route", "method", "status"], registry=registry
+        )
+        accuracy = MODEL + ["horizon_ms"]
+        self.forecast_abs_error = Histogram(
+            "kneecast_forecast_abs_error_deg", "Streaming: |true knee angle - forecast| once the truth arrived, per horizon",
+            accuracy, buckets=ERROR_DEG_BUCKETS, registry=registry,
+        )  # fmt: skip
+        self.interval_scored = Counter(
+            "kneecast_interval_forecasts_scored", "Streaming: forecasts with an interval whose truth arrived", accuracy + ["coverage"],
+            registry=registry,
+        )  # fmt: skip
+        self.interval_misses = Counter(
+            "kneecast_interval_misses", "Streaming: of those, the truth outside the interval", accuracy + ["coverage"], registry=registry
         )
         self.observer_dropped = Counter(
             "kneecast_observer_messages_dropped", "Messages an observer socket lost because it read slower than its session", MODEL,
@@ -81,8 +94,18 @@ class ModelMetrics:
                            metrics.batch_size, metrics.frames, metrics.stale, metrics.sessions)
         )  # fmt: skip
         self.observer_dropped = metrics.observer_dropped.labels(*self.labels)
+        self.metrics = metrics
         self.stream_predictions = metrics.predictions.labels(*self.labels, "stream")
         self.predict_predictions = metrics.predictions.labels(*self.labels, "predict")
 
     def error(self, code: str) -> None:
         self.server.error(code, self.labels)
+
+    def accuracy(self, horizons_ms: list[float], coverages: list[float]) -> tuple[list, list[list], list[list]]:
+        """One session's series: the abs-error histogram per horizon, and per coverage and horizon the
+        scored and missed counters (children looked up once per session, not per forecast)."""
+        hs = [f"{h:g}" for h in horizons_ms]
+        error = [self.metrics.forecast_abs_error.labels(*self.labels, h) for h in hs]
+        scored = [[self.metrics.interval_scored.labels(*self.labels, h, f"{c:g}") for h in hs] for c in coverages]
+        missed = [[self.metrics.interval_misses.labels(*self.labels, h, f"{c:g}") for h in hs] for c in coverages]
+        return error, scored, missed

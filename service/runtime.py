@@ -95,6 +95,23 @@ class ModelRuntime:
             indices.append(match[0])
         return [float(available[i]) for i in indices], np.asarray(indices, dtype=np.intp)
 
+    def interval_half_widths(self, coverages: list[float] | None, columns: np.ndarray) -> np.ndarray:
+        """The manifest's calibrated half widths [coverages, horizons] at these output columns; a
+        coverage the manifest did not calibrate is refused, naming those it did."""
+        if not coverages:
+            return np.zeros((0, len(columns)))
+        intervals = self.model.manifest.intervals
+        calibrated = intervals.half_width_deg if intervals else {}
+        rows = []
+        for c in coverages:
+            key = f"{c:g}"
+            if key not in calibrated:
+                have = ", ".join(calibrated) or "none (exported before intervals were calibrated)"
+                raise ProtocolError("unsupported_interval", f"{self.model.name} has no calibrated {c:g} interval; it has {have}",
+                                    loc=["intervals"])  # fmt: skip
+            rows.append(np.asarray(calibrated[key])[columns])
+        return np.stack(rows)
+
     def channel_order(self, channels: list[str] | None) -> np.ndarray | None:
         """Client channel order -> index array mapping it to model order (None if already model order)."""
         names = self.model.channel_names

@@ -65,6 +65,10 @@ class Settings(BaseSettings):
         5.0, ge=0, description="a streaming session's windows yield to those of older sessions for this long after its start, so connection churn never delays a running controller"
     )
 
+    live_scoring: bool = Field(
+        True, description="score each streamed forecast when its truth arrives (kneecast_forecast_abs_error_deg) and adapt the intervals a session asked for to its wearer"
+    )
+
     # Limits.
     max_sessions: int = Field(64, ge=1)
     max_message_bytes: int = Field(1 << 20, ge=64)

@@ -16,7 +16,7 @@ from fastapi import WebSocket
 from pydantic import ValidationError
 
 from kneecast.protocol import (
-    ClientMessage, Error, Frames, Gap, Latency, Prediction, ProtocolError, Ready, SessionInfo, Start, Warming,
+    ClientMessage, Error, Frames, Gap, Interval, Latency, Prediction, ProtocolError, Ready, SessionInfo, Start, Warming,
     decode_binary_frames,
 )  # fmt: skip
 
@@ -24,6 +24,7 @@ from .alignment import SubStreams, require_v1
 from .auth import UNAUTHORIZED, websocket_subprotocol, websocket_token_ok
 from .engine import WindowContext, WorkItem
 from .frames import FrameBuffer
+from .live_accuracy import LiveAccuracy
 from .observers import Mirrored, Observer
 from .runtime import ModelRuntime, Runtime
 from .slots import CLIENT_LAG_EXTENSION, StreamSlot, never_lagging
@@ -61,6 +62,7 @@ class Session:
         self.ready: Ready | None = None
         self.started_at = 0.0  # time.monotonic() of the successful start
         self.frames_received = 0
+        self.live: LiveAccuracy | None = None  # the forecasts waiting for their truth, the session's intervals
         self.observers: set[Observer] = set()  # read-only mirrors (service.sessions_api)
         self.deliveries: set[asyncio.Task] = set()
         self.send_lock = asyncio.Lock()
@@ -168,7 +170,12 @@ class Session:
         channels = substreams.channels if substreams else start.channels
         order = served.channel_order(channels)
         self.horizons_ms, self.horizon_index = served.horizon_indices(start.horizons_ms)
+        half_widths = served.interval_half_widths(start.intervals, self.horizon_index)
         self.channels, self.substreams = channels or model.channel_names, substreams
+        if settings.live_scoring or start.intervals:
+            self.live = LiveAccuracy(list(self.horizon_index + 1), start.intervals or [], half_widths, settings.max_frames_per_message)
+            self.knee_column = self.channels.index(model.manifest.target.channel)
+            self.accuracy = served.metrics.accuracy(self.horizons_ms, start.intervals or [])
         self.buffer = FrameBuffer(
             model.seq_len, model.n_channels, start.stride, settings.max_frames_per_message, settings.max_gap_frames, order,
             served.new_transform(),
@@ -180,6 +187,7 @@ class Session:
             session=self.id, model=model.name, version=model.version, variant=model.variant, channels=self.channels,
             sample_rate_hz=model.sample_rate_hz, seq_len=model.seq_len, pred_len=model.pred_len, stride=start.stride,
             horizons_ms=self.horizons_ms, trajectory=start.trajectory, encoding=start.encoding, limits=self.rt.limits,
+            intervals=start.intervals,
         )  # fmt: skip
         self.ready, self.started_at = ready, time.monotonic()
         await self.send(ready.model_dump_json())
@@ -187,6 +195,8 @@ class Session:
     async def on_frames(self, seq: int, frames, received: float) -> None:
         """The session's one frame path: validated frames -> buffer -> completed window -> slot."""
         check_finite(frames, self.channels, seq)
+        if self.live is not None:
+            self.score(self.live.frames(seq, frames[:, self.knee_column]))
         self.served.metrics.frames.inc(len(frames))
         self.frames_received += len(frames)
         self.mirror((seq, frames))  # not copied: nothing writes into a decoded message's frames
@@ -231,11 +241,34 @@ class Session:
         finally:
             self.slot.release(item)
 
+    def score(self, scored) -> None:
+        """The forecasts whose truth just arrived, into the session's series (kneecast_forecast_abs_error_deg, ...)."""
+        if scored is None:
+            return
+        error, counted, missed = self.accuracy
+        for j, histogram in enumerate(error):
+            for value in scored.abs_error_deg[:, j]:
+                histogram.observe(value)
+        for i, coverage in enumerate(counted):
+            for j, counter in enumerate(coverage):
+                counter.inc(len(scored.missed))
+                missed[i][j].inc(int(scored.missed[:, i, j].sum()))
+
+    def intervals(self, forecast) -> list[Interval] | None:
+        if not self.start.intervals:
+            return None
+        lower, upper = self.live.bounds(forecast)
+        return [Interval(coverage=c, lower_deg=lower[i].tolist(), upper_deg=upper[i].tolist()) for i, c in enumerate(self.start.intervals)]
+
     async def send_prediction(self, item: WorkItem) -> None:
         outputs = item.outputs[0]
         total = time.perf_counter() - item.context.received
+        forecast = outputs[self.horizon_index]
+        intervals = self.intervals(forecast)
+        if self.live is not None:
+            self.live.forecast(item.context.seq, forecast)
         prediction = Prediction(
-            seq=item.context.seq, horizons_ms=self.horizons_ms, knee_angle_deg=outputs[self.horizon_index].tolist(),
+            seq=item.context.seq, horizons_ms=self.horizons_ms, knee_angle_deg=forecast.tolist(), intervals=intervals,
             trajectory=outputs.tolist() if self.start.trajectory else None,
             latency_ms=Latency(queue=item.queue_s * 1e3, inference=item.inference_s * 1e3, total=total * 1e3),
             batch_size=item.batch_size, stale_replaced=self.slot.take_stale(),

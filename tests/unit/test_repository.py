@@ -178,9 +178,17 @@ def test_manifest_graph_mismatch_pred_len(repo):
         m["pred_len"] = 120
         m["horizons_ms"] = [float(k) for k in range(1, 121)]
         m["io"]["output"]["shape"][1] = 120
+        for widths in m["intervals"]["half_width_deg"].values():
+            widths.extend(widths[-20:])  # a consistent manifest: only the graph disagrees
 
     edit_manifest(repo, longer)
     with pytest.raises(ModelArtifactError, match=r"manifest/graph mismatch in output: shape \['batch', 100\] != manifest \['batch', 120\]"):
+        repo.load("focalgatednet")
+
+
+def test_intervals_of_another_length_than_the_forecast_are_refused(repo):
+    edit_manifest(repo, lambda m: m["intervals"]["half_width_deg"]["0.9"].pop())
+    with pytest.raises(ModelArtifactError, match=r"intervals.half_width_deg\[0.9\] has 99 steps, not pred_len=100"):
         repo.load("focalgatednet")
 
 

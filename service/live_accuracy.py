@@ -1,0 +1,91 @@
+"""Live accuracy of one streaming session: each forecast scored when its truth arrives, and intervals
+that adapt to this wearer, as pure functions of the session's own data (no clock, no I/O).
+
+A forecast made for the window ending at frame `seq` at output step k (k ms ahead at 1 kHz) is the
+knee angle of frame `seq + k`; the session receives that frame k frames later, in the same stream,
+so the service can score every forecast itself. Frames skipped by a gap leave their forecasts
+unscored.
+
+The intervals start from the manifest's split-conformal half widths (export/intervals.py) and follow
+this session by online quantile tracking, the proportional part of conformal PID control
+(Angelopoulos, Candes & Tibshirani 2023): after each scored forecast, at each horizon and coverage c,
+
+    q <- max(0, q + eta * (miss - (1 - c))),     miss = 1 if |truth - forecast| > q else 0,
+
+so q grows while misses come more often than 1 - c and shrinks while they come less often; over any
+long stretch the share of misses approaches 1 - c whatever the errors do (their Proposition 1, for
+errors bounded by some B), and a run of misses cannot make q infinite as ACI's level update can.
+The step eta is STEP_SHARE of the manifest's half width at that horizon, so a model with wide intervals
+moves them in proportion.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+STEP_SHARE = 0.02  # eta as a share of the calibrated half width: ~50 misses in a row double it
+
+
+@dataclass
+class Scored:
+    """The forecasts whose truth arrived in one batch of frames: for each, its output columns' absolute
+    errors (deg, one per reported horizon) and, per requested coverage, which horizons it missed."""
+
+    abs_error_deg: np.ndarray  # [n, horizons]
+    missed: np.ndarray  # [n, coverages, horizons] bool
+
+
+class LiveAccuracy:
+    """One session's knee history, pending forecasts and online half widths.
+
+    `steps`: the output step (1-based) of each reported horizon; `coverages` and `half_widths`
+    [coverages, horizons]: the intervals the session asked for, from the manifest (none: scoring only);
+    `max_frames`: the most frames one message may carry (the history keeps the last steps[-1] + that)."""
+
+    def __init__(self, steps: list[int], coverages: list[float], half_widths: np.ndarray, max_frames: int):
+        self.steps = np.asarray(steps, dtype=np.int64)
+        self.half = np.array(half_widths, dtype=np.float64).reshape(len(coverages), len(steps))
+        self.eta = STEP_SHARE * self.half
+        self.miss_rate = (1.0 - np.asarray(coverages, np.float64))[:, None]  # [c, 1]
+        self.knee = np.full(int(self.steps.max()) + max_frames + 1, np.nan)  # ring buffer, frame seq % len
+        self.last_seq = -1  # the newest frame written
+        self.pending: deque[tuple[int, np.ndarray, np.ndarray]] = deque()  # (seq, forecast [h], half widths sent [c, h])
+
+    def bounds(self, forecast_deg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(lower, upper) [coverages, horizons] around a forecast, with the current half widths."""
+        return forecast_deg - self.half, forecast_deg + self.half
+
+    def forecast(self, seq: int, forecast_deg: np.ndarray) -> None:
+        """Remember a forecast sent for the window ending at `seq`, and the half widths it was sent with."""
+        self.pending.append((seq, np.asarray(forecast_deg, np.float64), self.half.copy()))
+
+    def frames(self, first_seq: int, knee_deg: np.ndarray) -> Scored | None:
+        """The knee angle of frames first_seq.. arrived: score every forecast whose truth is now all
+        here (one whose truth a gap skipped is dropped), update the half widths, return the scores."""
+        n = len(self.knee)
+        if first_seq > self.last_seq + 1:  # a gap: the skipped frames have no truth
+            skipped = np.arange(self.last_seq + 1, first_seq)[-n:]
+            self.knee[skipped % n] = np.nan
+        seqs = np.arange(first_seq, first_seq + len(knee_deg))
+        self.knee[seqs[-n:] % n] = np.asarray(knee_deg, np.float64)[-n:]
+        self.last_seq = max(self.last_seq, int(seqs[-1])) if len(seqs) else self.last_seq
+        errors, misses = [], []
+        while self.pending and self.pending[0][0] + self.steps[-1] <= self.last_seq:
+            seq, forecast, half = self.pending.popleft()
+            targets = seq + self.steps
+            if targets[0] <= self.last_seq - n:  # older than the history: cannot be scored
+                continue
+            truth = self.knee[targets % n]
+            if np.isnan(truth).any():
+                continue
+            error = np.abs(truth - forecast)
+            missed = error[None, :] > half  # [c, h]
+            self.half = np.maximum(0.0, self.half + self.eta * (missed - self.miss_rate))
+            errors.append(error)
+            misses.append(missed)
+        if not errors:
+            return None
+        return Scored(np.stack(errors), np.stack(misses))

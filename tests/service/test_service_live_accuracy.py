@@ -1,0 +1,114 @@
+"""Intervals and live scoring on a real server (PROTOCOL 1.2): a session that asks for a 90 % interval
+gets one per horizon, centred on the forecast at the manifest's calibrated half width at first, and
+the server's live series equal an offline scoring of the same forecasts against the same frames."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+
+import numpy as np
+import pytest
+import websockets
+
+from kneecast.clients import Prediction, StreamClient
+from kneecast.service.background import BackgroundServer
+from kneecast.service.repository import ModelRepository
+from kneecast.service.settings import Settings
+from tests.common import MODELS, require_models, walking_frames
+from tests.service.test_service_stream import metric_samples
+
+HORIZONS = [20.0, 60.0, 100.0]
+
+
+@pytest.fixture(scope="module")
+def server():
+    require_models()
+    with BackgroundServer(Settings(model_repository=MODELS, warmup_runs=1)) as running:
+        yield running
+
+
+async def closed_loop(url: str, frames: np.ndarray, **start) -> tuple[dict, list[dict]]:
+    """Send 10-frame messages, each after the previous reply: every window forecast, none stale."""
+    async with websockets.connect(url) as ws:
+        await ws.send(json.dumps({"type": "start", "model": "focalgatednet", "horizons_ms": HORIZONS, **start}))
+        ready = json.loads(await ws.recv())
+        predictions = []
+        for seq in range(0, len(frames), 10):
+            await ws.send(json.dumps({"type": "frames", "seq": seq, "data": frames[seq : seq + 10].tolist()}))
+            reply = json.loads(await ws.recv())
+            if reply["type"] == "prediction":
+                predictions.append(reply)
+    return ready, predictions
+
+
+def series(samples: dict, name: str, **labels) -> float:
+    wanted = ",".join(f"{k}={v}" for k, v in sorted({"model": "focalgatednet", "version": "1", **labels}.items()))
+    return samples.get(f"{name}{{{wanted}}}", 0.0)
+
+
+def test_intervals_and_live_scores_equal_an_offline_scoring(server):
+    manifest = ModelRepository(MODELS).manifest("focalgatednet")
+    knee = manifest.channel_names.index(manifest.target.channel)
+    frames = walking_frames(7, 1200)
+    before = metric_samples(server.url)
+    ready, predictions = asyncio.run(closed_loop(server.ws_url, frames, intervals=[0.9]))
+    assert ready["intervals"] == [0.9] and len(predictions) > 50
+    after = metric_samples(server.url)
+
+    steps = [int(h) for h in HORIZONS]  # 1 kHz: h ms is output step h
+    calibrated = np.asarray(manifest.intervals.half_width_deg["0.9"])[np.array(steps) - 1]
+    first = predictions[0]
+    (interval,) = first["intervals"]
+    assert interval["coverage"] == 0.9
+    np.testing.assert_allclose(np.array(first["knee_angle_deg"]) - interval["lower_deg"], calibrated, atol=1e-9)
+    np.testing.assert_allclose(np.array(interval["upper_deg"]) - first["knee_angle_deg"], calibrated, atol=1e-9)
+
+    # offline: every forecast whose truth frames were all sent, scored against them
+    last_frame = len(frames) - 1
+    scored = [p for p in predictions if p["seq"] + steps[-1] <= last_frame]
+    for j, (h, k) in enumerate(zip(HORIZONS, steps)):
+        errors = np.array([abs(frames[p["seq"] + k, knee] - p["knee_angle_deg"][j]) for p in scored])
+        misses = [abs(frames[p["seq"] + k, knee] - p["knee_angle_deg"][j]) > p["knee_angle_deg"][j] - p["intervals"][0]["lower_deg"][j]
+                  for p in scored]  # fmt: skip
+        label = {"horizon_ms": f"{h:g}"}
+        count = series(after, "kneecast_forecast_abs_error_deg_count", **label) - series(before, "kneecast_forecast_abs_error_deg_count", **label)
+        total = series(after, "kneecast_forecast_abs_error_deg_sum", **label) - series(before, "kneecast_forecast_abs_error_deg_sum", **label)
+        assert count == len(scored)
+        assert total == pytest.approx(errors.sum(), rel=1e-5)
+        cov = {**label, "coverage": "0.9"}
+        assert series(after, "kneecast_interval_forecasts_scored_total", **cov) - series(before, "kneecast_interval_forecasts_scored_total", **cov) == len(scored)
+        assert series(after, "kneecast_interval_misses_total", **cov) - series(before, "kneecast_interval_misses_total", **cov) == sum(misses)
+
+
+def test_a_coverage_the_manifest_did_not_calibrate_is_refused_naming_those_it_did(server):
+    async def main():
+        async with websockets.connect(server.ws_url) as ws:
+            await ws.send(json.dumps({"type": "start", "model": "focalgatednet", "intervals": [0.99]}))
+            return json.loads(await ws.recv())
+
+    reply = asyncio.run(main())
+    assert reply["type"] == "error" and reply["code"] == "unsupported_interval"
+    assert "no calibrated 0.99 interval; it has 0.8, 0.9, 0.95" in reply["message"]
+
+
+def test_the_client_library_asks_for_intervals_and_reads_them(server):
+    async def main():
+        async with StreamClient(server.ws_url) as client:
+            ready = await client.start(model="focalgatednet", horizons_ms=[60], intervals=[0.8, 0.95])
+            frames = walking_frames(9, 200)
+            for seq in range(0, 200, 10):
+                await client.send_frames(frames[seq : seq + 10])
+                message = await client.recv()
+                if isinstance(message, Prediction):
+                    return ready, message
+
+    ready, prediction = asyncio.run(main())
+    assert ready.intervals == [0.8, 0.95] and [i.coverage for i in prediction.intervals] == [0.8, 0.95]
+    narrow, wide = prediction.intervals
+    assert wide.lower_deg[0] < narrow.lower_deg[0] < prediction.knee_angle_deg[0] < narrow.upper_deg[0] < wide.upper_deg[0]
+
+
+def test_a_session_that_asks_for_no_interval_sees_no_change(server):
+    ready, predictions = asyncio.run(closed_loop(server.ws_url, walking_frames(8, 400)))
+    assert "intervals" not in ready and predictions and all("intervals" not in p for p in predictions)
