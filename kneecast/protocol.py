@@ -187,6 +187,14 @@ ClientMessage = TypeAdapter(Annotated[Union[Start, Frames], Field(discriminator=
 # --- server -> client --------------------------------------------------------------------------
 
 
+def without_none(data: dict, field: str) -> dict:
+    """A message's data without a later version's field while it is None: a client of the earlier
+    version gets that version's message, byte for byte."""
+    if data.get(field) is None:
+        data.pop(field, None)
+    return data
+
+
 class Limits(BaseModel):
     max_message_bytes: int
     max_frames_per_message: int
@@ -214,10 +222,7 @@ class Ready(BaseModel):
 
     @model_serializer(mode="wrap")
     def _v1_without_intervals(self, handler):
-        data = handler(self)
-        if data.get("intervals") is None:
-            data.pop("intervals", None)
-        return data
+        return without_none(handler(self), "intervals")
 
 
 class Warming(BaseModel):
@@ -236,10 +241,7 @@ class Gap(BaseModel):
 
     @model_serializer(mode="wrap")
     def _v1_without_stream(self, handler):
-        data = handler(self)
-        if data.get("stream") is None:
-            data.pop("stream", None)
-        return data
+        return without_none(handler(self), "stream")
 
 
 class Latency(BaseModel):
