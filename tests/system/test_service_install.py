@@ -31,7 +31,7 @@ def dockerfile_install_steps() -> list[tuple[str, list[str]]]:
     lines = (REPO / "Dockerfile").read_text().split("# serving-install:begin", 1)[1].split("# serving-install:end", 1)[0]
     steps = []
     for line in lines.splitlines()[1:]:
-        if line.strip():
+        if line.strip() and not line.lstrip().startswith("#"):  # Docker reads a # line as a comment
             instruction, rest = line.split(maxsplit=1)
             steps.append((instruction, shlex.split(rest) if instruction == "COPY" else [rest]))
     return steps
@@ -73,6 +73,8 @@ def test_serving_install_has_no_torch_and_serves(tmp_path):
                 if src.is_dir():
                     shutil.copytree(src, dst, dirs_exist_ok=True, ignore=shutil.ignore_patterns("__pycache__"))
                 else:
+                    if target.endswith("/"):  # a folder, created when missing
+                        dst.mkdir(parents=True, exist_ok=True)
                     shutil.copy(src, dst)
         else:
             assert kind == "RUN", kind
