@@ -63,8 +63,8 @@ class Prediction(protocol.Prediction):
     received_at: float
 
 
-# Every other server message (`warming`, `gap`): the protocol's models, told apart by their `type`.
-Notice = protocol.Warming | protocol.Gap
+# Every other server message (`warming`, `gap`, v1.2 `notice`): the protocol's models, told apart by their `type`.
+Notice = protocol.Warming | protocol.Gap | protocol.ChannelNotice
 Message = Prediction | Notice
 
 
@@ -174,10 +174,11 @@ class StreamClient:
     async def start(self, channels: Sequence[str] | None = None, *, stride: int | None = None,
                     horizons_ms: Sequence[float] | None = None, trajectory: bool = False,
                     encoding: str = "json", model: str | None = None, version: int | None = None,
-                    intervals: Sequence[float] | None = None, **extra: Any) -> Ready:
+                    intervals: Sequence[float] | None = None, notices: bool = False, **extra: Any) -> Ready:
         """Open the session; returns the server's `ready`. Unset options take the server's defaults.
         `intervals` (e.g. [0.9]): each prediction then carries `intervals[i].lower_deg` / `upper_deg`
-        per horizon at coverage `intervals[i]` (PROTOCOL.md 8)."""
+        per horizon at coverage `intervals[i]`; `notices`: `recv()` also returns a `notice` when a
+        channel goes flat (`code == "forecast_degraded"`) and when it recovers (PROTOCOL.md 8)."""
         if encoding not in ("json", "binary"):
             raise ValueError(f"encoding must be 'json' or 'binary', got {encoding!r}")
         request: dict[str, Any] = {"type": "start", "encoding": encoding}
@@ -188,6 +189,8 @@ class StreamClient:
         request.update({k: v for k, v in optional.items() if v is not None})
         if trajectory:
             request["trajectory"] = True
+        if notices:
+            request["notices"] = True
         await self.send_raw(json.dumps(request))
         message = None
         while not isinstance(message, Ready):  # skipping any notice sent before the answer to `start`

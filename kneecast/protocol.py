@@ -161,6 +161,7 @@ class Start(Message):
     version: int | None = None
     # v1.2: forecast intervals at these coverages (each calibrated in the model's manifest, e.g. 0.9)
     intervals: list[float] | None = Field(None, min_length=1, max_length=3)
+    notices: bool = False  # v1.2: send `notice` messages (a channel gone flat, and its recovery)
 
     @field_validator("intervals")
     @classmethod
@@ -244,6 +245,18 @@ class Gap(BaseModel):
         return without_none(handler(self), "stream")
 
 
+class ChannelNotice(BaseModel):
+    """v1.2, to sessions started with `notices: true`: an input channel read one value for FLAT_S
+    (service.degradation: a loose electrode, a stalled sensor) and the forecast is no longer what the
+    model's card promises; then, once it varies again, its recovery. Forecasts go on either way."""
+
+    type: Literal["notice"] = "notice"
+    code: Literal["forecast_degraded", "forecast_recovered"]
+    seq: int  # the last frame of the message that showed it
+    channel: str
+    reason: Literal["flat"]
+
+
 class Latency(BaseModel):
     queue: float
     inference: float
@@ -278,7 +291,7 @@ class Error(BaseModel):
 
 
 # One parse for every server message: a missing or renamed field fails here, on the client, loudly.
-ServerMessage = TypeAdapter(Annotated[Union[Ready, Warming, Gap, Prediction, Error], Field(discriminator="type")])
+ServerMessage = TypeAdapter(Annotated[Union[Ready, Warming, Gap, ChannelNotice, Prediction, Error], Field(discriminator="type")])
 
 
 # --- observing a session (/v1/sessions, /v1/sessions/{id}/observe) ------------------------------

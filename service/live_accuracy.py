@@ -64,21 +64,24 @@ class LiveAccuracy:
 
     def frames(self, first_seq: int, knee_deg: np.ndarray) -> Scored | None:
         """The knee angle of frames first_seq.. arrived: score every forecast whose truth is now all
-        here (one whose truth a gap skipped is dropped), update the half widths, return the scores."""
-        n = len(self.knee)
-        if first_seq > self.last_seq + 1:  # a gap: the skipped frames have no truth
-            skipped = np.arange(self.last_seq + 1, first_seq)[-n:]
-            self.knee[skipped % n] = np.nan
-        seqs = np.arange(first_seq, first_seq + len(knee_deg))
-        self.knee[seqs[-n:] % n] = np.asarray(knee_deg, np.float64)[-n:]
-        self.last_seq = max(self.last_seq, int(seqs[-1])) if len(seqs) else self.last_seq
+        here (one whose truth a gap skipped is dropped), update the half widths, return the scores.
+        Seqs are the protocol's (up to 2**64): the ring is indexed by seq % its length, in Python ints."""
+        n, count = len(self.knee), len(knee_deg)
+        if not count:
+            return None
+        skipped = min(first_seq - self.last_seq - 1, n)  # a gap: the skipped frames have no truth
+        if skipped > 0:
+            self.knee[(first_seq % n - np.arange(1, skipped + 1)) % n] = np.nan
+        kept = min(count, n)
+        self.knee[((first_seq + count - kept) % n + np.arange(kept)) % n] = np.asarray(knee_deg, np.float64)[-kept:]
+        self.last_seq = max(self.last_seq, first_seq + count - 1)
         errors, misses = [], []
-        while self.pending and self.pending[0][0] + self.steps[-1] <= self.last_seq:
+        longest, shortest = int(self.steps.max()), int(self.steps.min())  # the horizons come in the client's order
+        while self.pending and self.pending[0][0] + longest <= self.last_seq:
             seq, forecast, half = self.pending.popleft()
-            targets = seq + self.steps
-            if targets[0] <= self.last_seq - n:  # older than the history: cannot be scored
+            if seq + shortest <= self.last_seq - n:  # older than the history: cannot be scored
                 continue
-            truth = self.knee[targets % n]
+            truth = self.knee[(seq % n + self.steps) % n]
             if np.isnan(truth).any():
                 continue
             error = np.abs(truth - forecast)

@@ -16,13 +16,14 @@ from fastapi import WebSocket
 from pydantic import ValidationError
 
 from kneecast.protocol import (
-    ClientMessage, Error, Frames, Gap, Interval, Latency, Prediction, ProtocolError, Ready, SessionInfo, Start, Warming,
-    decode_binary_frames,
+    ChannelNotice, ClientMessage, Error, Frames, Gap, Interval, Latency, Prediction, ProtocolError, Ready, SessionInfo, Start,
+    Warming, decode_binary_frames,
 )  # fmt: skip
 
 from .alignment import SubStreams, require_v1
 from .auth import UNAUTHORIZED, websocket_subprotocol, websocket_token_ok
 from .engine import WindowContext, WorkItem
+from .degradation import FLAT_S, FlatChannels
 from .frames import FrameBuffer
 from .live_accuracy import LiveAccuracy
 from .observers import Mirrored, Observer
@@ -63,6 +64,7 @@ class Session:
         self.started_at = 0.0  # time.monotonic() of the successful start
         self.frames_received = 0
         self.live: LiveAccuracy | None = None  # the forecasts waiting for their truth, the session's intervals
+        self.flat: FlatChannels | None = None  # with `notices`: which input channels read a flat line
         self.observers: set[Observer] = set()  # read-only mirrors (service.sessions_api)
         self.deliveries: set[asyncio.Task] = set()
         self.send_lock = asyncio.Lock()
@@ -172,6 +174,8 @@ class Session:
         self.horizons_ms, self.horizon_index = served.horizon_indices(start.horizons_ms)
         half_widths = served.interval_half_widths(start.intervals, self.horizon_index)
         self.channels, self.substreams = channels or model.channel_names, substreams
+        if start.notices:
+            self.flat = FlatChannels(len(self.channels), round(FLAT_S * model.sample_rate_hz))
         if settings.live_scoring or start.intervals:
             self.live = LiveAccuracy(list(self.horizon_index + 1), start.intervals or [], half_widths, settings.max_frames_per_message)
             self.knee_column = self.channels.index(model.manifest.target.channel)
@@ -197,6 +201,8 @@ class Session:
         check_finite(frames, self.channels, seq)
         if self.live is not None:
             self.score(self.live.frames(seq, frames[:, self.knee_column]))
+        if self.flat is not None:
+            await self.notify(seq + len(frames) - 1, *self.flat.frames(frames))
         self.served.metrics.frames.inc(len(frames))
         self.frames_received += len(frames)
         self.mirror((seq, frames))  # not copied: nothing writes into a decoded message's frames
@@ -240,6 +246,13 @@ class Session:
                 await self.send_prediction(item)
         finally:
             self.slot.release(item)
+
+    async def notify(self, seq: int, went_flat: list[int], recovered: list[int]) -> None:
+        for code, channels in (("forecast_degraded", went_flat), ("forecast_recovered", recovered)):
+            for c in channels:
+                if code == "forecast_degraded":
+                    self.served.metrics.degraded.inc()
+                await self.send(ChannelNotice(code=code, seq=seq, channel=self.channels[c], reason="flat").model_dump_json())
 
     def score(self, scored) -> None:
         """The forecasts whose truth just arrived, into the session's series (kneecast_forecast_abs_error_deg, ...)."""

@@ -1,6 +1,7 @@
-"""Intervals and live scoring on a real server (PROTOCOL 1.2): a session that asks for a 90 % interval
-gets one per horizon, centred on the forecast at the manifest's calibrated half width at first, and
-the server's live series equal an offline scoring of the same forecasts against the same frames."""
+"""Trust on a real server (PROTOCOL 1.2): a session that asks for a 90 % interval gets one per horizon,
+centred on the forecast at the manifest's calibrated half width at first; the server's live series
+equal an offline scoring of the same forecasts against the same frames; and a session with notices is
+told when an electrode goes flat mid-stream, within a second, and when it recovers."""
 
 from __future__ import annotations
 
@@ -112,3 +113,34 @@ def test_the_client_library_asks_for_intervals_and_reads_them(server):
 def test_a_session_that_asks_for_no_interval_sees_no_change(server):
     ready, predictions = asyncio.run(closed_loop(server.ws_url, walking_frames(8, 400)))
     assert "intervals" not in ready and predictions and all("intervals" not in p for p in predictions)
+
+
+async def stream_with_notices(url: str, frames: np.ndarray) -> list[dict]:
+    """Every non-prediction message of a session with notices, streaming 10-frame messages in lockstep."""
+    async with websockets.connect(url) as ws:
+        await ws.send(json.dumps({"type": "start", "model": "focalgatednet", "notices": True}))
+        assert json.loads(await ws.recv())["type"] == "ready"
+        messages = []
+        for seq in range(0, len(frames), 10):
+            await ws.send(json.dumps({"type": "frames", "seq": seq, "data": frames[seq : seq + 10].tolist()}))
+            while True:  # a notice comes before the answer to the message that showed it
+                reply = json.loads(await ws.recv())
+                if reply["type"] != "notice":
+                    break
+                messages.append(reply)
+    return messages
+
+
+def test_an_electrode_gone_flat_is_noticed_within_a_second_and_its_recovery_too(server):
+    manifest = ModelRepository(MODELS).manifest("focalgatednet")
+    frames = walking_frames(10, 2400)
+    emg = manifest.channel_names.index("gastrocmed")
+    frames[1000:1800, emg] = frames[1000, emg]  # disconnected at frame 1000 (1 s), back at 1800
+    degraded, recovered = asyncio.run(stream_with_notices(server.ws_url, frames))
+    assert degraded == {"type": "notice", "code": "forecast_degraded", "seq": 1499, "channel": "gastrocmed", "reason": "flat"}
+    assert degraded["seq"] - 1000 < 1000  # within 1 s at 1 kHz
+    assert recovered == {"type": "notice", "code": "forecast_recovered", "seq": 1809, "channel": "gastrocmed", "reason": "flat"}
+
+
+def test_a_clean_stream_raises_no_notice(server):
+    assert asyncio.run(stream_with_notices(server.ws_url, walking_frames(11, 2400))) == []

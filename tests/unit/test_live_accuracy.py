@@ -51,3 +51,21 @@ def test_coverage_over_a_long_stretch_approaches_the_target_whatever_the_errors(
         misses.append(bool(scored.missed[0, 0, 0]))
     assert abs(np.mean(misses[5000:]) - 0.1) < 0.01
     assert live.half[0, 0] == pytest.approx(3.0 * 1.645, rel=0.1)  # the 90 % half width of N(0, 3)
+
+
+def test_horizons_in_any_order_wait_for_their_longest_and_seqs_near_2_64_work():
+    live = LiveAccuracy(steps=[3, 1], coverages=[], half_widths=np.zeros((0, 2)), max_frames=2)
+    base = 2**64 - 10  # the protocol's seqs go up to 2**64 - 1
+    live.frames(base, np.array([0.0]))
+    live.forecast(base, np.array([3.0, 1.0]))
+    assert live.frames(base + 1, np.array([1.0])) is None  # step 3 not here yet
+    assert live.frames(base + 2, np.array([2.0])) is None
+    scored = live.frames(base + 3, np.array([3.5]))
+    np.testing.assert_allclose(scored.abs_error_deg, [[0.5, 0.0]])
+
+
+def test_a_jump_of_any_size_in_seq_costs_one_history_at_most():
+    live = LiveAccuracy(steps=[1], coverages=[], half_widths=np.zeros((0, 1)), max_frames=4)
+    live.frames(0, np.zeros(4))
+    live.forecast(3, np.array([0.0]))
+    assert live.frames(2**63, np.zeros(4)) is None and not live.pending  # its truth was skipped
