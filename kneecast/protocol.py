@@ -332,6 +332,18 @@ class PredictRequest(Message):
     )
     horizons_ms: list[float] | None = Field(None, min_length=1)
     trajectory: bool = False
+    intervals: list[float] | None = Field(
+        None, min_length=1, max_length=3, description="v1.2: coverages calibrated in the model's manifest (e.g. 0.9), else 422 unsupported_interval"
+    )
+
+
+class BatchInterval(BaseModel):
+    """v1.2: the calibrated interval at one coverage for each window [B] and horizon (static: a batch
+    brings no truth to adapt it with)."""
+
+    coverage: float
+    lower_deg: list[list[float]]
+    upper_deg: list[list[float]]
 
 
 class PredictResponse(BaseModel):
@@ -341,6 +353,7 @@ class PredictResponse(BaseModel):
     horizons_ms: list[float]
     predictions: list[list[float]]
     trajectory: list[list[float]] | None = None
+    intervals: list[BatchInterval] | None = None
     latency_ms: Latency
 
 

@@ -8,7 +8,7 @@ from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse
 from pydantic import ValidationError
 
-from kneecast.protocol import ErrorDetails, Latency, PredictRequest, PredictResponse, ProtocolError
+from kneecast.protocol import BatchInterval, ErrorDetails, Latency, PredictRequest, PredictResponse, ProtocolError
 
 from .bodies import OCTET, body_limit, read_body
 from .openapi import refusals, request_body
@@ -35,7 +35,8 @@ def render(error: ProtocolError) -> JSONResponse:
 
 
 async def read_windows(request: Request, served: ModelRuntime, max_batch: int):
-    """The request's (windows [B, seq_len, N], horizons_ms, trajectory); ProtocolError or pydantic's ValidationError."""
+    """The request's (windows [B, seq_len, N], horizons_ms, trajectory, interval coverages); ProtocolError or
+    pydantic's ValidationError."""
     content_type = request.headers.get("content-type", "application/json").split(";")[0].strip().lower()
     if content_type not in (OCTET, "application/json"):
         raise ProtocolError("unsupported_media_type", f"content type {content_type!r}: use application/json or {OCTET}")
@@ -43,19 +44,20 @@ async def read_windows(request: Request, served: ModelRuntime, max_batch: int):
     if content_type == OCTET:
         shape = request.query_params.get("shape") or request.headers.get("x-shape")
         windows = windows_from_bytes(body, shape, served.model, max_batch)
-        return windows, query_horizons(request), request.query_params.get("trajectory") == "true"
+        trajectory = request.query_params.get("trajectory") == "true"
+        return windows, query_numbers(request, "horizons_ms"), trajectory, query_numbers(request, "intervals")
     parsed = PredictRequest.model_validate_json(body)
-    return windows_from_json(parsed.windows, served.model, max_batch), parsed.horizons_ms, parsed.trajectory
+    return windows_from_json(parsed.windows, served.model, max_batch), parsed.horizons_ms, parsed.trajectory, parsed.intervals
 
 
-def query_horizons(request: Request) -> list[float] | None:
-    text = request.query_params.get("horizons_ms")
+def query_numbers(request: Request, name: str) -> list[float] | None:
+    text = request.query_params.get(name)
     if text is None:
         return None
     try:
         return [float(v) for v in text.split(",")]
     except ValueError:
-        raise ProtocolError("invalid_message", f"horizons_ms={text!r} is not a comma-separated list of numbers", loc=["horizons_ms"]) from None
+        raise ProtocolError("invalid_message", f"{name}={text!r} is not a comma-separated list of numbers", loc=[name]) from None
 
 
 @router.post("/predict", response_model=PredictResponse, openapi_extra=PREDICT_BODY, responses=PREDICT_REFUSALS)
@@ -66,8 +68,9 @@ async def predict(request: Request, model: str | None = None, version: int | Non
     began, served = time.perf_counter(), None
     try:
         served = rt.pick(model, version)
-        windows, horizons, trajectory = await read_windows(request, served, rt.settings.predict_max_batch)
+        windows, horizons, trajectory, coverages = await read_windows(request, served, rt.settings.predict_max_batch)
         horizons_ms, index = served.horizon_indices(horizons)
+        half_widths = served.interval_half_widths(coverages, index)  # [coverages, horizons]
     except ProtocolError as error:
         (served.metrics if served else rt.metrics).error(error.code)
         return render(error)
@@ -76,8 +79,11 @@ async def predict(request: Request, model: str | None = None, version: int | Non
         return detail_response(422, [{"loc": ["body", *e["loc"]], "msg": e["msg"], "type": e["type"]} for e in error.errors()[:20]])
     item = await served.infer(windows)
     m = served.model
+    forecast = item.outputs[:, index]
+    intervals = [BatchInterval(coverage=c, lower_deg=(forecast - half).tolist(), upper_deg=(forecast + half).tolist())
+                 for c, half in zip(coverages, half_widths)] if coverages else None  # fmt: skip
     return PredictResponse(
-        model=m.name, version=m.version, variant=m.variant, horizons_ms=horizons_ms,
-        predictions=item.outputs[:, index].tolist(), trajectory=item.outputs.tolist() if trajectory else None,
+        model=m.name, version=m.version, variant=m.variant, horizons_ms=horizons_ms, intervals=intervals,
+        predictions=forecast.tolist(), trajectory=item.outputs.tolist() if trajectory else None,
         latency_ms=Latency(queue=item.queue_s * 1e3, inference=item.inference_s * 1e3, total=(time.perf_counter() - began) * 1e3),
     ).model_dump(exclude_none=True)  # fmt: skip

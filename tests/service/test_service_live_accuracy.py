@@ -8,6 +8,7 @@ from __future__ import annotations
 import asyncio
 import json
 
+import httpx
 import numpy as np
 import pytest
 import websockets
@@ -144,3 +145,24 @@ def test_an_electrode_gone_flat_is_noticed_within_a_second_and_its_recovery_too(
 
 def test_a_clean_stream_raises_no_notice(server):
     assert asyncio.run(stream_with_notices(server.ws_url, walking_frames(11, 2400))) == []
+
+
+def test_predict_returns_the_calibrated_intervals_when_asked_in_json_and_octet_stream(server):
+    manifest = ModelRepository(MODELS).manifest("focalgatednet")
+    frames = walking_frames(12, 400)
+    windows = np.stack([frames[i : i + manifest.seq_len] for i in (0, 100, 200)]).astype(np.float32)
+    half = np.asarray(manifest.intervals.half_width_deg["0.95"])[[19, 99]]  # the 20 and 100 ms steps
+    as_json = httpx.post(f"{server.url}/predict", json={"windows": windows.tolist(), "horizons_ms": [20, 100], "intervals": [0.95]})
+    as_bytes = httpx.post(f"{server.url}/predict", params={"shape": "3,128,40", "horizons_ms": "20,100", "intervals": "0.95"},
+                          content=windows.tobytes(), headers={"Content-Type": "application/octet-stream"})  # fmt: skip
+    for answer in (as_json, as_bytes):
+        assert answer.status_code == 200, answer.text
+        body = answer.json()
+        (interval,) = body["intervals"]
+        forecast = np.array(body["predictions"])
+        assert interval["coverage"] == 0.95 and forecast.shape == (3, 2)
+        np.testing.assert_allclose(forecast - interval["lower_deg"], np.broadcast_to(half, (3, 2)), atol=1e-5)
+        np.testing.assert_allclose(np.array(interval["upper_deg"]) - forecast, np.broadcast_to(half, (3, 2)), atol=1e-5)
+    refused = httpx.post(f"{server.url}/predict", json={"windows": windows.tolist(), "intervals": [0.5]})
+    assert refused.status_code == 422 and refused.json()["detail"][0]["type"] == "unsupported_interval"
+    assert httpx.post(f"{server.url}/predict", json={"windows": windows.tolist()}).json()["intervals"] is None  # as trajectory
