@@ -99,7 +99,6 @@ class ModelMetrics:
         )  # fmt: skip
         self.observer_dropped = metrics.observer_dropped.labels(*self.labels)
         self.degraded = metrics.degraded.labels(*self.labels)
-        self.metrics = metrics
         self.stream_predictions = metrics.predictions.labels(*self.labels, "stream")
         self.predict_predictions = metrics.predictions.labels(*self.labels, "predict")
 
@@ -110,7 +109,7 @@ class ModelMetrics:
         """One session's series: the abs-error histogram per horizon, and per coverage and horizon the
         scored and missed counters (children looked up once per session, not per forecast)."""
         hs = [f"{h:g}" for h in horizons_ms]
-        error = [self.metrics.forecast_abs_error.labels(*self.labels, h) for h in hs]
-        scored = [[self.metrics.interval_scored.labels(*self.labels, h, f"{c:g}") for h in hs] for c in coverages]
-        missed = [[self.metrics.interval_misses.labels(*self.labels, h, f"{c:g}") for h in hs] for c in coverages]
+        error = [self.server.forecast_abs_error.labels(*self.labels, h) for h in hs]
+        scored = [[self.server.interval_scored.labels(*self.labels, h, f"{c:g}") for h in hs] for c in coverages]
+        missed = [[self.server.interval_misses.labels(*self.labels, h, f"{c:g}") for h in hs] for c in coverages]
         return error, scored, missed

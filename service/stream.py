@@ -248,10 +248,9 @@ class Session:
             self.slot.release(item)
 
     async def notify(self, seq: int, went_flat: list[int], recovered: list[int]) -> None:
+        self.served.metrics.degraded.inc(len(went_flat))
         for code, channels in (("forecast_degraded", went_flat), ("forecast_recovered", recovered)):
             for c in channels:
-                if code == "forecast_degraded":
-                    self.served.metrics.degraded.inc()
                 await self.send(ChannelNotice(code=code, seq=seq, channel=self.channels[c], reason="flat").model_dump_json())
 
     def score(self, scored) -> None:
