@@ -25,17 +25,18 @@ PRODUCT = ("kneecast", "gait", "training", "export", "service", "clients", "load
 _command: list[str] | None = None  # the arguments `kneecast` was run with, set by kneecast.cli.main
 
 
-def record_command(argv: list[str]) -> None:
-    """Remember the `kneecast` arguments, so a report says the command, not the Python process (a test
-    runner calling `main([...])` is not the command line)."""
+def record_command(argv: list[str], program: tuple[str, ...] = ("kneecast",)) -> None:
+    """Remember the `kneecast` arguments (or a module's: `program` ("python", "-m", "kneecast.x")), so a
+    report says the command, not the Python process (a test runner calling `main([...])` is not the
+    command line)."""
     global _command
-    _command = list(argv)
+    _command = [*program, *argv]
 
 
 def command_line() -> str:
     """`kneecast ARGS` as run, shell-quoted; outside the CLI, the process's own command line."""
     if _command is not None:
-        return shlex.join(["kneecast", *_command])
+        return shlex.join(_command)
     return shlex.join(sys.argv)
 
 

@@ -31,9 +31,11 @@ STEP_SHARE = 0.02  # eta as a share of the calibrated half width: ~50 misses in 
 
 @dataclass
 class Scored:
-    """The forecasts whose truth arrived in one batch of frames: for each, its output columns' absolute
-    errors (deg, one per reported horizon) and, per requested coverage, which horizons it missed."""
+    """The forecasts whose truth arrived in one batch of frames: for each, the frame its window ended
+    on, its output columns' absolute errors (deg, one per reported horizon) and, per requested coverage,
+    which horizons it missed."""
 
+    seq: list[int]  # Python ints: a protocol seq may exceed int64
     abs_error_deg: np.ndarray  # [n, horizons]
     missed: np.ndarray  # [n, coverages, horizons] bool
 
@@ -75,7 +77,7 @@ class LiveAccuracy:
         kept = min(count, n)
         self.knee[((first_seq + count - kept) % n + np.arange(kept)) % n] = np.asarray(knee_deg, np.float64)[-kept:]
         self.last_seq = max(self.last_seq, first_seq + count - 1)
-        errors, misses = [], []
+        seqs, errors, misses = [], [], []
         longest, shortest = int(self.steps.max()), int(self.steps.min())  # the horizons come in the client's order
         while self.pending and self.pending[0][0] + longest <= self.last_seq:
             seq, forecast, half = self.pending.popleft()
@@ -87,8 +89,9 @@ class LiveAccuracy:
             error = np.abs(truth - forecast)
             missed = error[None, :] > half  # [c, h]
             self.half = np.maximum(0.0, self.half + self.eta * (missed - self.miss_rate))
+            seqs.append(seq)
             errors.append(error)
             misses.append(missed)
         if not errors:
             return None
-        return Scored(np.stack(errors), np.stack(misses))
+        return Scored(seqs, np.stack(errors), np.stack(misses))

@@ -38,6 +38,7 @@ def test_forecasts_whose_truth_a_gap_skipped_are_dropped_unscored():
     live.forecast(9, np.array([2.0, 2.0]))  # needs frames 10 and 12
     scored = live.frames(6, np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]))  # frames 6..12: frame 5 was skipped
     np.testing.assert_allclose(scored.abs_error_deg, [[2.0, 2.0]])  # only the second
+    assert scored.seq == [9]
     assert not live.pending
 
 
@@ -62,6 +63,7 @@ def test_horizons_in_any_order_wait_for_their_longest_and_seqs_near_2_64_work():
     assert live.frames(base + 2, np.array([2.0])) is None
     scored = live.frames(base + 3, np.array([3.5]))
     np.testing.assert_allclose(scored.abs_error_deg, [[0.5, 0.0]])
+    assert scored.seq == [base]  # exact: beyond int64
 
 
 def test_a_jump_of_any_size_in_seq_costs_one_history_at_most():

@@ -23,7 +23,7 @@ def git(*args: str, cwd: Path = REPO) -> str:
 
 
 def test_provenance_names_cpu_date_commit_command_and_runtimes(monkeypatch):
-    monkeypatch.setattr(provenance, "_command", ["bench", "--quick", "--out", "reports/my bench"])
+    monkeypatch.setattr(provenance, "_command", ["kneecast", "bench", "--quick", "--out", "reports/my bench"])
     p = provenance.provenance()
     assert p["cpu"] and p["cpu"] != "unknown" and p["cores"] >= 1
     when = datetime.datetime.fromisoformat(p["date"])
