@@ -1,12 +1,16 @@
 """Open Inference Protocol (KServe v2, docs/PROTOCOL.md §3): server and model metadata, readiness, infer.
 
 Errors are the protocol's codes rendered the KServe way: 400 `{"error": ...}`, 404 for an unknown model.
+v1.2: a model whose manifest calibrated intervals also lists, per coverage c, the outputs
+`lower_deg_<c>` and `upper_deg_<c>` [B, pred_len] (e.g. `lower_deg_0.9`); a request names the outputs
+it wants in `outputs` (the v2 way), and gets the forecast alone without it.
 """
 
 from __future__ import annotations
 
 from importlib.metadata import PackageNotFoundError, version
 
+import numpy as np
 from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse
 from pydantic import ValidationError
@@ -55,16 +59,36 @@ async def server_metadata():
 # unversioned path's document has no `model_version` query parameter it would ignore.
 
 
+def interval_outputs(served: ModelRuntime) -> dict[str, tuple[float, int]]:
+    """The interval outputs the model offers: name -> (coverage, -1 lower / +1 upper)."""
+    intervals = served.model.manifest.intervals
+    return {f"{side}_deg_{c}": (float(c), sign) for c in (intervals.half_width_deg if intervals else {})
+            for side, sign in (("lower", -1), ("upper", 1))}  # fmt: skip
+
+
 def metadata(rt: Runtime, name: str, model_version: str | None) -> V2ModelMetadata | JSONResponse:
     try:
-        m = pick(rt, name, model_version).model
+        served = pick(rt, name, model_version)
     except ProtocolError as error:
         return render(rt, None, error)
+    m = served.model
     return V2ModelMetadata(
         name=m.name, versions=[str(s.model.version) for s in rt.models if s.model.name == m.name], platform="onnxruntime_onnx",
         inputs=[V2TensorMeta(name=m.input_name, datatype="FP32", shape=[-1, m.seq_len, m.n_channels])],
-        outputs=[V2TensorMeta(name=m.output_name, datatype="FP32", shape=[-1, m.pred_len])],
+        outputs=[V2TensorMeta(name=n, datatype="FP32", shape=[-1, m.pred_len]) for n in [m.output_name, *interval_outputs(served)]],
     )  # fmt: skip
+
+
+def requested_outputs(served: ModelRuntime, req: V2InferRequest) -> list[tuple[str, float | None, int]]:
+    """(name, coverage, side) of each output the request names, in its order; the forecast alone when it
+    names none. An output the model does not offer is refused, naming those it does."""
+    offered = {served.model.output_name: (None, 0), **interval_outputs(served)}
+    names = [o.get("name") for o in req.outputs] if req.outputs else [served.model.output_name]
+    unknown = [n for n in names if n not in offered]
+    if unknown:
+        raise ProtocolError("unsupported_interval" if any(str(n).startswith(("lower_deg_", "upper_deg_")) for n in unknown) else "invalid_message",
+                            f"outputs {unknown}: {served.model.name} offers {', '.join(offered)}")  # fmt: skip
+    return [(n, *offered[n]) for n in names]
 
 
 @router.get("/v2/models/{name}", response_model=V2ModelMetadata, responses=NOT_SERVED)
@@ -109,13 +133,17 @@ async def inference(request: Request, name: str, model_version: str | None):
             first = error.errors()[0]
             raise ProtocolError("invalid_message", f"{'.'.join(map(str, first['loc']))}: {first['msg']}") from None
         windows = windows_from_v2(req.inputs[0], served.model, rt.settings.predict_max_batch)
+        wanted = requested_outputs(served, req)
+        columns = np.arange(served.model.pred_len)
+        half = {c: served.interval_half_widths([c], columns)[0] for _, c, _ in wanted if c is not None}
     except ProtocolError as error:
         return render(rt, served, error)
     item = await served.infer(windows)
     m = served.model
+    tensors = [item.outputs if c is None else item.outputs + side * half[c] for _, c, side in wanted]
     return V2InferResponse(
         model_name=m.name, model_version=str(m.version), id=req.id,
-        outputs=[V2Tensor(name=m.output_name, shape=[len(item.outputs), m.pred_len], datatype="FP32", data=item.outputs.reshape(-1).tolist())],
+        outputs=[V2Tensor(name=n, shape=[len(t), m.pred_len], datatype="FP32", data=t.reshape(-1).tolist()) for (n, _, _), t in zip(wanted, tensors)],
     ).model_dump(exclude_none=True)  # fmt: skip
 
 

@@ -166,3 +166,24 @@ def test_predict_returns_the_calibrated_intervals_when_asked_in_json_and_octet_s
     refused = httpx.post(f"{server.url}/predict", json={"windows": windows.tolist(), "intervals": [0.5]})
     assert refused.status_code == 422 and refused.json()["detail"][0]["type"] == "unsupported_interval"
     assert httpx.post(f"{server.url}/predict", json={"windows": windows.tolist()}).json()["intervals"] is None  # as trajectory
+
+
+def test_kserve_v2_returns_the_interval_outputs_a_request_names(server):
+    manifest = ModelRepository(MODELS).manifest("focalgatednet")
+    windows = np.stack([walking_frames(13, 400)[i : i + manifest.seq_len] for i in (0, 150)]).astype(np.float32)
+    meta = httpx.get(f"{server.url}/v2/models/focalgatednet").json()
+    assert [o["name"] for o in meta["outputs"]] == ["knee_angle_deg", "lower_deg_0.8", "upper_deg_0.8", "lower_deg_0.9",
+                                                    "upper_deg_0.9", "lower_deg_0.95", "upper_deg_0.95"]  # fmt: skip
+    request = {"inputs": [{"name": "window", "shape": [2, manifest.seq_len, 40], "datatype": "FP32", "data": windows.reshape(-1).tolist()}],
+               "outputs": [{"name": "upper_deg_0.9"}, {"name": "knee_angle_deg"}, {"name": "lower_deg_0.9"}]}  # fmt: skip
+    answer = httpx.post(f"{server.url}/v2/models/focalgatednet/infer", json=request)
+    assert answer.status_code == 200, answer.text
+    upper, forecast, lower = (np.reshape(o["data"], o["shape"]) for o in answer.json()["outputs"])
+    assert [o["name"] for o in answer.json()["outputs"]] == ["upper_deg_0.9", "knee_angle_deg", "lower_deg_0.9"]
+    half = np.asarray(manifest.intervals.half_width_deg["0.9"])
+    np.testing.assert_allclose(upper - forecast, np.broadcast_to(half, (2, 100)), atol=1e-4)
+    np.testing.assert_allclose(forecast - lower, np.broadcast_to(half, (2, 100)), atol=1e-4)
+    plain = httpx.post(f"{server.url}/v2/models/focalgatednet/infer", json=dict(request, outputs=None)).json()
+    assert [o["name"] for o in plain["outputs"]] == ["knee_angle_deg"]  # no outputs named: the forecast alone, as before
+    refused = httpx.post(f"{server.url}/v2/models/focalgatednet/infer", json=dict(request, outputs=[{"name": "lower_deg_0.5"}]))
+    assert refused.status_code == 400 and "offers knee_angle_deg, lower_deg_0.8" in refused.json()["error"]
