@@ -137,9 +137,12 @@ def summary(rows: dict, sample_rate_hz: float) -> dict:
 
 
 def synthetic_trials(minutes_per_mode: float, seed: int) -> list[Trial]:
+    """A synthetic person of another seed: the generator names people by index, so the name says the seed."""
+    from dataclasses import replace
+
     from kneecast.gait.synth import generate_trials
 
-    return generate_trials(subjects=1, minutes=minutes_per_mode, seed=seed)
+    return [replace(t, subject=f"{t.subject} of seed {seed}") for t in generate_trials(subjects=1, minutes=minutes_per_mode, seed=seed)]
 
 
 def biomechzoo_trials(data: Path, manifest: dict) -> list[Trial]:
