@@ -8,7 +8,8 @@ A block in accuracy.md is the lines between `<!-- tables.py BLOCK -->` and `<!--
 is `design`, a results folder's name (its MAE table), `floors FOLDER ARCH` (the per-seed floor check),
 `ablation SET` (the served variant with and without the sensors), `card PATH` (a bundled model's card),
 `manifest FOLDER` (a bundled model's manifest metrics), `defaults PATH` (a `kneecast train` run with
-no tuning flag), `experiment PATH` (a `kneecast experiment` run's results.json) or `readme` (the README's rows).
+no tuning flag), `experiment PATH` (a `kneecast experiment` run's results.json), `shift PATH` (the
+intervals under shift, training/interval_shift.py) or `readme` (the README's rows).
 
 The rule, fixed before the design runs: on each set, a candidate's score is its MAE at each horizon
 divided by the better floor's there, averaged over the seven horizons; the served variant has the lowest
@@ -223,6 +224,22 @@ MODELS_DOC = REPO / "docs" / "models.md"
 RUN_ALL = Path(__file__).with_name("run_all.sh")
 
 
+def shift_table(path: str) -> str:
+    """Per scenario and interval rule: coverage of the whole stream, the worst 60 s stretch and the
+    width, at each horizon the measurement reports."""
+    report = json.loads((REPO / path).read_text())
+    horizons = list(report["scenarios"][0]["rules"]["static"]["coverage"])
+    lines = [f"| stream | rule | {' | '.join(f'{h} ms' for h in horizons)} |", "|---|---|" + "---:|" * len(horizons)]
+    for scenario in report["scenarios"]:
+        stream = f"{scenario['scenario']}, {scenario['seconds']:g} s"
+        for rule, s in scenario["rules"].items():
+            worst = s["stretches"]["worst"] if s["stretches"] else None
+            cells = [f"{s['coverage'][h]:.1%}" + (f" ({worst[h]:.1%})" if worst else "") + f", {s['width_deg'][h]:.2f}"
+                     for h in horizons]  # fmt: skip
+            lines.append(f"| {stream} | {rule} | {' | '.join(cells)} |")
+    return "\n".join(lines)
+
+
 def served() -> str:
     """The variant run_all.sh's final targets train (its SERVED line)."""
     return re.search(r"^SERVED=(\S+)$", RUN_ALL.read_text(), re.MULTILINE).group(1)
@@ -245,6 +262,8 @@ def render(block: str) -> str:
         return defaults_table(*rest)
     if kind == "experiment":
         return experiment_table(*rest)
+    if kind == "shift":
+        return shift_table(*rest)
     if kind == "readme":
         return readme_table(served())
     return mae_table(kind)
