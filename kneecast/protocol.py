@@ -246,15 +246,17 @@ class Gap(BaseModel):
 
 
 class ChannelNotice(BaseModel):
-    """v1.2, to sessions started with `notices: true`: an input channel read one value for FLAT_S
-    (service.degradation: a loose electrode, a stalled sensor) and the forecast is no longer what the
-    model's card promises; then, once it varies again, its recovery. Forecasts go on either way."""
+    """v1.2, to sessions started with `notices: true`: the forecast is no longer what the model's card
+    promises (service.degradation), and later that it is again. `reason` "flat": `channel` read one
+    value for FLAT_S (a loose electrode, a stalled sensor); "error": the session's scored forecasts of
+    the last second were over twice the validation people's 90 % error (`channel` is the forecast
+    target). Forecasts go on either way."""
 
     type: Literal["notice"] = "notice"
     code: Literal["forecast_degraded", "forecast_recovered"]
     seq: int  # the last frame of the message that showed it
     channel: str
-    reason: Literal["flat"]
+    reason: Literal["flat", "error"]
 
 
 class Latency(BaseModel):

@@ -58,8 +58,8 @@ class Metrics:
             "kneecast_interval_misses", "Streaming: of those, the truth outside the interval", accuracy + ["coverage"], registry=registry
         )
         self.degraded = Counter(
-            "kneecast_forecast_degraded", "Streaming (sessions with notices): input channels that went flat mid-session", MODEL,
-            registry=registry,
+            "kneecast_forecast_degraded", "Streaming (sessions with notices): degraded-forecast episodes, by reason (flat, error)",
+            MODEL + ["reason"], registry=registry,
         )  # fmt: skip
         self.observer_dropped = Counter(
             "kneecast_observer_messages_dropped", "Messages an observer socket lost because it read slower than its session", MODEL,
@@ -98,7 +98,7 @@ class ModelMetrics:
                            metrics.batch_size, metrics.frames, metrics.stale, metrics.sessions)
         )  # fmt: skip
         self.observer_dropped = metrics.observer_dropped.labels(*self.labels)
-        self.degraded = metrics.degraded.labels(*self.labels)
+        self.degraded = {reason: metrics.degraded.labels(*self.labels, reason) for reason in ("flat", "error")}
         self.stream_predictions = metrics.predictions.labels(*self.labels, "stream")
         self.predict_predictions = metrics.predictions.labels(*self.labels, "predict")
 

@@ -23,7 +23,7 @@ from kneecast.protocol import (
 from .alignment import SubStreams, require_v1
 from .auth import UNAUTHORIZED, websocket_subprotocol, websocket_token_ok
 from .engine import WindowContext, WorkItem
-from .degradation import FLAT_S, FlatChannels
+from .degradation import ERROR_S, FLAT_S, FlatChannels, RunningError
 from .frames import FrameBuffer
 from .live_accuracy import LiveAccuracy
 from .observers import Mirrored, Observer
@@ -65,6 +65,7 @@ class Session:
         self.frames_received = 0
         self.live: LiveAccuracy | None = None  # the forecasts waiting for their truth, the session's intervals
         self.flat: FlatChannels | None = None  # with `notices`: which input channels read a flat line
+        self.running_error: RunningError | None = None  # with `notices` and a calibrated model: error far above validation
         self.observers: set[Observer] = set()  # read-only mirrors (service.sessions_api)
         self.deliveries: set[asyncio.Task] = set()
         self.send_lock = asyncio.Lock()
@@ -180,6 +181,9 @@ class Session:
             self.live = LiveAccuracy(list(self.horizon_index + 1), start.intervals or [], half_widths, settings.max_frames_per_message)
             self.knee_column = self.channels.index(model.manifest.target.channel)
             self.accuracy = served.metrics.accuracy(self.horizons_ms, start.intervals or [])
+            if start.notices and model.manifest.intervals and "0.9" in model.manifest.intervals.half_width_deg:
+                window = max(1, round(ERROR_S * model.sample_rate_hz / start.stride))
+                self.running_error = RunningError(served.interval_half_widths([0.9], self.horizon_index)[0], window)
         self.buffer = FrameBuffer(
             model.seq_len, model.n_channels, start.stride, settings.max_frames_per_message, settings.max_gap_frames, order,
             served.new_transform(),
@@ -199,10 +203,18 @@ class Session:
     async def on_frames(self, seq: int, frames, received: float) -> None:
         """The session's one frame path: validated frames -> buffer -> completed window -> slot."""
         check_finite(frames, self.channels, seq)
+        last = seq + len(frames) - 1
         if self.live is not None:
-            self.score(self.live.frames(seq, frames[:, self.knee_column]))
+            scored = self.live.frames(seq, frames[:, self.knee_column])
+            self.score(scored)
+            if scored is not None and self.running_error is not None:
+                code = self.running_error.scored(scored.abs_error_deg)
+                if code is not None:
+                    await self.notify(last, code, [self.knee_column], "error")
         if self.flat is not None:
-            await self.notify(seq + len(frames) - 1, *self.flat.frames(frames))
+            went_flat, recovered = self.flat.frames(frames)
+            await self.notify(last, "forecast_degraded", went_flat, "flat")
+            await self.notify(last, "forecast_recovered", recovered, "flat")
         self.served.metrics.frames.inc(len(frames))
         self.frames_received += len(frames)
         self.mirror((seq, frames))  # not copied: nothing writes into a decoded message's frames
@@ -247,11 +259,12 @@ class Session:
         finally:
             self.slot.release(item)
 
-    async def notify(self, seq: int, went_flat: list[int], recovered: list[int]) -> None:
-        self.served.metrics.degraded.inc(len(went_flat))
-        for code, channels in (("forecast_degraded", went_flat), ("forecast_recovered", recovered)):
-            for c in channels:
-                await self.send(ChannelNotice(code=code, seq=seq, channel=self.channels[c], reason="flat").model_dump_json())
+    async def notify(self, seq: int, code: str, channels: list[int], reason: str) -> None:
+        """One notice per channel (indices into the session's channels); a degraded one is counted."""
+        if code == "forecast_degraded":
+            self.served.metrics.degraded[reason].inc(len(channels))
+        for c in channels:
+            await self.send(ChannelNotice(code=code, seq=seq, channel=self.channels[c], reason=reason).model_dump_json())
 
     def score(self, scored) -> None:
         """The forecasts whose truth just arrived, into the session's series (kneecast_forecast_abs_error_deg, ...)."""

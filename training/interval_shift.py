@@ -17,8 +17,10 @@ coverage of the whole stream and of every 60 s stretch (sliding by 1 s; the wors
 target +/- 3 points), and the mean width.
 
 Scenarios: `synthetic` (the bundled synthetic model; a synthetic person of another seed walking every
-mode in turn: a new person and mode changes) and `biomechzoo` (the real-data model's three test people,
-trials one after another as one session with a gap between them; 25 s in all, so no 60 s stretch).
+mode in turn: a new person and mode changes), `biomechzoo` (the real-data model's three test people,
+trials one after another as one session with a gap between them; 25 s in all, so no 60 s stretch) and
+`biomechzoo-validation` (its validation people, the same way). Each scenario also reports the
+session's running error (service/degradation.py): its highest ratio and the `error` notices raised.
 Usage: python -m kneecast.training.interval_shift --out docs/results/accuracy/interval-shift.json
 """
 
@@ -35,6 +37,7 @@ import numpy as np
 
 from kneecast import provenance
 from kneecast.gait.recording import Trial
+from kneecast.service.degradation import ERROR_S, RunningError
 from kneecast.service.live_accuracy import LiveAccuracy
 
 HORIZONS_MS = (1, 20, 40, 60, 80, 100)
@@ -85,8 +88,11 @@ def forecasts(onnx_path: Path, data: np.ndarray, seq_len: int) -> tuple[np.ndarr
 
 def replay(trials: list[tuple[np.ndarray, np.ndarray, np.ndarray]], knee: int, steps: list[int], half: np.ndarray) -> dict:
     """Stream (frames, window ends, forecasts) trial after trial as one session (a 1 s gap between
-    trials); per rule: for each scored forecast its seq, misses [h] and half widths sent [h]."""
+    trials); per rule: for each scored forecast its seq, misses [h] and half widths sent [h]; and the
+    session's running error (service/degradation.py): its highest ratio, the `error` notices it raised."""
     tracker = LiveAccuracy(steps, [COVERAGE], half[None, :], CHUNK)
+    running = RunningError(half, round(ERROR_S * 1000 / STRIDE))
+    ratios, episodes = [], 0
     aci = AdaptiveConformal(half, COVERAGE)
     sent = {}  # seq -> the half widths [h] ACI and the tracker sent it with
     rows = {rule: {"seq": [], "missed": [], "half": []} for rule in ("static", "tracker", "aci")}
@@ -96,6 +102,9 @@ def replay(trials: list[tuple[np.ndarray, np.ndarray, np.ndarray]], knee: int, s
         for first in range(0, len(data), CHUNK):
             block = data[first : first + CHUNK]
             scored = tracker.frames(offset + first, block[:, knee])
+            if scored is not None:
+                episodes += running.scored(scored.abs_error_deg) == "forecast_degraded"
+                ratios.append(running.ratio or 0.0)
             for seq, error in zip(scored.seq, scored.abs_error_deg) if scored else ():
                 aci_half, tracker_half = sent.pop(seq)
                 for rule, h in (("static", half), ("tracker", tracker_half), ("aci", aci_half)):
@@ -108,7 +117,8 @@ def replay(trials: list[tuple[np.ndarray, np.ndarray, np.ndarray]], knee: int, s
                     tracker.forecast(offset + end, pending[end])
                     sent[offset + end] = (aci.half, tracker.half[0].copy())
         offset += len(data) + 1000
-    return {rule: {key: np.array(v) for key, v in r.items()} for rule, r in rows.items()}
+    out = {rule: {key: np.array(v) for key, v in r.items()} for rule, r in rows.items()}
+    return out, {"max_ratio": round(max(ratios), 3), "degraded_notices": int(episodes)}
 
 
 def summary(rows: dict, sample_rate_hz: float) -> dict:
@@ -145,15 +155,14 @@ def synthetic_trials(minutes_per_mode: float, seed: int) -> list[Trial]:
     return [replace(t, subject=f"{t.subject} of seed {seed}") for t in generate_trials(subjects=1, minutes=minutes_per_mode, seed=seed)]
 
 
-def biomechzoo_trials(data: Path, manifest: dict) -> list[Trial]:
+def biomechzoo_trials(data: Path, manifest: dict, people: list[str]) -> list[Trial]:
     from kneecast.training.config import DataConfig
     from kneecast.training.data import load_trials
 
     with warnings.catch_warnings():  # the files the format skips (static trials, loose electrodes), listed at export
         warnings.simplefilter("ignore", UserWarning)
         trials = load_trials(DataConfig(data=(str(data),), format="biomechzoo", schema=manifest["channel_schema"], emg_envelope=True))
-    held_out = set(manifest["training_data"]["held_out"])
-    return [t for t in trials if t.subject in held_out]
+    return [t for t in trials if t.subject in people]
 
 
 def scenario(name: str, model_dir: Path, trials: list[Trial], what: str) -> dict:
@@ -164,13 +173,13 @@ def scenario(name: str, model_dir: Path, trials: list[Trial], what: str) -> dict
     knee = names.index(manifest["target"]["channel"])
     onnx_path = model_dir / manifest["files"]["fp32"]["path"]
     streamed = [(t.data, *forecasts(onnx_path, t.data, manifest["seq_len"])) for t in trials if len(t.data) >= manifest["seq_len"]]
-    rows = replay(streamed, knee, steps, half)
+    rows, running_error = replay(streamed, knee, steps, half)
     rate = float(manifest["sample_rate_hz"])
     return {"scenario": name, "what": what, "model": f"{manifest['name']}/{manifest['version']}",
             "people": sorted({t.subject for t in trials}), "trials": len(streamed),
             "seconds": round(sum(len(d) for d, _, _ in streamed) / rate, 1),
             "calibrated_on": manifest["intervals"]["calibrated_on"], "coverage_target": COVERAGE,
-            "rules": {rule: summary(r, rate) for rule, r in rows.items()}}
+            "rules": {rule: summary(r, rate) for rule, r in rows.items()}, "running_error": running_error}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -187,8 +196,11 @@ def main(argv: list[str] | None = None) -> int:
                         f"a synthetic person of seed {args.synthetic_seed} (the model's people: seed 0), every mode in turn")]
     if args.biomechzoo:
         zoo = models / "focalgatednet-biomechzoo" / "2"
-        results.append(scenario("biomechzoo", zoo, biomechzoo_trials(Path(args.biomechzoo), json.loads((zoo / "manifest.json").read_text())),
-                                "the real-data model's test people, each trial in turn"))
+        manifest = json.loads((zoo / "manifest.json").read_text())
+        for name, people, what in (("biomechzoo", manifest["training_data"]["held_out"], "the real-data model's test people"),
+                                   ("biomechzoo-validation", manifest["training_data"]["validation_people"],
+                                    "its validation people (they calibrated the intervals and set the error notice's threshold)")):
+            results.append(scenario(name, zoo, biomechzoo_trials(Path(args.biomechzoo), manifest, people), what + ", each trial in turn"))
     report = {"question": __doc__.splitlines()[0], "stride": STRIDE, "aci": {"gamma": ACI_GAMMA, "window": ACI_WINDOW},
               "scenarios": results, "provenance": provenance.provenance()}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)

@@ -14,6 +14,7 @@ import pytest
 import websockets
 
 from kneecast.clients import Prediction, StreamClient
+from kneecast.gait.synth import generate_trials
 from kneecast.service.background import BackgroundServer
 from kneecast.service.repository import ModelRepository
 from kneecast.service.settings import Settings
@@ -143,8 +144,25 @@ def test_an_electrode_gone_flat_is_noticed_within_a_second_and_its_recovery_too(
     assert recovered == {"type": "notice", "code": "forecast_recovered", "seq": 1809, "channel": "gastrocmed", "reason": "flat"}
 
 
+def seven_seconds(seed: int) -> np.ndarray:
+    """One synthetic person standing 2 s, then walking: long enough for a second of scored forecasts.
+    Whole 10-frame messages only: each completes a window, so each gets an answer in lockstep."""
+    return generate_trials(subjects=1, minutes=0.1, seed=seed, modes=("levelground",))[0].data[:6990]
+
+
+def test_a_rattling_knee_goniometer_is_noticed_by_the_running_error_and_its_recovery_too(server):
+    frames = seven_seconds(10)
+    knee = ModelRepository(MODELS).manifest("focalgatednet").channel_names.index("knee_sagittal")
+    frames[3000:4000, knee] += np.random.default_rng(0).normal(0.0, 3.0, 1000).astype(np.float32)  # 1 s of a loose goniometer
+    notices = asyncio.run(stream_with_notices(server.ws_url, frames))
+    assert [(n["code"], n["channel"], n["reason"]) for n in notices] == [
+        ("forecast_degraded", "knee_sagittal", "error"), ("forecast_recovered", "knee_sagittal", "error")]
+    degraded, recovered = (n["seq"] for n in notices)
+    assert 3000 < degraded < 4000 and 4000 < recovered < 6000  # told within the noisy second; back once a clean second is scored
+
+
 def test_a_clean_stream_raises_no_notice(server):
-    assert asyncio.run(stream_with_notices(server.ws_url, walking_frames(11, 2400))) == []
+    assert asyncio.run(stream_with_notices(server.ws_url, seven_seconds(11))) == []
 
 
 def test_predict_returns_the_calibrated_intervals_when_asked_in_json_and_octet_stream(server):

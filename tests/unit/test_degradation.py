@@ -1,11 +1,12 @@
 """service/degradation.py: a channel that repeats one value for the stated number of frames is flagged
-once, recovers once when it varies, and the held 100 Hz knee never trips it."""
+once, recovers once when it varies, and the held 100 Hz knee never trips it; a session's running error
+is flagged once above twice the validation 90 % error, and recovers once below it."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from kneecast.service.degradation import FlatChannels
+from kneecast.service.degradation import ERROR_RATIO, RECOVER_RATIO, FlatChannels, RunningError
 
 
 def feed(detector: FlatChannels, data: np.ndarray, chunk: int = 10) -> list[tuple[int, str, int]]:
@@ -34,3 +35,15 @@ def test_a_flat_run_across_messages_of_any_size_counts_whole():
 def test_the_knee_held_at_100_hz_on_a_1_khz_clock_is_not_flat():
     knee = np.repeat(np.sin(np.arange(300) / 10.0), 10)[:, None]  # each value held for 10 frames
     assert feed(FlatChannels(1, flat_frames=500), knee) == []
+
+
+def test_the_running_error_is_flagged_above_twice_the_validation_error_and_recovers_below_it():
+    reference = np.array([1.0, 3.0])  # the 90 % half widths at two horizons: errors summing to 4 deg are a ratio of 1
+    running = RunningError(reference, window=4)
+    assert running.scored(np.full((3, 2), 20.0)) is None and running.ratio is None  # ratios 10, 10, 10: under a window
+    assert running.scored(np.array([[0.0, 0.0]])) == "forecast_degraded"  # (10 + 10 + 10 + 0) / 4 = 7.5 > 2
+    assert running.scored(np.array([[2.0, 2.0]] * 2)) is None  # (1 + 1 + 10 + 0) / 4 = 3: still flagged, told once
+    assert running.scored(np.array([[1.0, 2.0]])) == "forecast_recovered"  # (1 + 1 + 0.75 + 0) / 4 = 0.6875 < 1
+    assert running.scored(np.array([[4.0, 4.0]])) is None  # (1 + 1 + 0.75 + 2) / 4 = 1.19: between the two, no notice
+    assert running.scored(np.array([[16.0, 16.0]])) == "forecast_degraded"  # (8 + 1 + 0.75 + 2) / 4 = 2.94: a new episode
+    assert running.ratio == 2.9375 and (ERROR_RATIO, RECOVER_RATIO) == (2.0, 1.0)
