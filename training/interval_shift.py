@@ -20,7 +20,8 @@ Scenarios: `synthetic` (the bundled synthetic model; a synthetic person of anoth
 mode in turn: a new person and mode changes), `biomechzoo` (the real-data model's three test people,
 trials one after another as one session with a gap between them; 25 s in all, so no 60 s stretch) and
 `biomechzoo-validation` (its validation people, the same way). Each scenario also reports the
-session's running error (service/degradation.py): its highest ratio and the `error` notices raised.
+session's degraded-forecast checks (service/degradation.py): the running error's highest ratio and
+the notices a session with `notices` would have been sent, `error` and `flat`.
 Usage: python -m kneecast.training.interval_shift --out docs/results/accuracy/interval-shift.json
 """
 
@@ -37,7 +38,7 @@ import numpy as np
 
 from kneecast import provenance
 from kneecast.gait.recording import Trial
-from kneecast.service.degradation import ERROR_S, RunningError
+from kneecast.service.degradation import ERROR_S, FLAT_S, FlatChannels, RunningError
 from kneecast.service.live_accuracy import LiveAccuracy
 
 HORIZONS_MS = (1, 20, 40, 60, 80, 100)
@@ -89,10 +90,11 @@ def forecasts(onnx_path: Path, data: np.ndarray, seq_len: int) -> tuple[np.ndarr
 def replay(trials: list[tuple[np.ndarray, np.ndarray, np.ndarray]], knee: int, steps: list[int], half: np.ndarray) -> dict:
     """Stream (frames, window ends, forecasts) trial after trial as one session (a 1 s gap between
     trials); per rule: for each scored forecast its seq, misses [h] and half widths sent [h]; and the
-    session's running error (service/degradation.py): its highest ratio, the `error` notices it raised."""
+    session's degraded-forecast checks: the running error's highest ratio and the notices raised."""
     tracker = LiveAccuracy(steps, [COVERAGE], half[None, :], CHUNK)
     running = RunningError(half, round(ERROR_S * 1000 / STRIDE))
-    ratios, episodes = [], 0
+    flat = FlatChannels(trials[0][0].shape[1], round(FLAT_S * 1000))
+    ratios, episodes, flat_episodes = [], 0, 0
     aci = AdaptiveConformal(half, COVERAGE)
     sent = {}  # seq -> the half widths [h] ACI and the tracker sent it with
     rows = {rule: {"seq": [], "missed": [], "half": []} for rule in ("static", "tracker", "aci")}
@@ -101,6 +103,7 @@ def replay(trials: list[tuple[np.ndarray, np.ndarray, np.ndarray]], knee: int, s
         pending = dict(zip(ends.tolist(), forecast[:, k]))
         for first in range(0, len(data), CHUNK):
             block = data[first : first + CHUNK]
+            flat_episodes += len(flat.frames(block)[0])
             scored = tracker.frames(offset + first, block[:, knee])
             if scored is not None:
                 episodes += running.scored(scored.abs_error_deg) == "forecast_degraded"
@@ -118,7 +121,7 @@ def replay(trials: list[tuple[np.ndarray, np.ndarray, np.ndarray]], knee: int, s
                     sent[offset + end] = (aci.half, tracker.half[0].copy())
         offset += len(data) + 1000
     out = {rule: {key: np.array(v) for key, v in r.items()} for rule, r in rows.items()}
-    return out, {"max_ratio": round(max(ratios), 3), "degraded_notices": int(episodes)}
+    return out, {"max_ratio": round(max(ratios), 3), "degraded_notices": int(episodes), "flat_notices": flat_episodes}
 
 
 def summary(rows: dict, sample_rate_hz: float) -> dict:

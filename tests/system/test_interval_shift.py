@@ -23,5 +23,6 @@ def test_online_intervals_track_a_new_person_closer_than_the_static_ones(tmp_pat
         static, tracker = rules["static"]["coverage"][horizon], rules["tracker"]["coverage"][horizon]
         assert abs(tracker - 0.9) < abs(static - 0.9) and abs(tracker - 0.9) <= 0.02
     stretches = rules["tracker"]["stretches"]  # the stream is over 60 s: every 60 s stretch, sliding by 1 s
-    assert synthetic["running_error"]["degraded_notices"] == 0 < synthetic["running_error"]["max_ratio"]  # a clean stream
+    checks = synthetic["running_error"]
+    assert checks["degraded_notices"] == checks["flat_notices"] == 0 < checks["max_ratio"]  # a clean stream: no notice
     assert stretches["count"] >= 10 and all(abs(c - 0.9) <= 0.03 for c in stretches["worst"].values())
