@@ -9,7 +9,7 @@ is `design`, a results folder's name (its MAE table), `floors FOLDER ARCH` (the 
 `ablation SET` (the served variant with and without the sensors), `card PATH` (a bundled model's card),
 `manifest FOLDER` (a bundled model's manifest metrics), `defaults PATH` (a `kneecast train` run with
 no tuning flag), `experiment PATH` (a `kneecast experiment` run's results.json), `shift PATH` (the
-intervals under shift, training/interval_shift.py) or `readme` (the README's rows).
+intervals under shift, training/interval_shift.py), `running-error PATH` (its degraded-forecast check) or `readme` (the README's rows).
 
 The rule, fixed before the design runs: on each set, a candidate's score is its MAE at each horizon
 divided by the better floor's there, averaged over the seven horizons; the served variant has the lowest
@@ -240,6 +240,16 @@ def shift_table(path: str) -> str:
     return "\n".join(lines)
 
 
+def running_error_table(path: str) -> str:
+    """Per stream of the under-shift measurement: the running error's highest ratio and its notices."""
+    report = json.loads((REPO / path).read_text())
+    lines = ["| stream | people | highest running-error ratio | `error` notices | `flat` notices |", "|---|---|---:|---:|---:|"]
+    for scenario in report["scenarios"]:
+        r = scenario["running_error"]
+        lines.append(f"| {scenario['scenario']}, {scenario['seconds']:g} s | {', '.join(scenario['people'])} | {r['max_ratio']:.2f} | {r['degraded_notices']} | {r['flat_notices']} |")
+    return "\n".join(lines)
+
+
 def served() -> str:
     """The variant run_all.sh's final targets train (its SERVED line)."""
     return re.search(r"^SERVED=(\S+)$", RUN_ALL.read_text(), re.MULTILINE).group(1)
@@ -262,6 +272,8 @@ def render(block: str) -> str:
         return defaults_table(*rest)
     if kind == "experiment":
         return experiment_table(*rest)
+    if kind == "running-error":
+        return running_error_table(*rest)
     if kind == "shift":
         return shift_table(*rest)
     if kind == "readme":
