@@ -13,7 +13,7 @@ import numpy as np
 from pydantic import ValidationError
 
 from kneecast.clients.stream import KneecastError, bad_server_message
-from kneecast.protocol import ModelList, PredictResponse
+from kneecast.protocol import ModelList, PredictResponse, SessionAccuracy, SessionList
 
 
 @dataclass(frozen=True)
@@ -91,6 +91,23 @@ def models(url: str, *, token: str | None = None, timeout: float = 10.0) -> list
     if response.status_code >= 400:
         raise error_from_response(response)
     return [served.model_dump() for served in parse_body(ModelList, response).models]
+
+
+async def session_accuracy(url: str, session: str, *, token: str | None = None, timeout: float = 10.0) -> SessionAccuracy | None:
+    """`GET /v1/sessions`'s running accuracy of one open session (None: live scoring is off); a session
+    the server no longer lists is `unknown_session`."""
+    headers = {"Authorization": f"Bearer {token}"} if token else {}
+    try:
+        async with httpx.AsyncClient(timeout=timeout) as client:
+            response = await client.get(f"{http_base(url)}/v1/sessions", headers=headers)
+    except httpx.HTTPError as error:
+        raise KneecastError("connection_failed", f"GET {http_base(url)}/v1/sessions: {error}") from error
+    if response.status_code >= 400:
+        raise error_from_response(response)
+    found = [s for s in parse_body(SessionList, response).sessions if s.id == session]
+    if not found:
+        raise KneecastError("unknown_session", f"session {session} is not open on {http_base(url)}")
+    return found[0].accuracy
 
 
 def parse_body(model, response: httpx.Response):

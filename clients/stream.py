@@ -178,7 +178,8 @@ class StreamClient:
         """Open the session; returns the server's `ready`. Unset options take the server's defaults.
         `intervals` (e.g. [0.9]): each prediction then carries `intervals[i].lower_deg` / `upper_deg`
         per horizon at coverage `intervals[i]`; `notices`: `recv()` also returns a `notice` when a
-        channel goes flat (`code == "forecast_degraded"`) and when it recovers (PROTOCOL.md 8)."""
+        channel goes flat or the session's error runs far above the model's validation error
+        (`code == "forecast_degraded"`, `reason` "flat" or "error") and when it recovers (PROTOCOL.md 8)."""
         if encoding not in ("json", "binary"):
             raise ValueError(f"encoding must be 'json' or 'binary', got {encoding!r}")
         request: dict[str, Any] = {"type": "start", "encoding": encoding}
@@ -198,6 +199,16 @@ class StreamClient:
         self.encoding = encoding
         self.ready = message
         return self.ready
+
+    async def accuracy(self) -> protocol.SessionAccuracy | None:
+        """The session's running accuracy as the server scores it: forecasts scored, MAE per horizon
+        and, per interval coverage asked for, the observed coverage and current half widths
+        (`GET /v1/sessions`; None when the server's live scoring is off)."""
+        from kneecast.clients.http import session_accuracy
+
+        if self.ready is None:
+            raise KneecastError("not_started", "start the session before asking for its accuracy")
+        return await session_accuracy(self.url, self.ready.session, token=self.token, timeout=self.open_timeout)
 
     async def send_frames(self, frames: np.ndarray, seq: int | None = None) -> int:
         """Send frames [n, C] (or one frame [C]) in the session's encoding; returns their first seq."""

@@ -299,6 +299,24 @@ ServerMessage = TypeAdapter(Annotated[Union[Ready, Warming, Gap, ChannelNotice, 
 # --- observing a session (/v1/sessions, /v1/sessions/{id}/observe) ------------------------------
 
 
+class IntervalAccuracy(BaseModel):
+    """v1.2: one coverage's live record in a session: the share of scored forecasts whose truth fell
+    inside the interval they were sent with, and the half width the next forecast gets, per horizon."""
+
+    coverage: float
+    observed_coverage: list[float | None]
+    half_width_deg: list[float]
+
+
+class SessionAccuracy(BaseModel):
+    """v1.2: a session's running accuracy, from its forecasts scored when their truth arrived."""
+
+    horizons_ms: list[float]
+    forecasts_scored: int
+    mae_deg: list[float | None] = Field(description="mean absolute error since the start, per horizon; null before any is scored")
+    intervals: list[IntervalAccuracy] | None = None  # the coverages the session asked for
+
+
 class SessionInfo(BaseModel):
     id: str
     model: str
@@ -306,6 +324,7 @@ class SessionInfo(BaseModel):
     age_s: float = Field(description="seconds since the session's start")
     frames_per_s: float = Field(description="frames received per second since the start (filled gap frames not counted)")
     observers: int
+    accuracy: SessionAccuracy | None = None  # v1.2: with live scoring on (the default)
 
 
 class SessionList(BaseModel):

@@ -55,6 +55,9 @@ class LiveAccuracy:
         self.knee = np.full(int(self.steps.max()) + max_frames + 1, np.nan)  # ring buffer, frame seq % len
         self.last_seq = -1  # the newest frame written
         self.pending: deque[tuple[int, np.ndarray, np.ndarray]] = deque()  # (seq, forecast [h], half widths sent [c, h])
+        self.scored = 0  # since the start: forecasts scored, their summed absolute error [h], their misses [c, h]
+        self.error_sum = np.zeros(len(self.steps))
+        self.misses = np.zeros(self.half.shape, dtype=np.int64)
 
     def bounds(self, forecast_deg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(lower, upper) [coverages, horizons] around a forecast, with the current half widths."""
@@ -94,4 +97,8 @@ class LiveAccuracy:
             misses.append(missed)
         if not errors:
             return None
-        return Scored(seqs, np.stack(errors), np.stack(misses))
+        result = Scored(seqs, np.stack(errors), np.stack(misses))
+        self.scored += len(seqs)
+        self.error_sum += result.abs_error_deg.sum(axis=0)
+        self.misses += result.missed.sum(axis=0)
+        return result

@@ -16,8 +16,8 @@ from fastapi import WebSocket
 from pydantic import ValidationError
 
 from kneecast.protocol import (
-    ChannelNotice, ClientMessage, Error, Frames, Gap, Interval, Latency, Prediction, ProtocolError, Ready, SessionInfo, Start,
-    Warming, decode_binary_frames,
+    ChannelNotice, ClientMessage, Error, Frames, Gap, Interval, IntervalAccuracy, Latency, Prediction, ProtocolError, Ready,
+    SessionAccuracy, SessionInfo, Start, Warming, decode_binary_frames,
 )  # fmt: skip
 
 from .alignment import SubStreams, require_v1
@@ -90,7 +90,22 @@ class Session:
     def info(self) -> SessionInfo:
         age = time.monotonic() - self.started_at
         return SessionInfo(id=self.id, model=self.served.model.name, version=self.served.model.version, age_s=age,
-                           frames_per_s=self.frames_received / age if age > 0 else 0.0, observers=len(self.observers))  # fmt: skip
+                           frames_per_s=self.frames_received / age if age > 0 else 0.0, observers=len(self.observers),
+                           accuracy=self.running_accuracy())  # fmt: skip
+
+    def running_accuracy(self) -> SessionAccuracy | None:
+        live = self.live
+        if live is None:
+            return None
+        n = live.scored
+
+        def per_horizon(values) -> list[float | None]:
+            return [float(v) for v in values] if n else [None] * len(self.horizons_ms)
+
+        intervals = [IntervalAccuracy(coverage=c, observed_coverage=per_horizon(1.0 - live.misses[i] / max(n, 1)),
+                                      half_width_deg=live.half[i].tolist())
+                     for i, c in enumerate(self.start.intervals)] if self.start.intervals else None  # fmt: skip
+        return SessionAccuracy(horizons_ms=self.horizons_ms, forecasts_scored=n, mae_deg=per_horizon(live.error_sum / max(n, 1)), intervals=intervals)
 
     async def report(self, error: ProtocolError) -> None:
         """Send an error message; close the socket if the code is a closing one."""

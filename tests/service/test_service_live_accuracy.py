@@ -112,6 +112,33 @@ def test_the_client_library_asks_for_intervals_and_reads_them(server):
     assert wide.lower_deg[0] < narrow.lower_deg[0] < prediction.knee_angle_deg[0] < narrow.upper_deg[0] < wide.upper_deg[0]
 
 
+def test_the_client_reads_its_sessions_running_accuracy_and_it_equals_an_offline_scoring(server):
+    knee = ModelRepository(MODELS).manifest("focalgatednet").channel_names.index("knee_sagittal")
+    frames = walking_frames(14, 1200)
+
+    async def main():
+        async with StreamClient(server.ws_url) as client:
+            await client.start(model="focalgatednet", horizons_ms=[20, 100], intervals=[0.9])
+            assert (await client.accuracy()).forecasts_scored == 0
+            predictions = []
+            for seq in range(0, len(frames), 10):
+                await client.send_frames(frames[seq : seq + 10])
+                message = await client.recv()
+                if isinstance(message, Prediction):
+                    predictions.append(message)
+            return predictions, await client.accuracy()
+
+    predictions, accuracy = asyncio.run(main())
+    scored = [p for p in predictions if p.seq + 100 < len(frames)]  # whose truth, 100 frames on, the server has
+    errors = np.array([[abs(frames[p.seq + k, knee] - p.knee_angle_deg[j]) for j, k in enumerate((20, 100))] for p in scored])
+    half = np.array([np.subtract(p.intervals[0].upper_deg, p.knee_angle_deg) for p in scored])
+    assert accuracy.horizons_ms == [20.0, 100.0] and accuracy.forecasts_scored == len(scored) > 50
+    np.testing.assert_allclose(accuracy.mae_deg, errors.mean(axis=0), atol=1e-4)
+    (interval,) = accuracy.intervals
+    assert interval.coverage == 0.9
+    np.testing.assert_allclose(interval.observed_coverage, (errors <= half + 1e-4).mean(axis=0), atol=1.5 / len(scored))
+
+
 def test_a_session_that_asks_for_no_interval_sees_no_change(server):
     ready, predictions = asyncio.run(closed_loop(server.ws_url, walking_frames(8, 400)))
     assert "intervals" not in ready and predictions and all("intervals" not in p for p in predictions)
