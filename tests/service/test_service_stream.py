@@ -312,7 +312,10 @@ def test_metrics_parse_and_hold_every_metric(server, reference, trial):
                     if k.startswith("kneecast_inference_seconds_bucket") and "+Inf" not in k)  # fmt: skip
     inside = [b for b in bounds if 0.0005 <= b <= 0.01]
     assert len(inside) >= 12 and max(np.diff(inside)) <= 0.002
-    # the shipped Grafana dashboard queries only series the server exports
+    # the shipped Grafana dashboard queries only series the server exports (the interval counters
+    # once a session has asked for intervals and had a forecast scored)
+    asyncio.run(stream_closed_loop(server.ws_url, trial[:400], reference, "json", intervals=[0.9]))
+    names = {key.split("{")[0] for key in metric_samples(server.url)}
     dashboard = json.loads((REPO / "deploy" / "grafana-dashboard.json").read_text())
     queried = {name for panel in dashboard["panels"] for target in panel["targets"]
                for name in re.findall(r"kneecast_\w+", target["expr"])}  # fmt: skip
