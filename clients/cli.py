@@ -33,6 +33,8 @@ def register(subparsers) -> None:
     p.add_argument("--encoding", choices=("binary", "json"), default="binary")
     p.add_argument("--token", help="bearer token, when the server requires one")
     p.add_argument("--seed", type=int, default=0, help="seed of the synthetic trial")
+    p.add_argument("--interval", type=float, default=0.9,
+                   help="coverage of the band drawn around each forecast, when the model calibrated it (default 0.9; 0: none)")
     p.set_defaults(handler=run)
 
 
@@ -44,7 +46,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         replay(args.recording, args.url, args.out, realtime=args.realtime, fmt=args.fmt, trial=args.trial,
                seconds=args.seconds, fill_missing=args.fill_missing, chunk=args.chunk, stride=args.stride,
-               horizons_ms=horizons, encoding=args.encoding, token=args.token, seed=args.seed)
+               horizons_ms=horizons, encoding=args.encoding, token=args.token, seed=args.seed,
+               interval=args.interval or None)
     except (KneecastError, ValueError, FileNotFoundError) as error:
         raise SystemExit(f"kneecast replay: {error}") from error
     return 0

@@ -129,12 +129,12 @@ class ReplayLog:
 
 async def stream(url: str, frames: np.ndarray, *, realtime: bool, chunk: int, stride: int,
                  horizons_ms: list[float] | None, encoding: str, token: str | None = None,
-                 status_every_s: float = 1.0, quiet: bool = False) -> tuple[ReplayLog, dict]:
+                 intervals: list[float] | None = None, status_every_s: float = 1.0, quiet: bool = False) -> tuple[ReplayLog, dict]:
     """Send `frames` [T, N] (model channel order), collect predictions; returns (log, the ready message)."""
     n_messages = len(frames) // chunk
     log = ReplayLog(send_times=np.full(n_messages, np.nan), chunk=chunk)
     async with StreamClient(url, token=token) as client:
-        ready = await client.start(stride=stride, horizons_ms=horizons_ms, encoding=encoding)
+        ready = await client.start(stride=stride, horizons_ms=horizons_ms, encoding=encoding, intervals=intervals)
         if ready.sample_rate_hz <= 0:
             raise KneecastError("bad_server_message", f"ready reports sample_rate_hz {ready.sample_rate_hz}")
         answered = asyncio.Event()
@@ -188,20 +188,23 @@ async def stream(url: str, frames: np.ndarray, *, realtime: bool, chunk: int, st
 def write_csv(path: Path, log: ReplayLog, knee: np.ndarray, sample_rate_hz: float, notes: list[str]) -> None:
     """One row per forecast: seq, its time, latencies, and per horizon the forecast and the truth."""
     horizons = log.predictions[0].horizons_ms if log.predictions else []
+    band = log.predictions[0].intervals[0].coverage if log.predictions and log.predictions[0].intervals else None
     with open(path, "w", newline="") as f:
         for note in notes:
             f.write(f"# {note}\n")
         writer = csv.writer(f)
+        bounds = [f"{side}_{band:g}_{h:g}ms_deg" for side in ("lower", "upper") for h in horizons] if band else []
         writer.writerow(["seq", "time_s", "client_latency_ms", "server_total_ms",
-                         *[f"forecast_{h:g}ms_deg" for h in horizons], *[f"true_{h:g}ms_deg" for h in horizons]])
+                         *[f"forecast_{h:g}ms_deg" for h in horizons], *[f"true_{h:g}ms_deg" for h in horizons], *bounds])
         for p, latency in zip(log.predictions, log.latencies_ms):
             truth = []
             for h in horizons:
                 index = p.seq + int(round(h * sample_rate_hz / 1000.0))
                 truth.append(f"{knee[index]:.4f}" if index < len(knee) else "")
+            limits = [f"{v:.4f}" for v in (*p.intervals[0].lower_deg, *p.intervals[0].upper_deg)] if band else []
             writer.writerow([p.seq, f"{p.seq / sample_rate_hz:.4f}", f"{latency:.3f}",
                              f"{p.latency_ms.total:.3f}",
-                             *[f"{v:.4f}" for v in p.knee_angle_deg], *truth])
+                             *[f"{v:.4f}" for v in p.knee_angle_deg], *truth, *limits])
 
 
 def errors_per_horizon(log: ReplayLog, knee: np.ndarray, sample_rate_hz: float) -> dict[float, float]:
@@ -215,6 +218,21 @@ def errors_per_horizon(log: ReplayLog, knee: np.ndarray, sample_rate_hz: float) 
         if pairs:
             a = np.asarray(pairs, dtype=np.float64)
             out[h] = float(np.abs(a[:, 0] - a[:, 1]).mean())
+    return out
+
+
+def coverage_per_horizon(log: ReplayLog, knee: np.ndarray, sample_rate_hz: float) -> dict[float, float]:
+    """The share of forecasts whose truth fell inside the interval they came with, per horizon (none
+    when the session asked for no interval)."""
+    out = {}
+    if not log.predictions or not log.predictions[0].intervals:
+        return out
+    for i, h in enumerate(log.predictions[0].horizons_ms):
+        shift = int(round(h * sample_rate_hz / 1000.0))
+        inside = [p.intervals[0].lower_deg[i] <= knee[p.seq + shift] <= p.intervals[0].upper_deg[i]
+                  for p in log.predictions if p.seq + shift < len(knee)]  # fmt: skip
+        if inside:
+            out[h] = float(np.mean(inside))
     return out
 
 
@@ -241,6 +259,10 @@ def plot(path: Path, log: ReplayLog, knee: np.ndarray, sample_rate_hz: float, ti
         chosen = sorted({0, len(horizons) // 2, len(horizons) - 1})
     seqs = np.array([p.seq for p in log.predictions])
     values = np.array([p.knee_angle_deg for p in log.predictions]) if log.predictions else np.zeros((0, 0))
+    band = log.predictions[0].intervals[0] if log.predictions and log.predictions[0].intervals else None
+    if band:
+        lower = np.array([p.intervals[0].lower_deg for p in log.predictions])
+        upper = np.array([p.intervals[0].upper_deg for p in log.predictions])
     start = busiest_span(knee, sample_rate_hz, zoom_s, first=seqs[0] / sample_rate_hz if len(seqs) else 0.0)
     fig, axes = plt.subplots(2, 1, figsize=(12, 7))
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
@@ -251,9 +273,13 @@ def plot(path: Path, log: ReplayLog, knee: np.ndarray, sample_rate_hz: float, ti
             h = horizons[i]
             when = (seqs + h * sample_rate_hz / 1000.0) / sample_rate_hz
             keep = (when >= lo) & (when <= hi)
-            axis.plot(when[keep], values[keep, i], color=colors[(n + 1) % len(colors)], linewidth=1.0,
+            color = colors[(n + 1) % len(colors)]
+            axis.plot(when[keep], values[keep, i], color=color, linewidth=1.0,
                       marker="." if hi - lo <= zoom_s else None, markersize=3,
                       label=f"forecast {h:g} ms ahead (drawn at the time it predicts)")
+            if band:
+                axis.fill_between(when[keep], lower[keep, i], upper[keep, i], color=color, alpha=0.15, linewidth=0,
+                                  label=f"its {band.coverage:.0%} interval")
         axis.set_xlim(lo, hi)
         axis.set_xlabel("time in recording, s")
         axis.set_ylabel("knee flexion, deg")
@@ -278,9 +304,11 @@ def plotting_available() -> bool:
 def replay(recording: str, url: str, out_dir: Path, *, realtime: bool = True, fmt: str | None = None,
            trial: str | None = None, seconds: float | None = None, fill_missing: str | None = None,
            chunk: int | None = None, stride: int = 10, horizons_ms: list[float] | None = None,
-           encoding: str = "binary", token: str | None = None, seed: int = 0, quiet: bool = False) -> dict:
+           encoding: str = "binary", token: str | None = None, seed: int = 0, interval: float | None = 0.9,
+           quiet: bool = False) -> dict:
     """Load, map channels, stream, write `forecasts.csv` and `forecasts.png` (when matplotlib is
-    installed); returns a summary."""
+    installed); returns a summary. `interval`: the coverage of the band drawn around each forecast,
+    when the model's manifest calibrated it (None: no band)."""
     from kneecast.clients.http import models
 
     loaded = load_recording(recording, fmt=fmt, trial=trial, seconds=seconds, seed=seed)
@@ -299,6 +327,10 @@ def replay(recording: str, url: str, out_dir: Path, *, realtime: bool = True, fm
                      f"streamed as 0.0: {', '.join(filled)}")
     if dropped:
         notes.append(f"recording channels the model does not read (not sent): {', '.join(dropped)}")
+    calibrated = (manifest.get("intervals") or {}).get("half_width_deg", {})
+    coverage = interval if interval is not None and f"{interval:g}" in calibrated else None
+    if interval is not None and coverage is None:
+        notes.append(f"no {interval:g} interval: the model calibrated {', '.join(calibrated) or 'none'}")
     can_plot = plotting_available()
     if not quiet:
         for note in notes:
@@ -307,13 +339,19 @@ def replay(recording: str, url: str, out_dir: Path, *, realtime: bool = True, fm
             print("note: matplotlib is not installed, so forecasts.csv only, no forecasts.png "
                   "(pip install 'kneecast[tools]' for the plot)", flush=True)
     log, ready = asyncio.run(stream(url, frames, realtime=realtime, chunk=chunk or stride, stride=stride,
-                                    horizons_ms=horizons_ms, encoding=encoding, token=token, quiet=quiet))
+                                    horizons_ms=horizons_ms, encoding=encoding, token=token,
+                                    intervals=[coverage] if coverage else None, quiet=quiet))
     if not log.predictions:
         raise RuntimeError(f"no forecasts came back from {url} (errors: {log.errors or 'none'}); "
                            f"the recording has {len(frames)} frames, a window needs {ready.get('seq_len')}")
     out_dir.mkdir(parents=True, exist_ok=True)
     mae = errors_per_horizon(log, knee, loaded.sample_rate_hz)
     notes.append("MAE per horizon (deg): " + ", ".join(f"{h:g} ms {e:.2f}" for h, e in mae.items()))
+    results = [notes[-1]]
+    covered = coverage_per_horizon(log, knee, loaded.sample_rate_hz)
+    if covered:
+        notes.append(f"{coverage:.0%} interval, share of truths inside: " + ", ".join(f"{h:g} ms {c:.1%}" for h, c in covered.items()))
+        results.append(notes[-1])
     write_csv(out_dir / "forecasts.csv", log, knee, loaded.sample_rate_hz, notes)
     title = (f"{manifest['name']} v{manifest['version']} on {loaded.name} ({recording})"
              + (f"\n{len(filled)} of {len(model_channels)} channels missing, streamed as 0.0" if filled else "")
@@ -325,8 +363,9 @@ def replay(recording: str, url: str, out_dir: Path, *, realtime: bool = True, fm
                "forecasts": len(log.predictions), "stale_replaced": log.stale, "errors": log.errors,
                "latency_ms": {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99))},
                "mae_deg": {f"{h:g}": e for h, e in mae.items()}, "filled_channels": filled,
+               "interval": {"coverage": coverage, "observed": {f"{h:g}": c for h, c in covered.items()}} if covered else None,
                "csv": str(out_dir / "forecasts.csv"), "png": str(out_dir / "forecasts.png") if can_plot else None}
     if not quiet:
-        print(notes[-1])
+        print("\n".join(results))
         print(f"wrote {summary['csv']}" + (f" and {summary['png']}" if can_plot else ""))
     return summary

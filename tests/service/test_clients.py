@@ -274,10 +274,12 @@ def test_replay_cli_on_a_synthetic_trial_in_real_time(server, tmp_path, capsys):
     assert kneecast(["replay", "synthetic", "--seconds", "2.5", "--url", server.ws_url, "--out", str(tmp_path),
                      "--horizons", "20,60,100", "--encoding", "json"]) == 0
     out = capsys.readouterr().out
-    assert "frames sent" in out and "latency p50" in out and "MAE per horizon" in out
+    assert "frames sent" in out and "latency p50" in out and "MAE per horizon" in out and "90% interval, share of truths inside" in out
     notes, rows = read_forecasts(tmp_path / "forecasts.csv")
     assert len(rows) >= 0.9 * ((2500 - 128) // 10 + 1)  # real time: at most a few replaced as stale
     assert {"forecast_20ms_deg", "forecast_60ms_deg", "forecast_100ms_deg", "true_100ms_deg"} <= set(rows[0])
+    # the band the plot draws: the model calibrated 90 %, so the session asked for it by default
+    assert all(float(r["lower_0.9_100ms_deg"]) < float(r["forecast_100ms_deg"]) < float(r["upper_0.9_100ms_deg"]) for r in rows)
     assert (tmp_path / "forecasts.png").stat().st_size > 20_000
 
 
@@ -289,6 +291,7 @@ def test_replay_of_a_camargo_layout_trial(server, tmp_path):
                      seconds=3, quiet=True)
     assert summary["trial"].startswith("stair") and summary["filled_channels"] == []
     assert summary["forecasts"] == (3000 - 128) // 10 + 1
+    assert summary["interval"]["coverage"] == 0.9 and set(summary["interval"]["observed"]) == {"20", "60", "100"}
     assert (tmp_path / "out" / "forecasts.csv").exists() and (tmp_path / "out" / "forecasts.png").exists()
     with pytest.raises(ValueError, match="no trial matching 'swim'"):
         load_recording(str(tmp_path / "tree"), trial="swim")
