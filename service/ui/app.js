@@ -19,10 +19,12 @@ const state = {
   knee: null, // Float32Array: the target channel, by seq offset from firstSeq
   firstSeq: 0,
   received: 0, // frames known to the page (sent by it, or mirrored to it)
-  forecasts: [], // per horizon: [{seq, deg}] at the seq they predict, oldest first
+  models: [], // GET /v1/models: which coverages each model calibrated
+  forecasts: [], // per horizon: [{seq, deg, lo, hi}] at the seq they predict, oldest first (lo/hi: the 90 % band, when asked)
   pending: [], // per horizon: forecasts whose true value has not arrived yet
   absError: [], // per horizon: sum of |forecast - actual|
   scored: [], // per horizon: forecasts scored
+  inside: [], // per horizon: scored forecasts whose truth fell inside their band
   predictions: 0,
   stale: 0,
   gaps: 0,
@@ -32,6 +34,7 @@ const state = {
   maxBehindFrames: 0,
   maxBufferedBytes: 0,
   drawnForecastPoints: 0,
+  drawnBandPoints: 0,
   drawnFrames: 0,
   error: null,
 };
@@ -87,7 +90,7 @@ function resetSeries(ready, totalFrames, firstSeq) {
   Object.assign(state, {
     ready, firstSeq, received: 0, knee: new Float32Array(totalFrames),
     forecasts: Array.from({ length: h }, () => []), pending: Array.from({ length: h }, () => []),
-    absError: new Array(h).fill(0), scored: new Array(h).fill(0),
+    absError: new Array(h).fill(0), scored: new Array(h).fill(0), inside: new Array(h).fill(0),
     predictions: 0, stale: 0, gaps: 0, serverTotalMs: [], roundTripMs: [], sendLagMs: [],
     maxBehindFrames: 0, maxBufferedBytes: 0, error: null,
   });
@@ -116,8 +119,10 @@ function score() {
   state.pending.forEach((queue, h) => {
     while (queue.length && queue[0].seq < known) {
       const f = queue.shift();
-      state.absError[h] += Math.abs(f.deg - state.knee[f.seq - state.firstSeq]);
+      const truth = state.knee[f.seq - state.firstSeq];
+      state.absError[h] += Math.abs(f.deg - truth);
       state.scored[h] += 1;
+      if (f.lo !== undefined && f.lo <= truth && truth <= f.hi) state.inside[h] += 1;
     }
   });
 }
@@ -128,6 +133,7 @@ function onServerMessage(message) {
       const perMs = state.ready.sample_rate_hz / 1000;
       message.horizons_ms.forEach((h, i) => {
         const f = { seq: message.seq + Math.round(h * perMs), deg: message.knee_angle_deg[i] };
+        if (message.intervals) [f.lo, f.hi] = [message.intervals[0].lower_deg[i], message.intervals[0].upper_deg[i]];
         state.forecasts[i].push(f);
         state.pending[i].push(f);
         if (state.forecasts[i].length > 4 * SHOWN_S * state.ready.sample_rate_hz) state.forecasts[i].shift();
@@ -170,6 +176,8 @@ async function play() {
     type: "start", model: name, version: Number(version), channels: recording.channels,
     stride: Number($("stride").value), horizons_ms: $("horizons").value.split(",").map(Number), encoding: "binary",
   };
+  const served = state.models.find((m) => m.name === name && m.version === Number(version));
+  if (served && served.manifest.intervals && "0.9" in served.manifest.intervals.half_width_deg) start.intervals = [0.9];
   state.sender = state.sender || new Worker("sender.js");
   state.sender.onmessage = ({ data }) => {
     if (data.type === "sent") {
@@ -265,6 +273,7 @@ function fillHorizonTable() {
     row.insertCell().innerHTML = `<span class="swatch" style="background:${COLORS[i % COLORS.length]}"></span>${h} ms`;
     row.insertCell();
     row.insertCell();
+    row.insertCell();
     return row;
   }));
 }
@@ -275,6 +284,7 @@ function drawStats() {
   state.ready.horizons_ms.forEach((h, i) => {
     rows[i].cells[1].textContent = state.scored[i] ? (state.absError[i] / state.scored[i]).toFixed(2) : "-";
     rows[i].cells[2].textContent = state.scored[i];
+    rows[i].cells[3].textContent = state.ready.intervals && state.scored[i] ? `${((100 * state.inside[i]) / state.scored[i]).toFixed(1)} %` : "-";
   });
   const ms = (values, p) => (values.length ? percentile(values, p).toFixed(2) : "-");
   const figures = [
@@ -325,6 +335,19 @@ function drawPlot() {
   g.beginPath(); g.moveTo(x(newest), 0); g.lineTo(x(newest), height); g.stroke();
   g.fillText("now", x(newest) + 4, 14);
 
+  let band = 0; // each forecast's 90 % interval, shaded in its horizon's colour
+  state.forecasts.forEach((series, h) => {
+    const shown = series.filter((f) => f.seq >= left && f.lo !== undefined);
+    if (shown.length < 2) return;
+    g.fillStyle = COLORS[h % COLORS.length] + "33";
+    g.beginPath();
+    shown.forEach((f) => g.lineTo(x(f.seq), y(f.hi)));
+    for (let i = shown.length - 1; i >= 0; i--) g.lineTo(x(shown[i].seq), y(shown[i].lo));
+    g.fill();
+    band += shown.length;
+  });
+  state.drawnBandPoints = band;
+
   g.strokeStyle = "#e6e8ee";
   g.lineWidth = 2;
   g.beginPath();
@@ -332,6 +355,7 @@ function drawPlot() {
   for (let i = 0; i < knee.length; i += step) g.lineTo(x(state.firstSeq + from + i), y(knee[i]));
   g.stroke();
   state.drawnFrames = knee.length;
+
 
   let points = 0;
   g.lineWidth = 1.5;
@@ -373,6 +397,7 @@ function frame(now) {
 async function loadModels() {
   try {
     const { models } = await getJSON("/v1/models");
+    state.models = models;
     $("model").replaceChildren(...models.map((m) => new Option(`${m.name} v${m.version} (${m.variant})`, `${m.name}:${m.version}`)));
     say(`${models.length} model(s) served; press play`);
   } catch (error) {
@@ -394,7 +419,8 @@ window.kneecast = {
     mode: state.mode, error: state.error, predictions: state.predictions, received: state.received,
     stale: state.stale, gaps: state.gaps, horizons_ms: state.ready && state.ready.horizons_ms,
     mae: state.scored.map((n, i) => (n ? state.absError[i] / n : null)), scored: [...state.scored],
-    drawnForecastPoints: state.drawnForecastPoints, drawnFrames: state.drawnFrames,
+    drawnForecastPoints: state.drawnForecastPoints, drawnBandPoints: state.drawnBandPoints, drawnFrames: state.drawnFrames,
+    intervals: state.ready && state.ready.intervals, inside: [...state.inside],
     sendLagMs: { p50: percentile(state.sendLagMs, 50), p99: percentile(state.sendLagMs, 99), max: Math.max(...state.sendLagMs), n: state.sendLagMs.length },
     serverTotalMs: { p50: percentile(state.serverTotalMs, 50), p99: percentile(state.serverTotalMs, 99) },
     roundTripMs: { p50: percentile(state.roundTripMs, 50), p99: percentile(state.roundTripMs, 99) },

@@ -125,6 +125,9 @@ def test_chromium_plays_the_page_and_draws_forecasts(server, chromium, tmp_path)
     assert 50 <= snapshot["predictions"] + snapshot["stale"] and snapshot["predictions"] >= 50
     assert snapshot["drawnForecastPoints"] > 0 and snapshot["drawnFrames"] > 0
     assert all(n >= 40 for n in snapshot["scored"])
+    # the model calibrated a 90 % interval, so the page asked for it, shades it and counts the truths inside
+    assert snapshot["intervals"] == [0.9] and snapshot["drawnBandPoints"] > 0
+    assert all(0.6 <= inside / n <= 1.0 for inside, n in zip(snapshot["inside"], snapshot["scored"])), snapshot["inside"]
     assert all(mae is not None and np.isfinite(mae) and mae < 10 for mae in snapshot["mae"]), snapshot["mae"]
     assert snapshot["sendLagMs"]["n"] > 0 and np.isfinite(snapshot["sendLagMs"]["p99"])
     colours = json.loads((REPO / "service/ui/app.js").read_text().split("const COLORS = ", 1)[1].split(";", 1)[0])
