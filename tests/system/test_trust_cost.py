@@ -1,0 +1,21 @@
+"""The cost of intervals and live scoring (loadtest/trust_cost.py), run small: two real servers side by
+side, every window forecast in lock-step on both, and the server CPU per forecast of each in the JSON."""
+
+from __future__ import annotations
+
+import json
+
+from kneecast.loadtest import trust_cost
+from tests.common import require_models
+
+
+def test_both_servers_forecast_every_window_and_the_json_says_what_each_cost(tmp_path):
+    models = require_models()
+    out = tmp_path / "trust-cost.json"
+    assert trust_cost.main(["--out", str(out), "--seconds", "2", "--rounds", "1", "--models", str(models)]) == 0
+    report = json.loads(out.read_text())
+    assert report["provenance"]["command"].startswith("python -m kneecast.loadtest.trust_cost --out")
+    (off,), (on,) = report["runs"]["off"], report["runs"]["on"]
+    assert off["forecasts"] == on["forecasts"] == (2000 - 128) // 10 + 1  # lock-step: none stale
+    median = report["median_server_cpu_ms_per_forecast"]
+    assert 0 < median["off"] and 0 < median["on"] and report["extra_share"] == round(median["on"] / median["off"] - 1, 4)
