@@ -1,12 +1,15 @@
 """What do intervals and live scoring cost the server? One question, one script.
 
-Two servers run side by side: one with live scoring off (`--no-live-scoring`) serving plain
-sessions, the way the service ran before intervals existed, and one with today's defaults serving
-sessions that ask for a 90 % interval and notices (scoring, the online update, the degraded-forecast
-checks, the interval in every prediction). One session at a time streams the same recording to one
-of them in lock-step (each message after the answer to the last: every window forecast, none
-stale), alternating between the two for --rounds rounds, so drift in the machine hits both alike.
-The figure is the server process's CPU time (from /proc) per forecast; the client's work is not in it.
+Three ways side by side: `off`, a server with live scoring off (`--no-live-scoring`) and plain
+sessions, the way the service ran before intervals existed; `scoring`, a server with today's
+defaults and plain sessions (what every session pays now: each forecast scored for the live
+accuracy series); `trust`, the same server with sessions that ask for a 90 % interval and notices
+(the online update, the degraded-forecast checks, the interval in every prediction). One session at
+a time streams the same recording in lock-step (each message after the answer to the last: every
+window forecast, none stale), the three in turn for --rounds rounds, so drift in the machine hits
+all alike. The figure is the server process's CPU time (from /proc) per forecast; the client's work
+is not in it. Each mode's extra share is the median over rounds of its ratio to `off` in the same
+round.
 
 Usage: python -m kneecast.loadtest.trust_cost --out docs/results/performance/trust-cost.json
 """
@@ -27,7 +30,8 @@ from kneecast.gait.synth import generate_trials
 from kneecast.loadtest.report import cpu_label, machine, write_json
 from kneecast.loadtest.server_process import CpuMeter, ServerProcess
 
-MODES = {"off": (["--no-live-scoring"], {}), "on": ([], {"intervals": [0.9], "notices": True})}
+MODES = {"off": ("off", {}), "scoring": ("on", {}), "trust": ("on", {"intervals": [0.9], "notices": True})}  # server, start
+SERVERS = {"off": ["--no-live-scoring"], "on": []}
 CHUNK = 10  # frames per message: a window per message at stride 10
 
 
@@ -49,23 +53,25 @@ async def lockstep(url: str, frames: np.ndarray, start: dict) -> int:
 def measure(seconds: float, rounds: int, models: str) -> dict:
     frames = np.concatenate([t.data for t in generate_trials(subjects=1, minutes=seconds / 60 / 4 + 0.05, seed=3)])[: int(seconds * 1000)]
     runs = {mode: [] for mode in MODES}
-    servers = {mode: ServerProcess(extra_args=["--model-repository", models, *args]) for mode, (args, _) in MODES.items()}
+    servers = {name: ServerProcess(extra_args=["--model-repository", models, *args]) for name, args in SERVERS.items()}
     with servers["off"], servers["on"]:
-        for name, server in servers.items():  # warm both: the first session pays for lazy set-up
-            asyncio.run(lockstep(server.ws_url, frames[:2000], MODES[name][1]))
+        for mode, (server, start) in MODES.items():  # warm up: the first session pays for lazy set-up
+            asyncio.run(lockstep(servers[server].ws_url, frames[:2000], start))
         for _ in range(rounds):
-            for name, server in servers.items():
-                meter = CpuMeter(server.pid)
+            for mode, (server, start) in MODES.items():
+                meter = CpuMeter(servers[server].pid)
                 meter.start()
-                forecasts = asyncio.run(lockstep(server.ws_url, frames, MODES[name][1]))
+                forecasts = asyncio.run(lockstep(servers[server].ws_url, frames, start))
                 cpu = meter.stop()
-                runs[name].append({"forecasts": forecasts, "server_cpu_ms_per_forecast": round(1e3 * cpu["cpu_seconds"] / forecasts, 4),
+                runs[mode].append({"forecasts": forecasts, "server_cpu_ms_per_forecast": round(1e3 * cpu["cpu_seconds"] / forecasts, 4),
                                    "server_cpu": cpu})  # fmt: skip
-    median = {mode: statistics.median(r["server_cpu_ms_per_forecast"] for r in runs[mode]) for mode in MODES}
+    cost = {mode: [r["server_cpu_ms_per_forecast"] for r in runs[mode]] for mode in MODES}
     return {"question": __doc__.splitlines()[0], "machine": machine(), "frames_per_run": int(len(frames)), "rounds": rounds,
-            "modes": {"off": "server --no-live-scoring, plain sessions", "on": "server defaults, sessions with intervals [0.9] and notices"},
-            "runs": runs, "median_server_cpu_ms_per_forecast": median,
-            "extra_share": round(median["on"] / median["off"] - 1.0, 4)}  # fmt: skip
+            "modes": {"off": "server --no-live-scoring, plain sessions", "scoring": "server defaults, plain sessions",
+                      "trust": "server defaults, sessions with intervals [0.9] and notices"},
+            "runs": runs, "median_server_cpu_ms_per_forecast": {mode: statistics.median(c) for mode, c in cost.items()},
+            "extra_share": {mode: round(statistics.median(a / b - 1.0 for a, b in zip(cost[mode], cost["off"])), 4)
+                            for mode in ("scoring", "trust")}}  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -80,9 +86,9 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     write_json(result, out)
-    m = result["median_server_cpu_ms_per_forecast"]
+    m, extra = result["median_server_cpu_ms_per_forecast"], result["extra_share"]
     print(f"{cpu_label(result['machine'])}: server CPU per forecast, median of {args.rounds}: off {m['off']:.3f} ms, "
-          f"on {m['on']:.3f} ms ({100 * result['extra_share']:+.1f} %)")
+          f"scoring {m['scoring']:.3f} ms ({100 * extra['scoring']:+.1f} %), trust {m['trust']:.3f} ms ({100 * extra['trust']:+.1f} %)")
     return 0
 
 

@@ -15,7 +15,8 @@ def test_both_servers_forecast_every_window_and_the_json_says_what_each_cost(tmp
     assert trust_cost.main(["--out", str(out), "--seconds", "2", "--rounds", "1", "--models", str(models)]) == 0
     report = json.loads(out.read_text())
     assert report["provenance"]["command"].startswith("python -m kneecast.loadtest.trust_cost --out")
-    (off,), (on,) = report["runs"]["off"], report["runs"]["on"]
-    assert off["forecasts"] == on["forecasts"] == (2000 - 128) // 10 + 1  # lock-step: none stale
-    median = report["median_server_cpu_ms_per_forecast"]
-    assert 0 < median["off"] and 0 < median["on"] and report["extra_share"] == round(median["on"] / median["off"] - 1, 4)
+    (off,), (scoring,), (trust,) = (report["runs"][mode] for mode in ("off", "scoring", "trust"))
+    assert off["forecasts"] == scoring["forecasts"] == trust["forecasts"] == (2000 - 128) // 10 + 1  # lock-step: none stale
+    cost = {mode: run["server_cpu_ms_per_forecast"] for mode, run in (("off", off), ("scoring", scoring), ("trust", trust))}
+    assert report["median_server_cpu_ms_per_forecast"] == cost and min(cost.values()) > 0
+    assert report["extra_share"] == {mode: round(cost[mode] / cost["off"] - 1, 4) for mode in ("scoring", "trust")}
