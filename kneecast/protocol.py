@@ -396,11 +396,30 @@ class DetailMessage(BaseModel):
     detail: str
 
 
+class RuntimeCandidate(BaseModel):
+    """One runtime and precision `--runtime auto` considered: refused (why), or timed at start."""
+
+    runtime: str
+    variant: str
+    refused: str | None = None
+    loaded_ms_per_window: float | None = Field(None, description="one engine worker's time per window while every worker runs at once")
+    p50_ms: float | None = Field(None, description="batch-1 median with nothing else running")
+
+
+class ServedRuntime(BaseModel):
+    """What computes a model's forecasts and why: `by` "auto" (timed at start) or "pinned" (a flag or the manifest)."""
+
+    chosen: str  # e.g. "openvino bf16"
+    by: Literal["auto", "pinned"]
+    candidates: list[RuntimeCandidate]
+
+
 class ServedModel(BaseModel):
     name: str
     version: int
     variant: str
     ready: bool
+    runtime: ServedRuntime | None = None
     manifest: dict
 
 

@@ -14,6 +14,7 @@ computes).
 from __future__ import annotations
 
 import asyncio
+import logging
 import math
 import threading
 import time
@@ -24,29 +25,61 @@ import numpy as np
 
 from kneecast.manifest import ServingPolicy
 
-from .backends import VARIANT_FILES, open_backend, session_options, verify_only_options
+from .backends import VARIANT_FILES, BackendUnavailable, open_backend, session_options, verify_only_options
 from .batching import next_batch, probation_allowed, wait_s
 from .metrics import ModelMetrics
-from .repository import LoadedModel, ModelRepository
+from .repository import LoadedModel, ModelArtifactError, ModelRepository
+from .runtime_choice import CANDIDATES, Candidate, RuntimeChoice, choose, refusal, time_backend, timing_windows
 from .settings import Settings, resolve_serving
 
 # A window from an established session this recent keeps the workers from windows on probation
 # (service.batching.probation_allowed): a controller streams every few milliseconds.
 ESTABLISHED_STREAMING_S = 1.0
+log = logging.getLogger("kneecast.service")
 
 
 def load_model(settings: Settings, name: str, version: int | None = None) -> LoadedModel:
     """One model, verified and opened with its serving config on its runtime (service.backends); raises
     repository.ModelArtifactError naming file and problem. The manifest (read and validated once) comes
-    first: its serving block's variant picks the file (bf16 runs the fp32 file), its runtime the backend."""
+    first: its serving block's variant picks the file (bf16 runs the fp32 file), its runtime the backend.
+    A runtime or variant left "auto" is chosen among the candidates by timing them (service.runtime_choice)."""
     repository = ModelRepository(settings.model_repository)
     manifest = repository.manifest(name, version)
     serving = resolve_serving(settings, manifest.serving or ServingPolicy())
-    options = session_options(serving.intra_op_threads, serving.inter_op_threads, serving.graph_optimization, serving.spinning) \
-        if serving.runtime == "onnxruntime" else verify_only_options()  # fmt: skip
-    checked = repository.open(manifest, VARIANT_FILES[serving.variant], options)
-    backend = open_backend(serving.runtime, checked, serving.variant, serving.intra_op_threads, serving.inference_workers)
-    return replace(checked, variant=serving.variant, backend=backend, runtime=serving.runtime)
+    if "auto" not in (serving.runtime, serving.variant):
+        model = open_candidate(repository, manifest, serving, serving.runtime, serving.variant)
+        return replace(model, choice=RuntimeChoice(serving.runtime, serving.variant, "pinned", []))
+    candidates, opened = [], {}
+    for runtime, variant in CANDIDATES:
+        if serving.runtime not in ("auto", runtime) or serving.variant not in ("auto", variant):
+            continue
+        candidate = Candidate(runtime, variant, refusal(manifest, runtime, variant))
+        candidates.append(candidate)
+        if candidate.refused is not None:
+            continue
+        try:
+            opened[candidate.label] = open_candidate(repository, manifest, serving, runtime, variant)
+        except BackendUnavailable as error:  # not installed, or this CPU lacks the precision
+            candidate.refused = str(error).split(": ", 1)[-1]
+            continue
+        candidate.loaded_ms, candidate.p50_ms = time_backend(opened[candidate.label].backend, timing_windows(manifest), serving.inference_workers)
+    if not opened:
+        raise ModelArtifactError(f"{name}: no runtime can serve it: " + "; ".join(f"{c.label}: {c.refused}" for c in candidates))
+    best = choose(candidates)
+    choice = RuntimeChoice(best.runtime, best.variant, "auto", candidates)
+    log.info("%s version %s: serving %s, chosen by timing (%s)", manifest.name, manifest.version, best.label,
+             ", ".join(f"{c.label} {c.loaded_ms:.2f} ms" if c.refused is None else f"{c.label}: {c.refused}" for c in candidates))
+    return replace(opened[best.label], choice=choice)
+
+
+def open_candidate(repository: ModelRepository, manifest, serving, runtime: str, variant: str) -> LoadedModel:
+    """The model verified and opened as `variant` on `runtime` with the serving config's threads."""
+    graph = serving.graph_optimization or ("all" if variant == "int8" else "basic")
+    options = session_options(serving.intra_op_threads, serving.inter_op_threads, graph, serving.spinning) \
+        if runtime == "onnxruntime" else verify_only_options()  # fmt: skip
+    checked = repository.open(manifest, VARIANT_FILES[variant], options)
+    backend = open_backend(runtime, checked, variant, serving.intra_op_threads, serving.inference_workers)
+    return replace(checked, variant=variant, backend=backend, runtime=runtime)
 
 
 @dataclass(frozen=True, slots=True)

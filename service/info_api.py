@@ -31,7 +31,8 @@ async def list_models(request: Request):
     rt: Runtime = request.app.state.runtime
     return ModelList(
         models=[
-            ServedModel(name=m.name, version=m.version, variant=m.variant, ready=rt.model_ready(s), manifest=m.document())
+            ServedModel(name=m.name, version=m.version, variant=m.variant, ready=rt.model_ready(s),
+                        runtime=m.choice.record() if m.choice else None, manifest=m.document())
             for s in rt.models
             for m in [s.model]
         ]

@@ -70,7 +70,8 @@ class Metrics:
         )
         self.connections_refused.labels("rate")
         self.sessions = Gauge("kneecast_active_sessions", "Open WebSocket sessions, by the model they stream to", MODEL, registry=registry)
-        self.info = Gauge("kneecast_model_info", "A served model (value 1)", ["model", "version", "variant"], registry=registry)
+        self.info = Gauge("kneecast_model_info", "A served model (value 1), with the runtime that computes it", ["model", "version", "variant", "runtime"],
+                          registry=registry)  # fmt: skip
         self.export_error_codes(NO_MODEL)
 
     def export_error_codes(self, labels: tuple[str, str]) -> None:
@@ -81,16 +82,16 @@ class Metrics:
     def error(self, code: str, labels: tuple[str, str] = NO_MODEL) -> None:
         self.errors.labels(*labels, code).inc()
 
-    def for_model(self, name: str, version: int, variant: str) -> ModelMetrics:
-        return ModelMetrics(self, name, version, variant)
+    def for_model(self, name: str, version: int, variant: str, runtime: str) -> ModelMetrics:
+        return ModelMetrics(self, name, version, variant, runtime)
 
 
 class ModelMetrics:
     """One model's series: what its engine and its sessions record."""
 
-    def __init__(self, metrics: Metrics, name: str, version: int, variant: str):
+    def __init__(self, metrics: Metrics, name: str, version: int, variant: str, runtime: str):
         self.server, self.labels = metrics, (name, str(version))
-        metrics.info.labels(name, str(version), variant).set(1)
+        metrics.info.labels(name, str(version), variant, runtime).set(1)
         metrics.export_error_codes(self.labels)
         self.inference, self.queue_wait, self.end_to_end, self.batch_size, self.frames, self.stale, self.sessions = (
             family.labels(*self.labels)

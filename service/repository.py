@@ -22,6 +22,7 @@ from kneecast.manifest import (
 
 if TYPE_CHECKING:
     from .backends import Backend
+    from .runtime_choice import RuntimeChoice
 
 DEFAULT_ROOT = Path(__file__).resolve().parent.parent / "models"
 # onnxruntime's name for each manifest dtype.
@@ -46,6 +47,7 @@ class LoadedModel:
     output_name: str
     backend: Backend | None = None  # None: run on the verifying session
     runtime: str = "onnxruntime"
+    choice: RuntimeChoice | None = None  # how the service chose runtime and variant (service.runtime_choice)
 
     @property
     def name(self) -> str:

@@ -41,7 +41,7 @@ class ModelRuntime:
     def __init__(self, model: LoadedModel, settings: Settings, metrics: Metrics):
         self.model = model
         self.serving = resolve_serving(settings, model.serving)
-        self.metrics = metrics.for_model(model.name, model.version, model.variant)
+        self.metrics = metrics.for_model(model.name, model.version, model.variant, model.runtime)
         serving = self.serving
         self.preprocessing = model.manifest.preprocessing
         self.new_transform()  # a bad preprocessing spec refuses the start, like any bad artifact

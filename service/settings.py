@@ -38,9 +38,11 @@ class Settings(BaseSettings):
     default_model: str | None = Field(
         None, description=f"NAME[:VERSION] for requests that name none; default: the only model, else {BUNDLED_DEFAULT_MODEL} when served"
     )
-    variant: Literal["fp32", "int8", "bf16"] = Field("fp32", description="bf16: the fp32 file computed in bfloat16 (--runtime openvino)")
-    runtime: Literal["onnxruntime", "openvino"] = Field(
-        "onnxruntime", description="what runs the graph (service.backends); openvino needs pip install 'kneecast[openvino]'"
+    variant: Literal["auto", "fp32", "int8", "bf16"] = Field(
+        "fp32", description="auto: chosen by timing at start among those the export admits (service.runtime_choice); bf16: the fp32 file computed in bfloat16 (--runtime openvino)"
+    )
+    runtime: Literal["auto", "onnxruntime", "openvino"] = Field(
+        "onnxruntime", description="what runs the graph (service.backends); auto: chosen by timing at start, with --variant auto the precision too; openvino needs pip install 'kneecast[openvino]'"
     )
 
     # onnxruntime: two cores shared with the event loop, so no spinning by default (a spinning
@@ -123,7 +125,7 @@ class ModelServing:
     inference_workers: int
     intra_op_threads: int
     inter_op_threads: int
-    graph_optimization: str
+    graph_optimization: str | None  # None while the variant is "auto"
     spinning: bool
 
 
@@ -135,7 +137,7 @@ def resolve_serving(settings: Settings, policy: ServingPolicy | None = None) -> 
         return getattr(settings, name) if name in settings.model_fields_set or from_manifest is None else from_manifest
 
     values = {name: value(name) for name in SERVING_FIELDS}
-    if values["graph_optimization"] is None:
+    if values["graph_optimization"] is None and values["variant"] != "auto":  # auto: per candidate (engine.open_candidate)
         values["graph_optimization"] = "all" if values["variant"] == "int8" else "basic"
     return ModelServing(**values, spinning=settings.spinning)
 

@@ -100,3 +100,28 @@ def test_a_variant_that_failed_its_export_parity_is_refused_naming_the_manifest(
                                                  r"\(worst MAE delta 0.2 deg > bound 0.05\)"):
         load_model(Settings(model_repository=tmp_path, runtime="openvino", variant="int8"), "focalgatednet")
     assert load_model(Settings(model_repository=tmp_path, runtime="openvino"), "focalgatednet").variant == "fp32"
+
+
+def test_runtime_auto_times_the_admitted_candidates_and_says_what_it_chose(windows):
+    pytest.importorskip("openvino")
+    with BackgroundServer(Settings(runtime="auto", variant="auto", warmup_runs=1)) as server:
+        listed = {m["name"]: m for m in httpx.get(f"{server.url}/v1/models").json()["models"]}
+        metrics = httpx.get(f"{server.url}/metrics").text
+        served = server.runtime.pick("focalgatednet").model
+        r = httpx.post(f"{server.url}/predict", json={"windows": windows[:2].tolist(), "trajectory": True}, timeout=30)
+    synthetic, real = listed["focalgatednet"]["runtime"], listed["focalgatednet-biomechzoo"]["runtime"]
+    assert synthetic["by"] == "auto" and synthetic["chosen"] == f"{served.runtime} {served.variant}"
+    assert [(c["runtime"], c["variant"]) for c in synthetic["candidates"]] == [
+        ("onnxruntime", "fp32"), ("onnxruntime", "int8"), ("openvino", "fp32"), ("openvino", "bf16"), ("openvino", "int8")]
+    timed = {f"{c['runtime']} {c['variant']}": c["loaded_ms_per_window"] for c in synthetic["candidates"] if c["refused"] is None}
+    assert "onnxruntime fp32" in timed and all(ms > 0 for ms in timed.values())
+    assert timed[synthetic["chosen"]] == min(timed.values()) or synthetic["chosen"] == "onnxruntime fp32"
+    assert {c["variant"]: c["refused"] for c in real["candidates"] if c["runtime"] == "onnxruntime"}["int8"].startswith("int8 moves the MAE")
+    assert f'kneecast_model_info{{model="focalgatednet",runtime="{served.runtime}",variant="{served.variant}",version="1"}} 1.0' in metrics
+    assert r.status_code == 200, r.text
+    np.testing.assert_allclose(r.json()["trajectory"], served.run(windows[:2]), atol=1e-4, rtol=0)
+
+
+def test_a_pinned_runtime_says_so():
+    model = load_model(Settings(), "focalgatednet")
+    assert (model.runtime, model.variant, model.choice.by, model.choice.candidates) == ("onnxruntime", "fp32", "pinned", [])

@@ -116,7 +116,7 @@ def test_every_route_picks_a_model_and_none_means_unknown_model(two_models, serv
             assert http.get(f"/v2/models/{name}").json()["name"] == name
             assert http.get(f"/v2/models/{name}/versions/1/ready").json()["ready"] is True
         assert http.get("/v2/models/small/versions/2").status_code == 404
-        assert 'kneecast_model_info{model="small",variant="int8",version="1"} 1.0' in http.get("/metrics").text
+        assert 'kneecast_model_info{model="small",runtime="onnxruntime",variant="int8",version="1"} 1.0' in http.get("/metrics").text
 
     async def unnamed_start():
         async with StreamClient(server.ws_url) as client:

@@ -305,7 +305,7 @@ def test_metrics_parse_and_hold_every_metric(server, reference, trial):
     names = {key.split("{")[0] for key in samples}
     assert set(EVERY_METRIC) <= names, set(EVERY_METRIC) - names
     variant = reference.variant
-    assert samples[f"kneecast_model_info{{model=focalgatednet,variant={variant},version={reference.version}}}"] == 1
+    assert samples[f"kneecast_model_info{{model=focalgatednet,runtime=onnxruntime,variant={variant},version={reference.version}}}"] == 1
     assert samples["kneecast_frames_received_total{model=focalgatednet,version=1}"] > 0
     # buckets resolve 0.5-10 ms
     bounds = sorted(float(k.split("le=")[1].split(",")[0]) for k in samples

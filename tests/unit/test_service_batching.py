@@ -128,7 +128,7 @@ def stale_total(metrics: Metrics) -> float:
 def test_slot_freshest_window_in_flight_limit_and_in_order_delivery(model):
     """PROTOCOL §1.6 step by step: replace the waiting window, drop beyond two in flight, never send out of order."""
     metrics = Metrics()
-    engine = InferenceEngine(model, metrics.for_model(model.name, model.version, model.variant), max_batch=4, max_queue_delay_s=0)
+    engine = InferenceEngine(model, metrics.for_model(model.name, model.version, model.variant, model.runtime), max_batch=4, max_queue_delay_s=0)
     rng = np.random.default_rng(0)
     window = {seq: rng.standard_normal((1, model.seq_len, model.n_channels)).astype(np.float32) for seq in range(10, 60, 10)}
 
@@ -162,7 +162,7 @@ def test_slot_freshest_window_in_flight_limit_and_in_order_delivery(model):
 
 def test_a_closed_slots_windows_are_never_computed(model):
     metrics = Metrics()
-    engine = InferenceEngine(model, metrics.for_model(model.name, model.version, model.variant), max_batch=4, max_queue_delay_s=0)
+    engine = InferenceEngine(model, metrics.for_model(model.name, model.version, model.variant, model.runtime), max_batch=4, max_queue_delay_s=0)
     zeros = np.zeros((1, model.seq_len, model.n_channels), np.float32)
 
     async def main():
@@ -178,7 +178,7 @@ def test_a_closed_slots_windows_are_never_computed(model):
 
 def test_a_new_sessions_windows_yield_to_an_established_sessions_until_probation_ends(model):
     metrics = Metrics()
-    engine = InferenceEngine(model, metrics.for_model(model.name, model.version, model.variant), max_batch=1, max_queue_delay_s=0)
+    engine = InferenceEngine(model, metrics.for_model(model.name, model.version, model.variant, model.runtime), max_batch=1, max_queue_delay_s=0)
     zeros = np.zeros((1, model.seq_len, model.n_channels), np.float32)
 
     async def main():
@@ -199,7 +199,7 @@ def test_a_second_worker_waits_for_the_established_while_a_newcomers_window_comp
     window while an established session streams, and takes it once the first is done; on a cold start
     (nobody established) both workers take newcomers' windows."""
     metrics = Metrics()
-    engine = InferenceEngine(model, metrics.for_model(model.name, model.version, model.variant), max_batch=1, max_queue_delay_s=0,
+    engine = InferenceEngine(model, metrics.for_model(model.name, model.version, model.variant, model.runtime), max_batch=1, max_queue_delay_s=0,
                              workers=2)  # fmt: skip
     zeros = np.zeros((1, model.seq_len, model.n_channels), np.float32)
 
@@ -238,7 +238,7 @@ def test_one_batch_resolves_every_item_with_its_own_rows_or_the_batchs_error(mod
     """A worker resolves a whole batch in one event-loop wake-up: each caller gets its own rows of the
     batch's outputs, and a batch that fails fails every one of its callers."""
     metrics = Metrics()
-    engine = InferenceEngine(model, metrics.for_model(model.name, model.version, model.variant), max_batch=8, max_queue_delay_s=0)
+    engine = InferenceEngine(model, metrics.for_model(model.name, model.version, model.variant, model.runtime), max_batch=8, max_queue_delay_s=0)
     rng = np.random.default_rng(1)
     windows = [rng.standard_normal((n, model.seq_len, model.n_channels)).astype(np.float32) for n in (1, 2, 1)]
 
