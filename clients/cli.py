@@ -1,4 +1,5 @@
-"""`kneecast replay`: stream a recording to a running server, write forecasts.csv and forecasts.png."""
+"""`kneecast replay`: stream a recording to a running server, write forecasts.csv and forecasts.png.
+`kneecast closed-loop`: what the forecast is worth to a lagging actuator (clients/closed_loop.py)."""
 
 from __future__ import annotations
 
@@ -36,6 +37,62 @@ def register(subparsers) -> None:
     p.add_argument("--interval", type=float, default=0.9,
                    help="coverage of the band drawn around each forecast, when the model calibrated it (default 0.9; 0: none)")
     p.set_defaults(handler=run)
+
+    c = subparsers.add_parser(
+        "closed-loop", help="how much better a lagging actuator tracks the knee fed the forecast than the last angle",
+        description="A joint behind a transport delay and a second-order position loop tracks the knee of each "
+                    "recording, fed the last measured angle, constant-velocity extrapolation, or the newest forecast "
+                    "that had arrived (at the horizon covering the lag and the forecast's own latency). Reports RMS "
+                    "and peak tracking error and the residual lag per command. Offline without --url.")
+    c.add_argument("recordings", nargs="+", metavar="RECORDING", help="recording files or 'synthetic', as replay takes")
+    c.add_argument("--format", dest="fmt", help="the recordings' format (text and C3D files), e.g. biomechzoo")
+    c.add_argument("--lag-ms", type=float, default=40.0, help="the actuator's transport delay (default 40)")
+    c.add_argument("--bandwidth-hz", type=float, default=8.0, help="its position loop's natural frequency (default 8, an assumption)")
+    c.add_argument("--damping", type=float, default=0.7, help="its position loop's damping ratio (default 0.7)")
+    c.add_argument("--url", help="ws://host:port/v1/stream: stream in real time through this server (default: offline)")
+    c.add_argument("--model", default="focalgatednet", help="the model (default focalgatednet)")
+    c.add_argument("--models", type=Path, default=Path("models"), help="offline: the model repository (default models)")
+    c.add_argument("--stride", type=int, default=10, help="frames between forecasts (default 10)")
+    c.add_argument("--seconds", type=float, help="only the first SECONDS of each recording (synthetic: its length, default 30)")
+    c.add_argument("--token", help="bearer token, when the server requires one")
+    c.add_argument("--json", type=Path, help="write the report here")
+    c.add_argument("--plot", type=Path, help="write the three joints against the knee here (PNG; matplotlib)")
+    c.set_defaults(handler=run_closed_loop)
+
+
+def run_closed_loop(args: argparse.Namespace) -> int:
+    from kneecast.clients.closed_loop import Actuator, closed_loop, offline_forecasts, plot, served_forecasts, write_json
+    from kneecast.clients.replay import load_recording
+    from kneecast.clients.stream import KneecastError
+
+    try:
+        trials = [load_recording(r, fmt=args.fmt, seconds=args.seconds) for r in args.recordings]
+        if args.url:
+            from kneecast.clients.http import models
+
+            served = {m["name"]: m for m in models(args.url, token=args.token)}
+            if args.model not in served:
+                raise ValueError(f"the server does not serve {args.model!r}; it serves {', '.join(served)}")
+            channels = [c["name"] for c in served[args.model]["manifest"]["channels"]]
+            forecasts_of = lambda trial: served_forecasts(args.url, trial, channels, args.stride, args.model, args.token)  # noqa: E731
+        else:
+            from kneecast.service.repository import ModelRepository
+
+            folder = ModelRepository(args.models).resolve(args.model)
+            forecasts_of = lambda trial: offline_forecasts(folder, trial, args.stride)  # noqa: E731
+        report = closed_loop(trials, Actuator(args.lag_ms, args.bandwidth_hz, args.damping), forecasts_of, args.stride)
+    except (KneecastError, ValueError, FileNotFoundError, RuntimeError) as error:
+        raise SystemExit(f"kneecast closed-loop: {error}") from error
+    print(f"actuator lag {report['lag_ms']:g} ms (+ {report['actuator']['group_delay_ms']} ms position loop), horizon "
+          f"{report['horizon_ms']} ms, forecast latency p50 {report['forecast_latency_ms']['p50']} ms, {report['scored_s']} s scored")
+    for name, r in report["commands"].items():
+        print(f"  {name:18s} RMS {r['rms_deg']:6.2f} deg  peak {r['peak_deg']:6.2f} deg  residual lag {r['residual_lag_ms']:+5.0f} ms")
+    print(f"kneecast lowers the RMS tracking error by {100 * report['rms_reduction_vs_hold']:.0f} % against holding the last angle")
+    if args.json:
+        write_json(args.json, report)
+    if args.plot:
+        plot(args.plot, report)
+    return 0
 
 
 def run(args: argparse.Namespace) -> int:

@@ -129,12 +129,14 @@ class ReplayLog:
 
 async def stream(url: str, frames: np.ndarray, *, realtime: bool, chunk: int, stride: int,
                  horizons_ms: list[float] | None, encoding: str, token: str | None = None,
-                 intervals: list[float] | None = None, status_every_s: float = 1.0, quiet: bool = False) -> tuple[ReplayLog, dict]:
+                 intervals: list[float] | None = None, trajectory: bool = False, model: str | None = None,
+                 status_every_s: float = 1.0, quiet: bool = False) -> tuple[ReplayLog, dict]:
     """Send `frames` [T, N] (model channel order), collect predictions; returns (log, the ready message)."""
     n_messages = len(frames) // chunk
     log = ReplayLog(send_times=np.full(n_messages, np.nan), chunk=chunk)
     async with StreamClient(url, token=token) as client:
-        ready = await client.start(stride=stride, horizons_ms=horizons_ms, encoding=encoding, intervals=intervals)
+        ready = await client.start(stride=stride, horizons_ms=horizons_ms, encoding=encoding, intervals=intervals,
+                                   trajectory=trajectory, model=model)
         if ready.sample_rate_hz <= 0:
             raise KneecastError("bad_server_message", f"ready reports sample_rate_hz {ready.sample_rate_hz}")
         answered = asyncio.Event()
