@@ -83,8 +83,9 @@ def run_closed_loop(args: argparse.Namespace) -> int:
         report = closed_loop(trials, Actuator(args.lag_ms, args.bandwidth_hz, args.damping), forecasts_of, args.stride)
     except (KneecastError, ValueError, FileNotFoundError, RuntimeError) as error:
         raise SystemExit(f"kneecast closed-loop: {error}") from error
+    reach = f" (the model reaches {report['model_reach_ms']} ms: its last step is used)" if report["horizon_ms"] > report["model_reach_ms"] else ""
     print(f"actuator lag {report['lag_ms']:g} ms (+ {report['actuator']['group_delay_ms']} ms position loop), horizon "
-          f"{report['horizon_ms']} ms, forecast latency p50 {report['forecast_latency_ms']['p50']} ms, {report['scored_s']} s scored")
+          f"{report['horizon_ms']} ms{reach}, forecast latency p50 {report['forecast_latency_ms']['p50']} ms, {report['scored_s']} s scored")
     for name, r in report["commands"].items():
         print(f"  {name:18s} RMS {r['rms_deg']:6.2f} deg  peak {r['peak_deg']:6.2f} deg  residual lag {r['residual_lag_ms']:+5.0f} ms")
     print(f"kneecast lowers the RMS tracking error by {100 * report['rms_reduction_vs_hold']:.0f} % against holding the last angle")

@@ -7,7 +7,8 @@ being x(t - lag). Three commands u drive it side by side, each causal:
 - `hold`: the last measured knee angle (no feedforward);
 - `constant_velocity`: that angle plus its velocity over the last 10 ms times the horizon;
 - `kneecast`: the newest forecast that had *arrived* by then (its window's last frame plus the
-  service's measured latency), read from its trajectory at the horizon that covers the lag.
+  service's measured latency), read from its trajectory at the horizon that covers the lag (its last
+  step when the horizon is beyond the model's reach, `model_reach_ms`).
 
 The horizon is the transport delay plus the loop's low-frequency group delay (2 zeta / wn) plus,
 through a server (`--url`), the forecasts' measured median latency from the frame's send to the
@@ -140,10 +141,11 @@ def closed_loop(trials: list[Trial], actuator: Actuator, forecasts_of, stride: i
     """Track every trial with each command; `forecasts_of(trial)` gives its Forecasts."""
     errors: dict[str, list[np.ndarray]] = {"hold": [], "constant_velocity": [], "kneecast": []}
     lags: dict[str, list[float]] = {name: [] for name in errors}
-    latencies, horizon, traces = [], None, []
+    latencies, horizon, traces, pred_len = [], None, [], None
     for trial in trials:
         rate, knee = trial.sample_rate_hz, trial.target.astype(np.float64)
         forecasts = forecasts_of(trial)
+        pred_len = int(round(forecasts.trajectory.shape[1] * 1e3 / rate))
         latencies += forecasts.latency_ms.tolist()
         latency = float(np.median(forecasts.latency_ms))
         horizon = int(round((actuator.lag_ms + actuator.group_delay_ms + latency) * rate / 1e3))
@@ -163,7 +165,7 @@ def closed_loop(trials: list[Trial], actuator: Actuator, forecasts_of, stride: i
                      "residual_lag_ms": round(float(np.median(lags[name])), 1)} for name, e in errors.items()}  # fmt: skip
     return {"lag_ms": actuator.lag_ms, "actuator": {"bandwidth_hz": actuator.bandwidth_hz, "damping": actuator.damping,
                                                     "group_delay_ms": round(actuator.group_delay_ms, 1)},
-            "horizon_ms": horizon, "forecast_latency_ms": {"p50": round(float(np.median(latencies)), 2), "p99": round(float(np.percentile(latencies, 99)), 2)},
+            "horizon_ms": horizon, "model_reach_ms": pred_len, "forecast_latency_ms": {"p50": round(float(np.median(latencies)), 2), "p99": round(float(np.percentile(latencies, 99)), 2)},
             "recordings": [t.name for t, *_ in traces], "scored_s": round(sum(len(e) for e in errors["hold"]) / trials[0].sample_rate_hz, 1),
             "commands": result,
             "rms_reduction_vs_hold": round(1.0 - result["kneecast"]["rms_deg"] / result["hold"]["rms_deg"], 3),
