@@ -54,6 +54,7 @@ def register(subparsers) -> None:
     c.add_argument("--models", type=Path, default=Path("models"), help="offline: the model repository (default models)")
     c.add_argument("--stride", type=int, default=10, help="frames between forecasts (default 10)")
     c.add_argument("--seconds", type=float, help="only the first SECONDS of each recording (synthetic: its length, default 30)")
+    c.add_argument("--seed", type=int, default=0, help="synthetic: the generator seed (0: the bundled model's own person; another: a new one)")
     c.add_argument("--token", help="bearer token, when the server requires one")
     c.add_argument("--json", type=Path, help="write the report here")
     c.add_argument("--plot", type=Path, help="write the three joints against the knee here (PNG; matplotlib)")
@@ -66,7 +67,7 @@ def run_closed_loop(args: argparse.Namespace) -> int:
     from kneecast.clients.stream import KneecastError
 
     try:
-        trials = [load_recording(r, fmt=args.fmt, seconds=args.seconds) for r in args.recordings]
+        trials = [load_recording(r, fmt=args.fmt, seconds=args.seconds, seed=args.seed) for r in args.recordings]
         if args.url:
             from kneecast.clients.http import models
 
