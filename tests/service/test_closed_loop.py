@@ -35,7 +35,7 @@ def test_offline_the_forecast_cancels_most_of_the_lag_on_a_synthetic_walk(tmp_pa
     assert kneecast(["closed-loop", "synthetic", "--seconds", "6", "--lag-ms", "40", "--models", str(MODELS), "--json", str(out)]) == 0
     report = json.loads(out.read_text())
     hold, cv, forecast = (report["commands"][c] for c in ("hold", "constant_velocity", "kneecast"))
-    assert report["horizon_ms"] == round(40 + report["actuator"]["group_delay_ms"]) and report["forecast_latency_ms"]["p50"] == 0
+    assert report["horizon_ms"] == round(40 + Actuator(40).group_delay_ms) and report["forecast_latency_ms"]["p50"] == 0
     assert forecast["rms_deg"] < cv["rms_deg"] < hold["rms_deg"] and report["rms_reduction_vs_hold"] >= 0.4
     assert hold["residual_lag_ms"] > 50 and abs(forecast["residual_lag_ms"]) < abs(hold["residual_lag_ms"])
     assert "kneecast lowers the RMS tracking error by" in capsys.readouterr().out
@@ -48,7 +48,7 @@ def test_through_a_real_server_the_measured_latency_lengthens_the_horizon(tmp_pa
         assert kneecast(["closed-loop", "synthetic", "--seconds", "4", "--lag-ms", "40", "--url", server.ws_url, "--json", str(out)]) == 0
     report = json.loads(out.read_text())
     latency = report["forecast_latency_ms"]["p50"]
-    assert 0 < latency < 50 and report["horizon_ms"] == round(40 + report["actuator"]["group_delay_ms"] + latency)
+    assert 0 < latency < 50 and abs(report["horizon_ms"] - (40 + Actuator(40).group_delay_ms + latency)) <= 0.51  # p50 is rounded
     assert report["commands"]["kneecast"]["rms_deg"] < report["commands"]["hold"]["rms_deg"]
 
 
