@@ -74,7 +74,16 @@ def measure(config: LoadConfig, frames, server_pid: int | None, start_at: float 
         result["server_cpu_ms_per_forecast"] = cpu_per_forecast(cpu, loop_s, result["forecasts"])
     result["client_cpu"] = client_cpu
     result["machine"] = report.machine()
+    result["served"] = served_runtimes(config.url, config.token)
     return result
+
+
+def served_runtimes(url: str, token: str | None) -> dict[str, dict | None]:
+    """What computed the forecasts, per served model ("NAME/VERSION": /v1/models' `runtime`): with
+    `--runtime auto` the server chooses at start, so the run must say what it chose."""
+    from kneecast.clients.http import models
+
+    return {f"{m['name']}/{m['version']}": m.get("runtime") for m in models(url, token=token)}
 
 
 @contextlib.contextmanager

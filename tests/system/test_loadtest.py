@@ -47,6 +47,7 @@ def test_short_loadtest_reports(server_args, tmp_path, capsys):
     assert per["event_loop"] > 0 and per["other_threads"] > 0
     assert per["total"] == pytest.approx(per["event_loop"] + per["other_threads"])
     assert per["total"] == pytest.approx(1e3 * report["server_cpu"]["cpu_seconds"] / report["forecasts"])
+    assert report["served"]["focalgatednet/1"]["chosen"] == "onnxruntime fp32"  # what computed the forecasts, pinned or chosen
     markdown = (tmp_path / "loadtest.md").read_text()
     assert "| sessions | p50 ms |" in markdown and "kneecast_inference_seconds" in markdown
     machine = report["machine"]  # named beyond its model name, which a VM can reduce to "AMD EPYC"
