@@ -38,6 +38,7 @@ class Scored:
     seq: list[int]  # Python ints: a protocol seq may exceed int64
     abs_error_deg: np.ndarray  # [n, horizons]
     missed: np.ndarray  # [n, coverages, horizons] bool
+    half_width_deg: np.ndarray  # [n, coverages, horizons]: the half widths each was sent with
 
 
 class LiveAccuracy:
@@ -80,7 +81,7 @@ class LiveAccuracy:
         kept = min(count, n)
         self.knee[((first_seq + count - kept) % n + np.arange(kept)) % n] = np.asarray(knee_deg, np.float64)[-kept:]
         self.last_seq = max(self.last_seq, first_seq + count - 1)
-        seqs, errors, misses = [], [], []
+        seqs, errors, misses, halves = [], [], [], []
         longest, shortest = int(self.steps.max()), int(self.steps.min())  # the horizons come in the client's order
         while self.pending and self.pending[0][0] + longest <= self.last_seq:
             seq, forecast, half = self.pending.popleft()
@@ -95,9 +96,10 @@ class LiveAccuracy:
             seqs.append(seq)
             errors.append(error)
             misses.append(missed)
+            halves.append(half)
         if not errors:
             return None
-        result = Scored(seqs, np.stack(errors), np.stack(misses))
+        result = Scored(seqs, np.stack(errors), np.stack(misses), np.stack(halves))
         self.scored += len(seqs)
         self.error_sum += result.abs_error_deg.sum(axis=0)
         self.misses += result.missed.sum(axis=0)

@@ -57,6 +57,10 @@ class Metrics:
         self.interval_misses = Counter(
             "kneecast_interval_misses", "Streaming: of those, the truth outside the interval", accuracy + ["coverage"], registry=registry
         )
+        self.interval_width = Counter(
+            "kneecast_interval_width_deg", "Streaming: the summed width of those intervals (mean width: this rate over the scored rate)",
+            accuracy + ["coverage"], registry=registry,
+        )  # fmt: skip
         self.degraded = Counter(
             "kneecast_forecast_degraded", "Streaming (sessions with notices): degraded-forecast episodes, by reason (flat, error)",
             MODEL + ["reason"], registry=registry,
@@ -106,11 +110,12 @@ class ModelMetrics:
     def error(self, code: str) -> None:
         self.server.error(code, self.labels)
 
-    def accuracy(self, horizons_ms: list[float], coverages: list[float]) -> tuple[list, list[list], list[list]]:
+    def accuracy(self, horizons_ms: list[float], coverages: list[float]) -> tuple[list, list[list], list[list], list[list]]:
         """One session's series: the abs-error histogram per horizon, and per coverage and horizon the
-        scored and missed counters (children looked up once per session, not per forecast)."""
+        scored, missed and summed-width counters (children looked up once per session, not per forecast)."""
         hs = [f"{h:g}" for h in horizons_ms]
         error = [self.server.forecast_abs_error.labels(*self.labels, h) for h in hs]
         scored = [[self.server.interval_scored.labels(*self.labels, h, f"{c:g}") for h in hs] for c in coverages]
         missed = [[self.server.interval_misses.labels(*self.labels, h, f"{c:g}") for h in hs] for c in coverages]
-        return error, scored, missed
+        width = [[self.server.interval_width.labels(*self.labels, h, f"{c:g}") for h in hs] for c in coverages]
+        return error, scored, missed, width

@@ -285,7 +285,7 @@ class Session:
         """The forecasts whose truth just arrived, into the session's series (kneecast_forecast_abs_error_deg, ...)."""
         if scored is None:
             return
-        error, counted, missed = self.accuracy
+        error, counted, missed, width = self.accuracy
         for j, histogram in enumerate(error):
             for value in scored.abs_error_deg[:, j]:
                 histogram.observe(value)
@@ -293,6 +293,7 @@ class Session:
             for j, counter in enumerate(coverage):
                 counter.inc(len(scored.missed))
                 missed[i][j].inc(int(scored.missed[:, i, j].sum()))
+                width[i][j].inc(2.0 * float(scored.half_width_deg[:, i, j].sum()))
 
     def intervals(self, forecast) -> list[Interval] | None:
         if not self.start.intervals:

@@ -82,6 +82,9 @@ def test_intervals_and_live_scores_equal_an_offline_scoring(server):
         cov = {**label, "coverage": "0.9"}
         assert series(after, "kneecast_interval_forecasts_scored_total", **cov) - series(before, "kneecast_interval_forecasts_scored_total", **cov) == len(scored)
         assert series(after, "kneecast_interval_misses_total", **cov) - series(before, "kneecast_interval_misses_total", **cov) == sum(misses)
+        widths = sum(p["intervals"][0]["upper_deg"][j] - p["intervals"][0]["lower_deg"][j] for p in scored)  # the widths sent
+        width = series(after, "kneecast_interval_width_deg_total", **cov) - series(before, "kneecast_interval_width_deg_total", **cov)
+        assert width == pytest.approx(widths, rel=1e-4)
 
 
 def test_a_coverage_the_manifest_did_not_calibrate_is_refused_naming_those_it_did(server):

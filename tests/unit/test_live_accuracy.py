@@ -28,6 +28,7 @@ def test_the_interval_a_forecast_was_sent_with_is_the_one_it_is_scored_against()
     live.forecast(1, np.array([0.0]))
     scored = live.frames(0, np.array([0.0, 3.0, 0.95]))  # both truths in one message
     assert scored.missed[:, 0, 0].tolist() == [True, False]  # 0.95 <= 1.0, the width sent, though it then grew
+    assert scored.half_width_deg[:, 0, 0].tolist() == [1.0, 1.0]  # both sent before either was scored
     assert live.half[0, 0] == pytest.approx(1.0 + STEP_SHARE * (0.9 - 0.1))
 
 
