@@ -29,7 +29,7 @@ from .backends import VARIANT_FILES, BackendUnavailable, open_backend, session_o
 from .batching import next_batch, probation_allowed, wait_s
 from .metrics import ModelMetrics
 from .repository import LoadedModel, ModelArtifactError, ModelRepository
-from .runtime_choice import CANDIDATES, Candidate, RuntimeChoice, choose, refusal, time_backend, timing_windows
+from .runtime_choice import CANDIDATES, Candidate, RuntimeChoice, choose, refusal, time_candidates, timing_windows
 from .settings import Settings, resolve_serving
 
 # A window from an established session this recent keeps the workers from windows on probation
@@ -62,9 +62,9 @@ def load_model(settings: Settings, name: str, version: int | None = None) -> Loa
         except BackendUnavailable as error:  # not installed, or this CPU lacks the precision
             candidate.refused = str(error).split(": ", 1)[-1]
             continue
-        candidate.loaded_ms, candidate.p50_ms = time_backend(opened[candidate.label].backend, timing_windows(manifest), serving.inference_workers)
     if not opened:
         raise ModelArtifactError(f"{name}: no runtime can serve it: " + "; ".join(f"{c.label}: {c.refused}" for c in candidates))
+    time_candidates({label: model.backend for label, model in opened.items()}, candidates, timing_windows(manifest), serving.inference_workers)
     best = choose(candidates)
     choice = RuntimeChoice(best.runtime, best.variant, "auto", candidates)
     log.info("%s version %s: serving %s, chosen by timing (%s)", manifest.name, manifest.version, best.label,

@@ -3,8 +3,9 @@
 Which is fastest depends on the CPU (AMX, AVX512-BF16, VNNI) and on the load: OpenVINO's bf16 can be
 1.75 x faster than onnxruntime's fp32 for one window alone and gain nothing with both cores busy.
 So at start each candidate the model admits is opened and timed the way the engine will run it:
-`workers` threads calling it at once for TIMING_S, the figure being the time one worker spends per
-window while all do (its batch-1 p50 alone is reported beside it). onnxruntime fp32 is the default
+`workers` threads calling it at once, the figure being the time one worker spends per window while
+all do (its batch-1 p50 alone is reported beside it); ROUNDS rounds of TIMING_S each, the candidates
+in turn, the median kept, so a burst of load on the machine hits every candidate alike. onnxruntime fp32 is the default
 and the reference; another candidate is chosen only when it costs at least MARGIN less, so two
 candidates within noise of each other never flip from one start to the next.
 
@@ -28,7 +29,8 @@ from kneecast.manifest import Manifest
 CANDIDATES = (("onnxruntime", "fp32"), ("onnxruntime", "int8"), ("openvino", "fp32"), ("openvino", "bf16"), ("openvino", "int8"))
 REFERENCE = ("onnxruntime", "fp32")
 MAE_DELTA_BOUND_DEG = 0.01  # a reduced precision may move the MAE by this much at any horizon
-TIMING_S = 0.3  # per candidate, with every worker busy
+TIMING_S = 0.25  # per candidate and round, with every worker busy
+ROUNDS = 3  # the candidates timed in turn this many times; the median counts
 MARGIN = 0.15  # another candidate must cost this share less than onnxruntime fp32 to be chosen
 
 
@@ -118,6 +120,18 @@ def time_backend(backend, windows: np.ndarray, workers: int, seconds: float = TI
         t.join()
     wall = time.perf_counter() - began
     return 1e3 * wall * workers / max(sum(counts), 1), 1e3 * float(np.median(alone))
+
+
+def time_candidates(backends: dict[str, object], candidates: list[Candidate], windows: np.ndarray, workers: int) -> None:
+    """Time every admitted candidate (`backends` by label) in ROUNDS interleaved rounds; medians kept."""
+    timings: dict[str, list[tuple[float, float]]] = {label: [] for label in backends}
+    for _ in range(ROUNDS):
+        for label, backend in backends.items():
+            timings[label].append(time_backend(backend, windows, workers))
+    for candidate in candidates:
+        if candidate.label in timings:
+            candidate.loaded_ms = float(np.median([t[0] for t in timings[candidate.label]]))
+            candidate.p50_ms = float(np.median([t[1] for t in timings[candidate.label]]))
 
 
 def choose(candidates: list[Candidate]) -> Candidate:
