@@ -62,7 +62,7 @@ def register(subparsers) -> None:
 
 
 def run_closed_loop(args: argparse.Namespace) -> int:
-    from kneecast.clients.closed_loop import Actuator, closed_loop, offline_forecasts, plot, served_forecasts, write_json
+    from kneecast.clients.closed_loop import Actuator, closed_loop, offline_forecaster, plot, served_forecasts, write_json
     from kneecast.clients.replay import load_recording
     from kneecast.clients.stream import KneecastError
 
@@ -79,8 +79,7 @@ def run_closed_loop(args: argparse.Namespace) -> int:
         else:
             from kneecast.service.repository import ModelRepository
 
-            folder = ModelRepository(args.models).resolve(args.model)
-            forecasts_of = lambda trial: offline_forecasts(folder, trial, args.stride)  # noqa: E731
+            forecasts_of = offline_forecaster(ModelRepository(args.models).resolve(args.model), args.stride)
         report = closed_loop(trials, Actuator(args.lag_ms, args.bandwidth_hz, args.damping), forecasts_of, args.stride)
     except (KneecastError, ValueError, FileNotFoundError, RuntimeError) as error:
         raise SystemExit(f"kneecast closed-loop: {error}") from error

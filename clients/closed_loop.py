@@ -71,23 +71,28 @@ class Forecasts:
     latency_ms: np.ndarray  # per forecast, 0 offline
 
 
-def offline_forecasts(model_dir: Path, trial: Trial, stride: int) -> Forecasts:
-    """The model run here (onnxruntime, the manifest's preprocessing) on every stride-th window."""
+def offline_forecaster(model_dir: Path, stride: int):
+    """trial -> its Forecasts, the model run here (onnxruntime, the manifest's preprocessing as a fresh
+    stream per trial) on every stride-th window; the manifest and session are opened once."""
     import onnxruntime as ort
 
     from kneecast.gait.transforms import build_stream_transform
     from kneecast.manifest import load_manifest
 
     manifest = load_manifest(model_dir / "manifest.json")
-    frames = model_frames(trial, manifest.channel_names)
-    if manifest.preprocessing:
-        frames = build_stream_transform(manifest.preprocessing, manifest.channel_names).apply(frames)
     session = ort.InferenceSession(str(model_dir / manifest.files["fp32"].path), providers=["CPUExecutionProvider"])
-    ends = np.arange(manifest.seq_len - 1, len(frames), stride)
-    windows = np.lib.stride_tricks.sliding_window_view(frames, manifest.seq_len, axis=0)[ends - manifest.seq_len + 1].transpose(0, 2, 1)
-    out = np.concatenate([session.run(None, {session.get_inputs()[0].name: np.ascontiguousarray(windows[i : i + 256])})[0]
-                          for i in range(0, len(windows), 256)])  # fmt: skip
-    return Forecasts(ends, ends, out, np.zeros(len(ends)))
+    name, seq_len = session.get_inputs()[0].name, manifest.seq_len
+
+    def forecasts_of(trial: Trial) -> Forecasts:
+        frames = model_frames(trial, manifest.channel_names)
+        if manifest.preprocessing:
+            frames = build_stream_transform(manifest.preprocessing, manifest.channel_names).apply(frames)
+        ends = np.arange(seq_len - 1, len(frames), stride)
+        windows = np.lib.stride_tricks.sliding_window_view(frames, seq_len, axis=0)[ends - seq_len + 1].transpose(0, 2, 1)
+        out = np.concatenate([session.run(None, {name: np.ascontiguousarray(windows[i : i + 256])})[0] for i in range(0, len(windows), 256)])
+        return Forecasts(ends, ends, out, np.zeros(len(ends)))
+
+    return forecasts_of
 
 
 def served_forecasts(url: str, trial: Trial, model_channels: list[str], stride: int, model: str | None, token: str | None) -> Forecasts:

@@ -37,6 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from kneecast import provenance
+from kneecast.clients.closed_loop import model_frames, offline_forecaster
 from kneecast.gait.recording import Trial
 from kneecast.service.degradation import ERROR_S, FLAT_S, FlatChannels, RunningError
 from kneecast.service.live_accuracy import LiveAccuracy
@@ -75,20 +76,8 @@ class AdaptiveConformal:
         self.errors.append(error)
 
 
-def forecasts(onnx_path: Path, data: np.ndarray, seq_len: int) -> tuple[np.ndarray, np.ndarray]:
-    """(window-end frames [n], forecasts [n, pred_len]) of every STRIDE-th window of one trial."""
-    import onnxruntime as ort
-
-    session = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
-    ends = np.arange(seq_len - 1, len(data), STRIDE)
-    windows = np.lib.stride_tricks.sliding_window_view(data, seq_len, axis=0)[ends - seq_len + 1].transpose(0, 2, 1)
-    out = [session.run(None, {session.get_inputs()[0].name: np.ascontiguousarray(windows[i : i + 256])})[0]
-           for i in range(0, len(windows), 256)]  # fmt: skip
-    return ends, np.concatenate(out)
-
-
 def replay(trials: list[tuple[np.ndarray, np.ndarray, np.ndarray]], knee: int, steps: list[int], half: np.ndarray) -> dict:
-    """Stream (frames, window ends, forecasts) trial after trial as one session (a 1 s gap between
+    """Stream (frames in the model's channel order, window ends, forecasts) trial after trial as one session (a 1 s gap between
     trials); per rule: for each scored forecast its seq, misses [h] and half widths sent [h]; and the
     session's degraded-forecast checks: the running error's highest ratio and the notices raised."""
     tracker = LiveAccuracy(steps, [COVERAGE], half[None, :], CHUNK)
@@ -164,7 +153,7 @@ def biomechzoo_trials(data: Path, manifest: dict, people: list[str]) -> list[Tri
 
     with warnings.catch_warnings():  # the files the format skips (static trials, loose electrodes), listed at export
         warnings.simplefilter("ignore", UserWarning)
-        trials = load_trials(DataConfig(data=(str(data),), format="biomechzoo", schema=manifest["channel_schema"], emg_envelope=True))
+        trials = load_trials(DataConfig(data=(str(data),), format="biomechzoo", schema=manifest["channel_schema"]))  # raw, as streamed
     return [t for t in trials if t.subject in people]
 
 
@@ -174,8 +163,12 @@ def scenario(name: str, model_dir: Path, trials: list[Trial], what: str) -> dict
     half = np.array(manifest["intervals"]["half_width_deg"][f"{COVERAGE:g}"])[np.asarray(steps) - 1]
     names = [c["name"] for c in manifest["channels"]]
     knee = names.index(manifest["target"]["channel"])
-    onnx_path = model_dir / manifest["files"]["fp32"]["path"]
-    streamed = [(t.data, *forecasts(onnx_path, t.data, manifest["seq_len"])) for t in trials if len(t.data) >= manifest["seq_len"]]
+    forecasts_of = offline_forecaster(model_dir, STRIDE)  # the service's preprocessing on the raw frames, as a session gets them
+    streamed = []
+    for trial in trials:
+        if len(trial.data) >= manifest["seq_len"]:
+            forecast = forecasts_of(trial)
+            streamed.append((model_frames(trial, names), forecast.seq, forecast.trajectory))
     rows, running_error = replay(streamed, knee, steps, half)
     rate = float(manifest["sample_rate_hz"])
     return {"scenario": name, "what": what, "model": f"{manifest['name']}/{manifest['version']}",
