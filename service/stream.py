@@ -228,8 +228,9 @@ class Session:
                     await self.notify(last, code, [self.knee_column], "error")
         if self.flat is not None:
             went_flat, recovered = self.flat.frames(frames)
-            await self.notify(last, "forecast_degraded", went_flat, "flat")
-            await self.notify(last, "forecast_recovered", recovered, "flat")
+            if went_flat or recovered:  # almost every message has nothing to say: no coroutine for it
+                await self.notify(last, "forecast_degraded", went_flat, "flat")
+                await self.notify(last, "forecast_recovered", recovered, "flat")
         self.served.metrics.frames.inc(len(frames))
         self.frames_received += len(frames)
         self.mirror((seq, frames))  # not copied: nothing writes into a decoded message's frames
