@@ -14,7 +14,7 @@ spec.loader.exec_module(tables)
 
 
 def test_every_table_block_equals_its_summary():
-    for path in (tables.REPORT, tables.README):
+    for path in (tables.REPORT, tables.README, tables.INTERVALS):
         text = path.read_text()
         assert tables.BLOCK.search(text), f"{path.name} has no tables.py block"
         assert tables.refreshed(text) == text, f"{path.name}: run python docs/report/accuracy/tables.py --write"

@@ -221,6 +221,7 @@ def floor_check(target: str, arch: str) -> str:
 REPORT = Path(__file__).parents[1] / "accuracy.md"
 README = REPO / "README.md"
 MODELS_DOC = REPO / "docs" / "models.md"
+INTERVALS = Path(__file__).parents[1] / "intervals.md"
 RUN_ALL = Path(__file__).with_name("run_all.sh")
 
 
@@ -294,7 +295,7 @@ def main() -> None:
     if args.choose:
         print(choose()[0])
     elif args.write:
-        for path in (REPORT, README, MODELS_DOC):
+        for path in (REPORT, README, MODELS_DOC, INTERVALS):
             path.write_text(refreshed(path.read_text()))
     else:
         print(refreshed(REPORT.read_text()))
