@@ -11,42 +11,21 @@ time k / sample_rate_hz; each forecast is pushed with the timestamp of the frame
 from __future__ import annotations
 
 import asyncio
-import bisect
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
-from kneecast.clients.stream import KneecastError, Notice, Prediction, StreamClient, read_messages
-from kneecast.gait.alignment import Aligner, AlignmentEvent, StreamSpec
+from kneecast.clients.bridge import BridgeStats, ForwardingSession, MappingError
+from kneecast.clients.stream import Prediction, StreamClient
+from kneecast.gait.alignment import Aligner, StreamSpec
 
-from .mapping import Mapping, MappingError
+from .mapping import Mapping
 
 log = logging.getLogger("kneecast.lsl")
 TIME_CORRECTION_EVERY_S = 2.0  # liblsl re-measures its offsets on this scale; 100 ppm x 2 s = 0.2 ms steps
 FORECAST_TYPE = "KneeForecast"
-
-
-@dataclass
-class BridgeStats:
-    """What one run did; `pulled`/`sent` are filled only with record=True (the bench's offline checks)."""
-
-    frames_sent: int = 0
-    forecasts: int = 0
-    events: list = field(default_factory=list)  # AlignmentEvents, and the server's gap messages (dicts)
-    errors: dict = field(default_factory=dict)
-    bridge_latency_ms: list[float] = field(default_factory=list)  # newest sample -> forecast pushed, less the service's total
-    service_total_ms: list[float] = field(default_factory=list)
-    forecasts_log: list[tuple[int, list[float]]] = field(default_factory=list)  # (seq, knee angles per horizon)
-    pulled: list[list[tuple[np.ndarray, np.ndarray]]] = field(default_factory=list)  # per stream: (LSL times, mapped values)
-    sent: list[tuple[int, np.ndarray]] = field(default_factory=list)  # (first seq, frames)
-    channels: list[str] = field(default_factory=list)  # the aligned frame's channel order
-    specs: list[StreamSpec] = field(default_factory=list)
-    sample_rate_hz: float = 0.0
-    seq_len: int = 0
-    horizons_ms: list[float] = field(default_factory=list)
-    model: str = ""
 
 
 @dataclass
@@ -105,7 +84,7 @@ def forecast_outlet(name: str, model: str, version: int, horizons_ms: list[float
     return pylsl.StreamOutlet(info)
 
 
-class Bridge:
+class Bridge(ForwardingSession):
     def __init__(self, mapping: Mapping, url: str, *, where: str = "mapping", stride: int = 10,
                  horizons_ms: list[float] | None = None, token: str | None = None, outlet_name: str = "kneecast-forecast",
                  max_wait_ms: float | None = None, max_hold_ms: float = 1000.0, resolve_timeout_s: float = 5.0,
@@ -113,27 +92,16 @@ class Bridge:
         self.mapping, self.url, self.where = mapping, url, where
         self.stride, self.horizons_ms, self.token, self.outlet_name = stride, horizons_ms, token, outlet_name
         self.max_wait_ms, self.max_hold_ms = max_wait_ms, max_hold_ms
-        self.resolve_timeout_s, self.poll_s, self.record = resolve_timeout_s, poll_s, record
-        self.stats = BridgeStats()
-        self.sent_index: list[tuple[int, float]] = []  # (last seq of a message, newest sample time when it was sent)
-
-    def check_model(self) -> None:
-        """The mapping against the served model's channels, before any stream is opened."""
-        from kneecast.clients.http import models
-
-        served = models(self.url, token=self.token)
-        chosen = [m for m in served if self.mapping.model in (None, m["name"]) and self.mapping.version in (None, m["version"])]
-        if not chosen:
-            raise MappingError(f"{self.where}: model: {self.mapping.model!r} is not served by {self.url} "
-                               f"(it serves {[m['name'] for m in served]})")  # fmt: skip
-        if self.mapping.model is not None or len(chosen) == 1:
-            self.mapping.check_model([c["name"] for c in chosen[0]["manifest"]["channels"]], self.where)
+        super().__init__(record)
+        self.resolve_timeout_s, self.poll_s = resolve_timeout_s, poll_s
 
     async def run(self, duration_s: float | None = None, idle_stop_s: float | None = None,
                   started: asyncio.Event | None = None) -> BridgeStats:
         """Bridge until duration_s after the start, or until no sample came for idle_stop_s (after the first)."""
+        import pylsl
+
         loop = asyncio.get_running_loop()
-        self.check_model()
+        self.mapping.check_served(self.url, self.where, self.token)
         inputs = await loop.run_in_executor(None, resolve, self.mapping, self.where, self.resolve_timeout_s)
         for entry in inputs:
             entry.offset_s = await loop.run_in_executor(None, entry.inlet.time_correction, self.resolve_timeout_s)
@@ -151,7 +119,11 @@ class Bridge:
                      ready.model, ready.version, self.outlet_name)  # fmt: skip
             for entry in inputs:  # start from now: the backlog an outlet sends a new inlet is history, not a stream
                 entry.inlet.flush()
-            receiver = asyncio.create_task(self.receive(client, outlet, rate))
+            def publish(message: Prediction) -> float:  # timestamped with its frame's LSL time
+                outlet.push_sample(message.knee_angle_deg, message.seq / rate)
+                return pylsl.local_clock()
+
+            receiver = asyncio.create_task(self.receive(client, publish))
             correction = asyncio.create_task(self.refresh_time_corrections(inputs))
             if started is not None:
                 started.set()
@@ -184,55 +156,8 @@ class Bridge:
                 if self.record:
                     self.stats.pulled[k].append((times, values))
                 newest, got_data, last_data = max(newest, float(times[-1])), True, now
-            out = aligner.advance()
-            self.note(out.events)
-            if out.first_seq is not None:
-                for start in range(0, len(out.frames), max_frames):
-                    frames = out.frames[start : start + max_frames]
-                    seq = out.first_seq + start
-                    self.sent_index.append((seq + len(frames) - 1, newest))
-                    await client.send_frames(frames, seq=seq)
-                    if self.record:
-                        self.stats.sent.append((seq, frames))
-                self.stats.frames_sent += len(out.frames)
+            await self.send(client, aligner.advance(), max_frames, newest)
             await asyncio.sleep(self.poll_s)
-
-    def note(self, events: list[AlignmentEvent]) -> None:
-        for event in events:
-            log.warning("stream %r: %s, %d %s at frame %d", event.stream, event.action, event.frames,
-                        "samples" if event.action == "dropped" else "frames", event.seq)  # fmt: skip
-        self.stats.events += events
-
-    async def receive(self, client: StreamClient, outlet, rate: float) -> None:
-        """Forecasts -> the outlet, timestamped with their frame's LSL time; the bridge's own latency per forecast."""
-        import pylsl
-
-        def on_error(error: KneecastError) -> None:
-            self.stats.errors[error.code] = self.stats.errors.get(error.code, 0) + 1
-            log.error("server: %s", error)
-
-        def on_message(message) -> None:
-            if isinstance(message, Prediction):
-                outlet.push_sample(message.knee_angle_deg, message.seq / rate)
-                pushed = pylsl.local_clock()
-                total = message.latency_ms.total
-                newest = self.newest_before(message.seq)
-                if newest is not None:
-                    self.stats.bridge_latency_ms.append((pushed - newest) * 1e3 - total)
-                self.stats.service_total_ms.append(total)
-                self.stats.forecasts += 1
-                self.stats.forecasts_log.append((message.seq, message.knee_angle_deg))
-            elif isinstance(message, Notice) and message.type == "gap":
-                self.stats.events.append(message.model_dump())
-                log.warning("server: %s", message.model_dump())
-
-        await read_messages(client, on_message, on_error)
-
-    def newest_before(self, seq: int) -> float | None:
-        """The newest sample time when the message holding frame `seq` was sent."""
-        i = bisect.bisect_left(self.sent_index, (seq, -np.inf))
-        del self.sent_index[:i]  # forecasts come in increasing seq: older messages are done with
-        return self.sent_index[0][1] if self.sent_index else None
 
     async def refresh_time_corrections(self, inputs: list[Input]) -> None:
         loop = asyncio.get_running_loop()

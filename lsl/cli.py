@@ -64,7 +64,9 @@ def _bridge(args: argparse.Namespace) -> int:
     from kneecast.clients.stream import KneecastError
 
     from .bridge import Bridge
-    from .mapping import MappingError, load_mapping
+    from kneecast.clients.bridge import MappingError
+
+    from .mapping import load_mapping
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     logging.getLogger("httpx").setLevel(logging.WARNING)

@@ -15,31 +15,13 @@ import json
 from pathlib import Path
 from typing import Literal
 
-import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from kneecast.clients.bridge import ChannelSet, ScaledChannel, load_mapping_file
 
 
-class MappingError(ValueError):
-    """A mapping file that cannot be used; the message names the file and the field."""
-
-
-class ChannelMap(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
+class ChannelMap(ScaledChannel):
     index: int = Field(ge=0, description="channel index in the LSL stream")
-    channel: str = Field(min_length=1, description="the model's (schema's) channel it feeds")
-    scale: float = Field(1.0, description="multiplies the LSL value into the model channel's unit (e.g. 1000 for V -> mV)")
-    knee_sign: Literal[1, -1] = Field(1, description="-1 when the device reports knee flexion negative (kneecast: positive)")
-
-    @model_validator(mode="after")
-    def _nonzero_scale(self) -> "ChannelMap":
-        if self.scale == 0 or not np.isfinite(self.scale):
-            raise ValueError(f"scale must be finite and non-zero, got {self.scale}")
-        return self
-
-    @property
-    def gain(self) -> float:
-        return self.scale * self.knee_sign
 
 
 class StreamMap(BaseModel):
@@ -80,52 +62,18 @@ class StreamMap(BaseModel):
         return " ".join(f"{key}={value!r}" for key, value in (("name", self.name), ("type", self.type), ("source_id", self.source_id)) if value)
 
 
-class Mapping(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-    model: str | None = Field(None, description="the served model to stream to (default: the server's default)")
-    version: int | None = None
+class Mapping(ChannelSet):
     streams: list[StreamMap] = Field(min_length=1)
-
-    @model_validator(mode="after")
-    def _each_channel_once(self) -> "Mapping":
-        names = [c.channel for s in self.streams for c in s.channels]
-        twice = sorted({n for n in names if names.count(n) > 1})
-        if twice:
-            raise ValueError(f"model channels {twice} are fed by more than one stream channel")
-        return self
 
     @property
     def channels(self) -> list[str]:
         """The aligned frame's channel order: the streams' channels in the order of the file."""
         return [c.channel for s in self.streams for c in s.channels]
 
-    def check_model(self, model_channels: list[str], where: str) -> None:
-        """Every model channel is fed, and nothing else."""
-        unknown = [c for c in self.channels if c not in model_channels]
-        missing = [c for c in model_channels if c not in self.channels]
-        if unknown:
-            raise MappingError(f"{where}: channels {unknown} are not channels of the model (it reads {model_channels})")
-        if missing:
-            raise MappingError(f"{where}: the model's channels {missing} are not mapped; every model channel needs one stream channel")
-
 
 def load_mapping(path: str | Path) -> Mapping:
-    path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as error:
-        raise MappingError(f"{path}: cannot read the mapping file ({error.strerror})") from None
-    try:
-        return Mapping.model_validate_json(text)
-    except ValidationError as error:
-        first = error.errors(include_url=False)[0]
-        where = "".join(f"[{part}]" if isinstance(part, int) else f".{part}" for part in first["loc"]).lstrip(".")
-        message = first["msg"].removeprefix("Value error, ")
-        if first["type"] == "json_invalid":
-            raise MappingError(f"{path}: not JSON ({message})") from None
-        raise MappingError(f"{path}: {where or 'top level'}: {message}") from None
+    return load_mapping_file(path, Mapping)
 
 
-def write_mapping(path: str | Path, mapping: Mapping) -> None:
+def write_mapping(path: str | Path, mapping: ChannelSet) -> None:
     Path(path).write_text(json.dumps(mapping.model_dump(exclude_none=True), indent=1) + "\n")

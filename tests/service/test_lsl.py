@@ -17,7 +17,8 @@ pylsl = pytest.importorskip("pylsl")
 
 from kneecast.cli import build_parser, main  # noqa: E402
 from kneecast.lsl.bench import bench  # noqa: E402
-from kneecast.lsl.mapping import MappingError, load_mapping  # noqa: E402
+from kneecast.clients.bridge import MappingError  # noqa: E402
+from kneecast.lsl.mapping import load_mapping  # noqa: E402
 from kneecast.lsl.replay import load_published  # noqa: E402
 from kneecast.service.repository import ModelRepository  # noqa: E402
 
