@@ -10,6 +10,7 @@ way from `on_prediction`.
 from __future__ import annotations
 
 import bisect
+import json
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -109,20 +110,27 @@ def load_mapping_file(path: str | Path, kind: type[ChannelSet]) -> ChannelSet:
         raise MappingError(f"{path}: {where or 'top level'}: {message}") from None
 
 
+def write_mapping(path: str | Path, mapping: ChannelSet) -> None:
+    Path(path).write_text(json.dumps(mapping.model_dump(exclude_none=True), indent=1) + "\n")
+
+
 @dataclass
 class BridgeStats:
-    """What one run did; `pulled`/`sent` are filled only with record=True (the benches' offline checks)."""
+    """What one run did; `pulled`/`sent` are filled only with record=True (the benches' offline checks).
+    The per-sample series stay out of repr: CPython 3.11's asyncio.run formats the finished task, its
+    result included, while restoring the SIGINT handler, and printing them cost seconds of CPU."""
 
     frames_sent: int = 0
     forecasts: int = 0
+    stale_replaced: int = 0  # windows the server dropped for a fresher one of this session (frames that came in a burst)
     events: list = field(default_factory=list)  # AlignmentEvents, and the server's gap messages (dicts)
     notices: list[str] = field(default_factory=list)  # what the bridge told its user about its inputs
     errors: dict = field(default_factory=dict)
-    bridge_latency_ms: list[float] = field(default_factory=list)  # newest sample -> forecast published, less the service's total
-    service_total_ms: list[float] = field(default_factory=list)
-    forecasts_log: list[tuple[int, list[float]]] = field(default_factory=list)  # (seq, knee angles per horizon)
-    pulled: list[list[tuple[np.ndarray, np.ndarray]]] = field(default_factory=list)  # per stream: (clock times, mapped values)
-    sent: list[tuple[int, np.ndarray]] = field(default_factory=list)  # (first seq, frames)
+    bridge_latency_ms: list[float] = field(default_factory=list, repr=False)  # newest sample -> forecast published, less the service's total
+    service_total_ms: list[float] = field(default_factory=list, repr=False)
+    forecasts_log: list[tuple[int, list[float]]] = field(default_factory=list, repr=False)  # (seq, knee angles per horizon)
+    pulled: list[list[tuple[np.ndarray, np.ndarray]]] = field(default_factory=list, repr=False)  # per stream: (clock times, mapped values)
+    sent: list[tuple[int, np.ndarray]] = field(default_factory=list, repr=False)  # (first seq, frames)
     channels: list[str] = field(default_factory=list)  # the aligned frame's channel order
     specs: list[StreamSpec] = field(default_factory=list)
     sample_rate_hz: float = 0.0
@@ -175,6 +183,7 @@ class ForwardingSession:
             self.stats.bridge_latency_ms.append((published_at - newest) * 1e3 - total)
         self.stats.service_total_ms.append(total)
         self.stats.forecasts += 1
+        self.stats.stale_replaced += message.stale_replaced
         self.stats.forecasts_log.append((message.seq, message.knee_angle_deg))
 
     def newest_before(self, seq: int) -> float | None:

@@ -114,6 +114,7 @@ class Aligner:
         self.buffers = [_Buffer(s.n_channels) for s in specs]
         self.next_tick: int | None = None  # None before the start and after a reset
         self.emitted_until = -math.inf  # time of the newest emitted tick
+        self.last_emitted = -(1 << 62)  # the newest emitted tick
 
     @property
     def n_channels(self) -> int:
@@ -151,9 +152,9 @@ class Aligner:
             return empty
         if now is None:
             now = max(b.newest for b in self.buffers)
-        if self.next_tick is None:
+        if self.next_tick is None:  # the start, or a restart after a reset: never a tick already emitted
             start = max(float(b.times[0]) for b in self.buffers)
-            self.next_tick = math.ceil(start * self.rate_hz - TICK_EPS)
+            self.next_tick = max(math.ceil(start * self.rate_hz - TICK_EPS), self.last_emitted + 1)
         waited = math.floor((now - self.max_wait_s) * self.rate_hz + TICK_EPS)
         last_tick = min(max(self._covered_until(b, s), waited) for b, s in zip(self.buffers, self.specs))
         if last_tick < self.next_tick:  # nothing new is ready (hold runs are updated when frames go out)
@@ -167,7 +168,7 @@ class Aligner:
         aligned = empty
         if last_tick >= self.next_tick:
             aligned = Aligned(self.next_tick, self._frames(self.next_tick, last_tick))
-            self.next_tick, self.emitted_until = last_tick + 1, last_tick / self.rate_hz
+            self.next_tick, self.emitted_until, self.last_emitted = last_tick + 1, last_tick / self.rate_hz, last_tick
             self._prune()
         if reset is not None:
             events.append(self._reset(*reset))

@@ -20,7 +20,7 @@ from importlib import metadata
 from kneecast import provenance
 
 # Packages that contribute subcommands, in the order `--help` lists them.
-COMMAND_PACKAGES = ("gait", "training", "export", "service", "clients", "loadtest", "lsl")
+COMMAND_PACKAGES = ("gait", "training", "export", "service", "clients", "loadtest", "lsl", "ros2")
 REQUIREMENT_NAME = re.compile(r"\s*([A-Za-z0-9][A-Za-z0-9._-]*)\s*(?:\[([^\]]*)\])?")
 EXTRA_MARKER = re.compile(r"""extra\s*==\s*["']([^"']+)["']""")
 

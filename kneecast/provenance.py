@@ -21,7 +21,7 @@ REPOSITORY = Path(__file__).resolve().parent.parent  # the checkout, when kneeca
 RUNTIMES = ("onnxruntime", "openvino", "torch")  # what computes the timed figures
 # what a figure a `kneecast` command writes can depend on: the package's code, its models, its install.
 # "-dirty" means one of these differs from the commit; edits to docs, tests or records do not count.
-PRODUCT = ("kneecast", "gait", "training", "export", "service", "clients", "loadtest", "lsl", "models", "pyproject.toml", "setup.py")
+PRODUCT = ("kneecast", "gait", "training", "export", "service", "clients", "loadtest", "lsl", "ros2", "models", "pyproject.toml", "setup.py")
 _command: list[str] | None = None  # the arguments `kneecast` was run with, set by kneecast.cli.main
 
 

@@ -85,7 +85,8 @@ def _bridge(args: argparse.Namespace) -> int:
 
 
 def _replay(args: argparse.Namespace) -> int:
-    from .mapping import write_mapping
+    from kneecast.clients.bridge import write_mapping
+
     from .replay import Publisher, load_published
 
     try:

@@ -11,7 +11,6 @@ Every error names the file and the field (`mapping.json: streams[1].channels[0].
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Literal
 
@@ -73,7 +72,3 @@ class Mapping(ChannelSet):
 
 def load_mapping(path: str | Path) -> Mapping:
     return load_mapping_file(path, Mapping)
-
-
-def write_mapping(path: str | Path, mapping: ChannelSet) -> None:
-    Path(path).write_text(json.dumps(mapping.model_dump(exclude_none=True), indent=1) + "\n")

@@ -40,7 +40,7 @@ def dockerfile_install_steps() -> list[tuple[str, list[str]]]:
 def listed_commands(kneecast: Path, cwd: Path, env: dict) -> set[str]:
     """The subcommands `kneecast --help` lists (argparse indents each by four spaces)."""
     help_text = subprocess.run([str(kneecast), "--help"], cwd=cwd, env=env, capture_output=True, text=True, check=True).stdout
-    return set(re.findall(r"^    ([a-z][a-z-]*)", help_text, flags=re.MULTILINE))
+    return set(re.findall(r"^    ([a-z][a-z0-9-]*)", help_text, flags=re.MULTILINE))
 
 
 def wait_ready(url: str, process: subprocess.Popen, timeout_s: float = 60) -> None:
@@ -124,9 +124,9 @@ def test_serving_install_has_no_torch_and_serves(tmp_path):
     assert server.returncode in (0, -signal.SIGTERM) and "Application shutdown complete" in server.stdout.read()
 
     # The full checkout in the same venv, without extras (what `make serve`'s venv holds): the
-    # packages are there, torch, matplotlib, hdrhistogram and pylsl are not, so their commands are hidden.
+    # packages are there, torch, matplotlib, hdrhistogram, pylsl and rclpy are not, so their commands are hidden.
     full = tmp_path / "full"
-    for folder in ("kneecast", "gait", "training", "export", "service", "clients", "loadtest", "lsl"):
+    for folder in ("kneecast", "gait", "training", "export", "service", "clients", "loadtest", "lsl", "ros2"):
         shutil.copytree(REPO / folder, full / folder, ignore=shutil.ignore_patterns("__pycache__"))
     for name in ("pyproject.toml", "setup.py", "README.md"):
         shutil.copy(REPO / name, full / name)
@@ -135,8 +135,8 @@ def test_serving_install_has_no_torch_and_serves(tmp_path):
     subprocess.run([str(python), "-c", "import kneecast.training.cli, kneecast.loadtest.cli"], cwd=tmp_path, env=env, check=True)
     commands = listed_commands(kneecast, tmp_path, env)
     assert {"serve", "replay", "synth"} <= commands and not commands & {"train", "experiment", "export", "model", "bench", "loadtest"}
-    assert not commands & {"lsl", "lsl-replay", "lsl-bench"}  # pylsl is not installed
-    for command, extra in (("train", "train"), ("bench", "train"), ("loadtest", "tools"), ("lsl", "lsl")):
+    assert not commands & {"lsl", "lsl-replay", "lsl-bench", "ros2", "ros2-replay", "ros2-bench"}  # pylsl, rclpy not installed
+    for command, extra in (("train", "train"), ("bench", "train"), ("loadtest", "tools"), ("lsl", "lsl"), ("ros2", "ros2")):
         refused = subprocess.run([str(kneecast), command, "--out", "x"], cwd=tmp_path, env=env, capture_output=True, text=True)
         assert refused.returncode == 2 and f"pip install 'kneecast[{extra}]'" in refused.stderr and "Traceback" not in refused.stderr
 

@@ -15,7 +15,7 @@ from kneecast.cli import COMMAND_PACKAGES, build_parser, missing_distributions
 
 
 def test_every_extras_entry_names_a_command_and_a_real_extra():
-    commands = set(re.findall(r"^    ([a-z][a-z-]*)", build_parser().format_help(), flags=re.MULTILINE))
+    commands = set(re.findall(r"^    ([a-z][a-z0-9-]*)", build_parser().format_help(), flags=re.MULTILINE))
     declared = 0
     for package in COMMAND_PACKAGES:
         for command, extra in getattr(importlib.import_module(f"kneecast.{package}.cli"), "EXTRAS", {}).items():

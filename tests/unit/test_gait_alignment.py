@@ -206,3 +206,28 @@ def test_100_ppm_of_drift_over_10_minutes_causes_no_gap_and_no_reset():
     # one: then the frame holds the neighbouring sample, off by one 200 Hz step of a 1.1 Hz sine (<= 0.035)
     assert run["worst_error"] <= 2 * np.pi * 1.1 / IMU_FS + 1e-6
     assert run["frames_on_another_sample"] <= 0.25 * run["frames"]
+
+
+def test_after_a_reset_a_late_stream_never_makes_a_tick_go_out_twice():
+    """A stream silent past max_hold_s whose delayed samples then arrive: those before the newest
+    emitted tick are dropped, and the one at it starts no second copy of that tick."""
+    specs = [StreamSpec("a", RATE, 1), StreamSpec("b", RATE, 1)]
+    aligner = Aligner(specs, RATE, max_wait_s=0.02, max_hold_s=0.5)
+    ticks = np.arange(0, 3000) / RATE
+    seqs = []
+
+    def take(out):
+        if out.first_seq is not None:
+            seqs.extend(range(out.first_seq, out.first_seq + len(out.frames)))
+
+    for k in range(0, 3000, 10):
+        aligner.push(0, ticks[k : k + 10], ticks[k : k + 10, None])
+        if k < 1000:  # b on time for the first second, then its samples come only after a long stall
+            aligner.push(1, ticks[k : k + 10], ticks[k : k + 10, None])
+        elif k == 2000:
+            aligner.push(1, ticks[1000:2010], ticks[1000:2010, None])
+        elif k > 2000:
+            aligner.push(1, ticks[k : k + 10], ticks[k : k + 10, None])
+        take(aligner.advance())
+    assert np.all(np.diff(seqs) > 0), "a tick was emitted twice"
+    assert seqs[-1] >= 2980
