@@ -76,9 +76,17 @@ def lsl_bridge(report: dict) -> list[str]:
             f"MAE within {report['accuracy']['max_mae_difference_deg']:.2g} deg of offline"]
 
 
+def ros2_node(report: dict) -> list[str]:
+    return [f"ROS 2 node, {report['recording']} recording",
+            f"adds p99 {report['node_latency_ms']['p99']:.1f} ms beyond the service's own",
+            f"{report['forecast_rate_hz']:.0f} of {report['stride_rate_hz']:.0f} forecasts a second",
+            f"within {report['max_forecast_difference_deg']:.1g} deg of the WebSocket path"]
+
+
 # A row (found by these words in its first cell) -> the figures its JSON says it must quote.
 ROWS = {"bundled model": bundled_model, "paper-sized model": paper_model, "streaming": one_session,
-        "sessions one": sessions_per_machine, "behind HAProxy": replicas, "LSL bridge": lsl_bridge}
+        "sessions one": sessions_per_machine, "behind HAProxy": replicas, "LSL bridge": lsl_bridge,
+        "ROS 2 node": ros2_node}
 
 
 def performance_rows(text: str) -> list[list[str]]:
