@@ -1,11 +1,12 @@
 # Two entry points on a fresh machine: `make serve` and `make test`. Each creates .venv when missing.
 PYTHON ?= python3
 VENV := .venv
+OSL_VENV := .venv-osl
 BIN := $(VENV)/bin
 HOST ?= 127.0.0.1
 PORT ?= 8000
 
-.PHONY: serve test test-fast system-packages model model-biomechzoo experiment bench loadtest lock clean
+.PHONY: serve test test-fast osl-example system-packages model model-biomechzoo experiment bench loadtest lock clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -30,12 +31,26 @@ $(VENV)/.dev-installed: pyproject.toml setup.py | $(BIN)/python
 serve: $(VENV)/.serve-installed
 	$(BIN)/kneecast serve --host $(HOST) --port $(PORT)
 
-test: $(VENV)/.dev-installed system-packages
+test: $(VENV)/.dev-installed $(OSL_VENV)/.installed system-packages
 	$(BIN)/python -m pytest
 
 # The unit tier: pure functions and in-process code, no server, no subprocess (under a minute).
 test-fast: $(VENV)/.dev-installed
 	$(BIN)/python -m pytest tests/unit
+
+# The Open Source Leg example's environment: the serving package and opensourceleg, whose numpy < 2 pin the
+# training tools cannot share (tests/system/test_osl_example.py runs the example from it).
+$(OSL_VENV)/.installed: pyproject.toml setup.py
+	$(PYTHON) -m venv $(OSL_VENV)
+	$(OSL_VENV)/bin/pip install --quiet --upgrade pip
+	$(OSL_VENV)/bin/pip install --quiet -e '.[osl]'
+	touch $@
+
+# The example controller on the SDK's offline actuator, against a server started here for the run.
+osl-example: $(OSL_VENV)/.installed $(VENV)/.serve-installed
+	$(BIN)/kneecast serve --port 8765 & server=$$!; trap "kill $$server" EXIT; \
+	for i in $$(seq 60); do curl -sf localhost:8765/v2/health/ready >/dev/null && break; sleep 0.5; done; \
+	$(OSL_VENV)/bin/python -m kneecast.clients.examples.osl_feedforward synthetic --url ws://127.0.0.1:8765/v1/stream --offline --seconds 20 --json reports/osl-example.json
 
 # Debian packages two test files need: chromium (tests/service/test_ui.py's browser check) and haproxy
 # (tests/system/test_replicas.py). Installed as root with one apt-get update; without root or apt-get,
@@ -79,4 +94,4 @@ lock: $(VENV)/.dev-installed
 		--output-file deploy/requirements.lock pyproject.toml
 
 clean:
-	rm -rf $(VENV) build *.egg-info .pytest_cache
+	rm -rf $(VENV) $(OSL_VENV) build *.egg-info .pytest_cache
