@@ -151,9 +151,9 @@ def feedforward(latest: Prediction | None, seq: int, measured: float, horizon: i
 
 def run(recording: str, url: str, *, lag_ms: float = 40.0, seconds: float | None = None, stride: int = 10,
         model: str | None = None, token: str | None = None, offline: bool = True, max_age_ms: float = 100.0,
-        fmt: str | None = None) -> dict:
+        fmt: str | None = None, seed: int = 11) -> dict:
     """The controller over one recording; the figures of the run."""
-    trial = load_recording(recording, fmt=fmt)
+    trial = load_recording(recording, fmt=fmt, seconds=seconds, seed=seed)
     link = ForecastLink(url, stride, model, token)
     link.start()
     frames, knee = model_frames(trial, link.channels), trial.target.astype(np.float64)
@@ -207,13 +207,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--stride", type=int, default=10)
     parser.add_argument("--model", help="served model (default: the server's default)")
     parser.add_argument("--format", dest="fmt", help="the recording's format, as `kneecast replay --format`")
+    parser.add_argument("--seed", type=int, default=11, help="synthetic: the person's seed (default 11, one the bundled model never saw)")
     parser.add_argument("--token")
     parser.add_argument("--offline", action="store_true", help="no leg: the SDK's offline actuator")
     parser.add_argument("--json", type=Path, help="write the figures to this file")
     args = parser.parse_args(argv)
     record_command(sys.argv[1:] if argv is None else argv, program=("python", "-m", "kneecast.clients.examples.osl_feedforward"))
     figures = run(args.recording, args.url, lag_ms=args.lag_ms, seconds=args.seconds, stride=args.stride, model=args.model,
-                  token=args.token, offline=args.offline, fmt=args.fmt)  # fmt: skip
+                  token=args.token, offline=args.offline, fmt=args.fmt, seed=args.seed)  # fmt: skip
     print(json.dumps(figures, indent=1))
     if args.json:  # with the CPU, date, commit and command, as every kneecast report
         args.json.parent.mkdir(parents=True, exist_ok=True)
