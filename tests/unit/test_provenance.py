@@ -33,7 +33,7 @@ def test_provenance_names_cpu_date_commit_command_and_runtimes(monkeypatch):
     assert p["versions"]["python"] and p["versions"]["onnxruntime"]
     if (REPO / ".git").exists():
         head = git("rev-parse", "HEAD")
-        dirty = bool(git("status", "--porcelain", "--untracked-files=no"))
+        dirty = bool(git("status", "--porcelain", "--untracked-files=no", "--", *provenance.PRODUCT))  # docs, tests, records do not count
         assert p["commit"] == head + ("-dirty" if dirty else "")
         for manifest in REPO.glob("models/*/*/manifest.json"):  # which model files, since -dirty does not say
             files = json.loads(manifest.read_text())["files"]
