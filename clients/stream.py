@@ -281,7 +281,7 @@ class StreamClient:
 
 # Codes after which a new session on the same URL (another replica behind a balancer, or the same
 # server restarted) can succeed; unauthorized and message_too_large would only fail again.
-RECONNECT_CODES = frozenset({"connection_closed", "connection_failed", "shutting_down", "too_many_sessions",
+RECONNECT_CODES = frozenset({"connection_closed", "connection_failed", "shutting_down", "model_unloaded", "too_many_sessions",
                              "idle_timeout", "internal_error"})
 PERMANENT_CLOSE_CODES = (1008, 1009)  # policy violation (token), message too big
 

@@ -51,6 +51,7 @@ ERROR_CODES: dict[str, ErrorCode] = {
     "too_many_sessions": ErrorCode(1013, 503),
     "idle_timeout": ErrorCode(1001, 408),
     "shutting_down": ErrorCode(1001, 503),
+    "model_unloaded": ErrorCode(1001, 503),  # the session's model version was unloaded (POST /v2/repository/.../unload)
     "internal_error": ErrorCode(1011, 500),
     # observer sockets (/v1/sessions/{id}/observe)
     "unknown_session": ErrorCode(1008, 404),
@@ -61,6 +62,11 @@ ERROR_CODES: dict[str, ErrorCode] = {
     "bad_shape": ErrorCode(None, 422),
     "batch_too_large": ErrorCode(None, 413),
     "unsupported_media_type": ErrorCode(None, 415),
+    # the model repository routes (/v2/repository/...)
+    "model_control_disabled": ErrorCode(None, 403),  # load/unload on a server started with --model-control none
+    "model_load_failed": ErrorCode(None, 409),  # the version failed verification or would not open: the served ones stay
+    "last_served_version": ErrorCode(None, 409),  # unloading it would leave the model's unpinned sessions with nothing
+    "model_busy": ErrorCode(None, 409),  # that version is loading or unloading already
 }
 
 
@@ -461,6 +467,42 @@ class V2Error(BaseModel):
     """How every KServe v2 route refuses a request (400, 404)."""
 
     error: str
+
+
+class RepositoryIndexRequest(BaseModel):
+    """`POST /v2/repository/index`: `ready: true` lists only the versions being served."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+    ready: bool = False
+
+
+class RepositoryModel(BaseModel):
+    """One model version of the repository and what the server does with it."""
+
+    name: str
+    version: str
+    state: Literal["READY", "UNAVAILABLE", "LOADING", "UNLOADING"]
+    reason: str = Field("", description="why it is UNAVAILABLE: not loaded, unloaded, or the load's error")
+
+
+class RepositoryParameters(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    version: int | None = Field(None, ge=1, description="load: the version (default: the highest in the repository); unload: the version (default: every served one)")
+
+    @field_validator("version", mode="before")
+    @classmethod
+    def _json_integer(cls, value):
+        """A JSON integer (2 or 2.0, as JSON Schema has it), never a string or a boolean."""
+        if isinstance(value, (str, bool)):
+            raise ValueError("must be a JSON integer")
+        return value
+
+
+class RepositoryRequest(BaseModel):
+    """The body of `load` and `unload` (optional)."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+    parameters: RepositoryParameters = RepositoryParameters()
 
 
 class V2ServerMetadata(BaseModel):

@@ -8,7 +8,7 @@ from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
 
-from . import info_api, kserve_api, predict_api, sessions_api, ui_api
+from . import info_api, kserve_api, predict_api, repository_api, sessions_api, ui_api
 from .auth import HttpMiddleware, documented_guard
 from .repository import LoadedModel
 from .runtime import Runtime, load_models
@@ -24,7 +24,10 @@ async def lifespan(app: FastAPI):
     # collection no longer walks it (37 ms of the event loop in a chaos run, 8 ms frozen: docs/deploy.md).
     gc.collect()
     gc.freeze()
+    poll = asyncio.create_task(runtime.poll_repository()) if runtime.settings.model_control == "poll" else None
     yield
+    if poll is not None:
+        poll.cancel()
     await runtime.drain()  # a no-op when the server already drained (uvicorn_server.GracefulServer)
     await asyncio.to_thread(runtime.stop)
 
@@ -41,7 +44,7 @@ def create_app(settings: Settings | None = None, models: list[LoadedModel] | Non
         lifespan=lifespan,
     )
     app.state.runtime = runtime
-    guarded = [api.router for api in (predict_api, info_api, kserve_api, sessions_api, ui_api)]
+    guarded = [api.router for api in (predict_api, info_api, kserve_api, repository_api, sessions_api, ui_api)]
     for router in guarded:
         app.include_router(router, **documented_guard(settings.auth_token))
     app.include_router(info_api.health_router)  # public: probes carry no token

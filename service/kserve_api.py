@@ -52,7 +52,7 @@ def pick(rt: Runtime, name: str, model_version: str | None) -> ModelRuntime:
 
 @router.get("/v2", response_model=V2ServerMetadata)
 async def server_metadata():
-    return V2ServerMetadata(name="kneecast", version=package_version(), extensions=[])
+    return V2ServerMetadata(name="kneecast", version=package_version(), extensions=["model_repository"])
 
 
 # Each route comes twice, with and without /versions/{model_version}: one function per path, so the

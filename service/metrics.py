@@ -78,6 +78,16 @@ class Metrics:
                           registry=registry)  # fmt: skip
         self.export_error_codes(NO_MODEL)
 
+    def forget(self, name: str, version: int) -> None:
+        """Remove every series of one model version (an unloaded one): its children in every family
+        labelled by model and version. prometheus_client keeps a family's children in `_metrics`."""
+        labels = (name, str(version))
+        for family in list(self.registry._collector_to_names):
+            if getattr(family, "_labelnames", ())[:2] != ("model", "version"):
+                continue
+            for key in [k for k in list(family._metrics) if k[:2] == labels]:
+                family.remove(*key)
+
     def export_error_codes(self, labels: tuple[str, str]) -> None:
         """Every code exported from the start, so rate() sees 0 -> 1."""
         for code in ERROR_CODES:

@@ -7,18 +7,21 @@ mapping), so every transport refuses the same things with the same codes.
 from __future__ import annotations
 
 import asyncio
+import logging
 import math
 
 import numpy as np
 
 from kneecast.gait.transforms import StreamTransform, build_stream_transform
 from kneecast.manifest import MANIFEST_FILE
-from kneecast.protocol import DEFAULT_HORIZONS_MS, Limits, ProtocolError
+from kneecast.protocol import DEFAULT_HORIZONS_MS, Limits, ProtocolError, RepositoryModel
 
 from .engine import InferenceEngine, Inferred, load_model
 from .metrics import Metrics
 from .repository import LoadedModel, ModelArtifactError, ModelRepository
 from .settings import BUNDLED_DEFAULT_MODEL, Settings, parse_model_ref, resolve_serving
+
+log = logging.getLogger("kneecast.service")
 
 
 def load_models(settings: Settings) -> list[LoadedModel]:
@@ -139,6 +142,9 @@ class Runtime:
         self.default = self.find_default()
         self.sessions: set = set()  # stream.Session objects
         self.draining = False
+        # The repository extension: (name, version) -> (state, reason) for what is not simply served or
+        # not loaded: LOADING and UNLOADING while they last, UNAVAILABLE with the reason a load failed.
+        self.changes: dict[tuple[str, int], tuple[str, str]] = {}
         self.limits = Limits(
             max_message_bytes=settings.max_message_bytes,
             max_frames_per_message=settings.max_frames_per_message,
@@ -147,18 +153,22 @@ class Runtime:
             max_sessions=settings.max_sessions,
         )
 
-    def find_default(self) -> ModelRuntime | None:
-        """`--default-model`, else the only model, else the bundled demonstration model when it is among
-        those served (so `make serve` answers unnamed requests); None otherwise (requests must name one)."""
+    def find_default(self) -> tuple[str, int | None] | None:
+        """(name, pinned version or None) for requests that name no model: `--default-model`, else the
+        only model, else the bundled demonstration model when it is among those served (so `make serve`
+        answers unnamed requests); None otherwise (requests must name one). Unpinned, the default is the
+        name's highest served version, so a version loaded later takes the new sessions."""
         if self.settings.default_model is None:
-            if len(self.models) == 1:
-                return self.models[0]
-            bundled = [s for s in self.models if s.model.name == BUNDLED_DEFAULT_MODEL]
-            return max(bundled, key=lambda s: s.model.version) if bundled else None
+            names = {s.model.name for s in self.models}
+            if len(names) == 1:
+                return names.pop(), None
+            return (BUNDLED_DEFAULT_MODEL, None) if BUNDLED_DEFAULT_MODEL in names else None
         try:
-            return self.pick(*parse_model_ref(self.settings.default_model))
+            ref = parse_model_ref(self.settings.default_model)
+            self.pick(*ref)
         except (ValueError, ProtocolError) as error:
             raise ModelArtifactError(f"--default-model {self.settings.default_model}: {error}") from None
+        return ref
 
     def pick(self, name: str | None = None, version: int | None = None) -> ModelRuntime:
         """The served model a request names (the highest served version of `name` when no version);
@@ -166,8 +176,8 @@ class Runtime:
         if name is None:
             if self.default is None:
                 raise ProtocolError("unknown_model", f"this server serves several models and has no default; name one of {self.served()}")
-            name = self.default.model.name
-            version = self.default.model.version if version is None else version
+            name = self.default[0]
+            version = self.default[1] if version is None else version
         matches = [s for s in self.models if s.model.name == name and version in (None, s.model.version)]
         if not matches:
             at = f" version {version}" if version is not None else ""
@@ -193,6 +203,108 @@ class Runtime:
     def stop(self) -> None:
         for served in self.models:
             served.engine.stop()
+
+    # --- the model repository while serving (KServe v2 / Triton repository extension) ------------------
+
+    def index(self, ready_only: bool = False) -> list[RepositoryModel]:
+        """Every version in the repository, and every one served: READY, LOADING, UNLOADING or UNAVAILABLE."""
+        served = {(s.model.name, s.model.version) for s in self.models}
+        on_disk = {(name, v) for name, versions in ModelRepository(self.settings.model_repository).list() for v in versions}
+        entries = []
+        for name, version in sorted(served | on_disk | set(self.changes)):
+            state, reason = ("READY", "") if (name, version) in served else self.changes.get((name, version), ("UNAVAILABLE", "not loaded"))
+            if not ready_only or state == "READY":
+                entries.append(RepositoryModel(name=name, version=str(version), state=state, reason=reason))
+        return entries
+
+    def check_control(self) -> None:
+        if self.settings.model_control == "none":
+            raise ProtocolError("model_control_disabled", "this server was started with --model-control none: its models "
+                                "change only by a restart (start it with --model-control explicit to load and unload)")  # fmt: skip
+
+    async def load(self, name: str, version: int | None = None) -> ModelRuntime:
+        """Verify, open, warm up and start a version (default: the repository's highest), then serve it:
+        new sessions that do not pin a version take it. A version that fails leaves what is served as it
+        is and says why in the index (model_load_failed)."""
+        self.check_control()
+        try:
+            versions = ModelRepository(self.settings.model_repository).versions(name)
+        except ModelArtifactError as error:
+            raise ProtocolError("unknown_model", str(error)) from None
+        if not versions:
+            raise ProtocolError("unknown_model", f"model {name!r} has no numbered version folder in the repository")
+        version = max(versions) if version is None else version
+        if version not in versions:
+            raise ProtocolError("unknown_model", f"model {name!r} has no version {version} in the repository; it has {versions}")
+        for served in self.models:
+            if (served.model.name, served.model.version) == (name, version):
+                return served  # loaded already: nothing to do
+        if self.changes.get((name, version), ("",))[0] in ("LOADING", "UNLOADING"):
+            raise ProtocolError("model_busy", f"model {name!r} version {version} is {self.changes[(name, version)][0].lower()} already")
+        self.changes[(name, version)] = ("LOADING", "")
+        try:
+            served = await asyncio.to_thread(self.open_model, name, version)
+        except ModelArtifactError as error:
+            self.changes[(name, version)] = ("UNAVAILABLE", f"load failed: {error}")
+            log.warning("load of %r version %s failed: %s", name, version, error)
+            raise ProtocolError("model_load_failed", f"model {name!r} version {version} was not loaded: {error}") from None
+        self.models.append(served)
+        self.changes.pop((name, version), None)
+        log.info("loaded %s", served)
+        return served
+
+    def open_model(self, name: str, version: int) -> ModelRuntime:
+        """A version made servable off the event loop: verified, opened, warmed up, its workers started."""
+        served = ModelRuntime(load_model(self.settings, name, version), self.settings, self.metrics)
+        served.engine.warmup(self.settings.warmup_runs)
+        served.engine.start()
+        return served
+
+    async def unload(self, name: str, version: int | None = None) -> list[ModelRuntime]:
+        """Stop serving a version (default: every served version of the model). Its sessions end as at a shutdown (their forecasts in flight sent, then close 1001), its engine
+        stops and its metric series go. The model's last served version is refused (last_served_version):
+        load another first, so that sessions which name the model keep something to stream to."""
+        self.check_control()
+        of_name = [s for s in self.models if s.model.name == name]
+        going = [s for s in of_name if version in (None, s.model.version)]
+        if not going:
+            at = f" version {version}" if version is not None else ""
+            raise ProtocolError("unknown_model", f"model {name!r}{at} is not served; this server serves {self.served()}")
+        if len(going) == len(of_name):
+            raise ProtocolError("last_served_version", f"{', '.join(str(s) for s in going)} is the last served version of {name!r}: "
+                                "load another version first, so that its sessions have one to stream to")  # fmt: skip
+        for served in going:
+            key = (name, served.model.version)
+            self.changes[key] = ("UNLOADING", "")
+            self.models.remove(served)  # no new session picks it from here on
+            sessions = [s for s in self.sessions if s.served is served]
+            why = ProtocolError("model_unloaded", f"{served} was unloaded; a new session streams to the version served now")
+            await asyncio.gather(*(s.close_going_away(self.settings.shutdown_grace_s, why) for s in sessions), return_exceptions=True)
+            await asyncio.to_thread(served.engine.stop)
+            self.metrics.forget(name, served.model.version)
+            self.changes[key] = ("UNAVAILABLE", "unloaded")
+            log.info("unloaded %s (%d sessions closed)", served, len(sessions))
+        return going
+
+    async def poll_repository(self) -> None:
+        """--model-control poll: every repository_poll_s, load each served model's new highest version
+        (a version that failed is not retried until its folder changes)."""
+        tried: dict[tuple[str, int], float] = {}
+        while True:
+            await asyncio.sleep(self.settings.repository_poll_s)
+            repository = ModelRepository(self.settings.model_repository)
+            for name in {s.model.name for s in self.models}:
+                newest = max(repository.versions(name), default=None)
+                if newest is None or any(s.model.name == name and s.model.version >= newest for s in self.models):
+                    continue
+                stamp = (repository.root / name / str(newest)).stat().st_mtime
+                if tried.get((name, newest)) == stamp:
+                    continue
+                tried[(name, newest)] = stamp
+                try:
+                    await self.load(name, newest)
+                except ProtocolError as error:
+                    log.warning("repository poll: %s", error.message)
 
     async def drain(self) -> None:
         """Graceful shutdown of the streaming side: every session sends what is in flight, then closes 1001."""

@@ -71,6 +71,12 @@ class Settings(BaseSettings):
         True, description="score each streamed forecast when its truth arrives (kneecast_forecast_abs_error_deg) and adapt the intervals a session asked for to its wearer"
     )
 
+    # The model repository while the server runs (KServe v2 / Triton repository extension, docs/serving.md).
+    model_control: Literal["none", "explicit", "poll"] = Field(
+        "none", description="none: the models served at start stay (POST /v2/repository/index still lists the repository); explicit: POST /v2/repository/models/NAME/load and /unload change them; poll: also load each model's new highest version as it appears"
+    )
+    repository_poll_s: float = Field(5.0, gt=0, description="with --model-control poll: how often the repository is scanned for new versions")
+
     # Limits.
     max_sessions: int = Field(64, ge=1)
     max_message_bytes: int = Field(1 << 20, ge=64)

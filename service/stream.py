@@ -321,11 +321,11 @@ class Session:
 
     # --- shutdown --------------------------------------------------------------------------------
 
-    async def close_going_away(self, grace_s: float) -> None:
-        """Let in-flight predictions go out (up to grace_s), then close with 1001."""
+    async def close_going_away(self, grace_s: float, why: ProtocolError | None = None) -> None:
+        """Let in-flight predictions go out (up to grace_s), then close with 1001 (`why`: shutting_down)."""
         if self.deliveries:
             await asyncio.wait(list(self.deliveries), timeout=grace_s)
-        await self.report(ProtocolError("shutting_down", "the server is shutting down"))
+        await self.report(why or ProtocolError("shutting_down", "the server is shutting down"))
 
     def cleanup(self) -> None:
         if self.slot is not None:

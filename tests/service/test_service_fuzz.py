@@ -84,7 +84,7 @@ def test_schemathesis_every_route_all_checks(token, tmp_path):
         run = subprocess.run(command, capture_output=True, text=True, timeout=240, cwd=tmp_path)  # its cache goes there
         log = run.stdout + run.stderr
         assert run.returncode == 0, log[-6000:]
-        assert "Selected: 15/15" in log and "Tested: 15" in log, log[-3000:]
+        assert "Selected: 18/18" in log and "Tested: 18" in log, log[-3000:]
 
 
 # --- the frame decoders: every input gives a value or the one ProtocolError -----------------------
