@@ -261,8 +261,11 @@ class Runtime:
         return served
 
     async def unload(self, name: str, version: int | None = None) -> list[ModelRuntime]:
-        """Stop serving a version (default: every served version of the model). Its sessions end as at a shutdown (their forecasts in flight sent, then close 1001), its engine
-        stops and its metric series go. The model's last served version is refused (last_served_version):
+        """Stop serving a version (default: every served version of the model). A session that pinned no
+        version and fits the highest version left (same channels, window, rate, preprocessing and
+        horizons) goes on with it, its window and filters kept; the others end as at a shutdown (their
+        forecasts in flight sent, then model_unloaded and close 1001). Its engine stops and its metric
+        series go. The model's last served version is refused (last_served_version):
         load another first, so that sessions which name the model keep something to stream to."""
         self.check_control()
         of_name = [s for s in self.models if s.model.name == name]
@@ -278,12 +281,17 @@ class Runtime:
             self.changes[key] = ("UNLOADING", "")
             self.models.remove(served)  # no new session picks it from here on
             sessions = [s for s in self.sessions if s.served is served]
+            successor = self.pick(name)  # the highest version still served
+            moving = [s for s in sessions if s.can_move_to(successor)]
+            closing = [s for s in sessions if s not in moving]
             why = ProtocolError("model_unloaded", f"{served} was unloaded; a new session streams to the version served now")
-            await asyncio.gather(*(s.close_going_away(self.settings.shutdown_grace_s, why) for s in sessions), return_exceptions=True)
+            grace = self.settings.shutdown_grace_s
+            await asyncio.gather(*(s.move_to(successor, grace) for s in moving), *(s.close_going_away(grace, why) for s in closing),
+                                 return_exceptions=True)  # fmt: skip
             await asyncio.to_thread(served.engine.stop)
             self.metrics.forget(name, served.model.version)
             self.changes[key] = ("UNAVAILABLE", "unloaded")
-            log.info("unloaded %s (%d sessions closed)", served, len(sessions))
+            log.info("unloaded %s: %d sessions moved to %s, %d closed", served, len(moving), successor, len(closing))
         return going
 
     async def poll_repository(self) -> None:

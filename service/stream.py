@@ -70,6 +70,7 @@ class Session:
         self.deliveries: set[asyncio.Task] = set()
         self.send_lock = asyncio.Lock()
         self.closed = False
+        self.moving = False  # an unload is moving the session to another version: no window starts meanwhile
 
     # --- sending ---------------------------------------------------------------------------------
 
@@ -244,9 +245,12 @@ class Session:
             return
         if self.rt.draining:  # shutting down: what is in flight is answered, nothing new starts
             return
+        if self.moving:  # its model version is being unloaded; the next window goes to the new one
+            self.slot.count_stale(result.windows)
+            return
         item = self.slot.offer(result.window[None], WindowContext(result.window_seq, received), superseded=result.windows - 1)
         if item is not None:
-            task = asyncio.create_task(self.deliver(item))
+            task = asyncio.create_task(self.deliver(item, self.slot))
             self.deliveries.add(task)
             task.add_done_callback(self.deliveries.discard)
 
@@ -260,8 +264,8 @@ class Session:
         for start in range(0, len(aligned.frames), limit):
             await self.on_frames(aligned.first_seq + start, aligned.frames[start : start + limit], received)
 
-    async def deliver(self, item: WorkItem) -> None:
-        """Wait for the item's forecast and send it if the slot still wants it; the item leaves the slot either way."""
+    async def deliver(self, item: WorkItem, slot: StreamSlot) -> None:
+        """Wait for the item's forecast and send it if its slot still wants it; the item leaves the slot either way."""
         try:
             try:
                 await item.future
@@ -270,10 +274,10 @@ class Session:
                 log.exception("inference failed for session %s", self.id)
                 await self.report(ProtocolError("inference_failed", f"inference failed for the window ending at seq {seq}: {error}", seq))
                 return
-            if self.slot.in_order(item):
+            if slot.in_order(item):
                 await self.send_prediction(item)
         finally:
-            self.slot.release(item)
+            slot.release(item)
 
     async def notify(self, seq: int, code: str, channels: list[int], reason: str) -> None:
         """One notice per channel (indices into the session's channels); a degraded one is counted."""
@@ -318,6 +322,40 @@ class Session:
         await self.send(prediction.model_dump_json(exclude_none=True))
         self.served.metrics.end_to_end.observe(total)
         self.served.metrics.stream_predictions.inc()
+
+    # --- model versions unloaded under the session -----------------------------------------------
+
+    def can_move_to(self, other: ModelRuntime) -> bool:
+        """Whether the session may go on with `other` as it is: it pinned no version, and `other` reads the
+        same channels, window, rate and preprocessing and forecasts what the session asked for."""
+        old, new = self.served.model, other.model
+        if self.start.version is not None or (old.channel_names, old.seq_len, old.sample_rate_hz) != (new.channel_names, new.seq_len, new.sample_rate_hz):
+            return False
+        if self.served.preprocessing != other.preprocessing or (self.start.trajectory and old.pred_len != new.pred_len):
+            return False
+        try:
+            return other.horizon_indices(self.horizons_ms)[1].tolist() == self.horizon_index.tolist() and (
+                other.interval_half_widths(self.start.intervals, self.horizon_index) is not None)
+        except ProtocolError:
+            return False
+
+    async def move_to(self, other: ModelRuntime, grace_s: float) -> None:
+        """Go on with `other`: the window, the filters' state and the live scoring stay; what is in flight
+        on the old version is answered first (windows completed meanwhile count as stale)."""
+        self.moving = True
+        try:
+            if self.deliveries:
+                await asyncio.wait(list(self.deliveries), timeout=grace_s)
+            old = self.slot
+            self.slot = StreamSlot(other.engine, old.client_lag_s, old.max_client_lag_s)
+            self.slot.last_sent_seq, self.slot.stale = old.last_sent_seq, old.stale
+            self.served.metrics.sessions.dec()
+            self.served = other
+            other.metrics.sessions.inc()
+            if self.live is not None:
+                self.accuracy = other.metrics.accuracy(self.horizons_ms, self.start.intervals or [])
+        finally:
+            self.moving = False
 
     # --- shutdown --------------------------------------------------------------------------------
 

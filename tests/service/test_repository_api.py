@@ -116,7 +116,7 @@ async def stream(url: str, frames, version: int | None, out: dict, started: asyn
             receiving.cancel()
 
 
-def test_a_new_version_takes_new_sessions_and_an_unload_drains_the_old_ones(tmp_path):
+def test_a_new_version_takes_new_sessions_and_an_unload_moves_or_drains_the_old_ones(tmp_path):
     root = repository_with_two_versions(tmp_path)
     frames = walking_frames(3, 3000)
     with BackgroundServer(Settings(model_repository=root, model=["focalgatednet:1"], warmup_runs=1, model_control="explicit")) as server:
@@ -133,14 +133,17 @@ def test_a_new_version_takes_new_sessions_and_an_unload_drains_the_old_ones(tmp_
             await asyncio.sleep(1.0)
             unloaded = await asyncio.to_thread(post, server, "/v2/repository/models/focalgatednet/unload", {"parameters": {"version": 1}})
             assert unloaded.status_code == 200 and unloaded.json()[0]["reason"] == "unloaded"
+            listed = await asyncio.to_thread(httpx.get, f"{server.url}/v1/sessions", timeout=10)
+            assert sorted(s["version"] for s in listed.json()["sessions"]) == [2, 2]  # the unpinned old one moved
             await asyncio.gather(*streaming)
             return old, pinned, new
 
         old, pinned, new = asyncio.run(scenario())
         assert (old["version"], pinned["version"], new["version"]) == (1, 1, 2)  # unpinned sessions take the new version
-        for ended in (old, pinned):  # forecasts until the unload, then the code that says so, close 1001
-            assert ended["forecasts"] > 50 and ended["error"].code == "model_unloaded" and ended["close_code"] == 1001
-        assert new["error"] is None and new["forecasts"] >= 0.9 * (3000 - 128) / 10  # the new version's session never noticed
+        # the pinned session: forecasts until the unload, then the code that says so, close 1001
+        assert pinned["forecasts"] > 50 and pinned["error"].code == "model_unloaded" and pinned["close_code"] == 1001
+        for kept in (old, new):  # the unpinned session of version 1 went on with version 2 and never noticed
+            assert kept["error"] is None and kept["forecasts"] >= 0.95 * (3000 - 128) / 10
         assert served_versions(server) == [2] and states(server)["1"] == ("UNAVAILABLE", "unloaded")
         metrics = httpx.get(f"{server.url}/metrics", timeout=10).text
         assert 'version="1"' not in metrics and 'kneecast_model_info{model="focalgatednet",runtime="onnxruntime",variant="fp32",version="2"} 1.0' in metrics
