@@ -70,7 +70,8 @@ class Session:
         self.deliveries: set[asyncio.Task] = set()
         self.send_lock = asyncio.Lock()
         self.closed = False
-        self.moving = False  # an unload is moving the session to another version: no window starts meanwhile
+        self.moving = False  # an unload is moving the session to another version: windows wait in `held`
+        self.held: tuple | None = None  # the newest window completed during a move, offered once it is done
 
     # --- sending ---------------------------------------------------------------------------------
 
@@ -245,10 +246,17 @@ class Session:
             return
         if self.rt.draining:  # shutting down: what is in flight is answered, nothing new starts
             return
-        if self.moving:  # its model version is being unloaded; the next window goes to the new one
-            self.slot.count_stale(result.windows)
+        window = (result.window[None], WindowContext(result.window_seq, received), result.windows - 1)
+        if self.moving:  # its model version is being unloaded: the newest window waits for the new one
+            if self.held is not None:
+                self.slot.count_stale(1 + self.held[2])
+            self.held = window
             return
-        item = self.slot.offer(result.window[None], WindowContext(result.window_seq, received), superseded=result.windows - 1)
+        self.offer(*window)
+
+    def offer(self, window, context: WindowContext, superseded: int) -> None:
+        """A completed window to the session's slot; its forecast is delivered when computed."""
+        item = self.slot.offer(window, context, superseded=superseded)
         if item is not None:
             task = asyncio.create_task(self.deliver(item, self.slot))
             self.deliveries.add(task)
@@ -341,7 +349,7 @@ class Session:
 
     async def move_to(self, other: ModelRuntime, grace_s: float) -> None:
         """Go on with `other`: the window, the filters' state and the live scoring stay; what is in flight
-        on the old version is answered first (windows completed meanwhile count as stale)."""
+        on the old version is answered first, and the newest window completed meanwhile goes to `other`."""
         self.moving = True
         try:
             if self.deliveries:
@@ -356,6 +364,9 @@ class Session:
                 self.accuracy = other.metrics.accuracy(self.horizons_ms, self.start.intervals or [])
         finally:
             self.moving = False
+        held, self.held = self.held, None
+        if held is not None:
+            self.offer(*held)
 
     # --- shutdown --------------------------------------------------------------------------------
 
