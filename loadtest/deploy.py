@@ -59,7 +59,7 @@ async def session(url: str, frames: np.ndarray, seconds: float, t0: float) -> di
     n_messages = int(seconds * RATE_HZ / CHUNK)
     scheduled = t0 + np.arange(n_messages) * CHUNK / RATE_HZ
     last_seq = n_messages * CHUNK - 1
-    seen = {"forecasts": 0, "stale_replaced": 0, "errors": Counter(), "reconnects": 0, "versions": [ready.version], "latency_ms": []}
+    seen = {"forecasts": 0, "stale_replaced": 0, "stale_at_s": [], "errors": Counter(), "reconnects": 0, "versions": [ready.version], "latency_ms": []}
 
     async def send() -> None:
         for k in range(n_messages):
@@ -82,6 +82,8 @@ async def session(url: str, frames: np.ndarray, seconds: float, t0: float) -> di
             elif isinstance(message, Prediction):
                 seen["forecasts"] += 1
                 seen["stale_replaced"] += message.stale_replaced
+                if message.stale_replaced:  # when in the run (s from its start) a window was replaced
+                    seen["stale_at_s"].append(round(message.seq / RATE_HZ, 2))
                 seen["latency_ms"].append((message.received_at - scheduled[message.seq // CHUNK]) * 1e3)
                 if message.seq + STRIDE > last_seq:
                     return
@@ -120,7 +122,8 @@ async def run(ws_url: str, http_url: str, frames: np.ndarray, sessions: int, sec
     errors = sum((s["errors"] for s in seen), Counter())
     return {"forecasts": sum(s["forecasts"] for s in seen), "expected_forecasts": sum(s["expected"] for s in seen),
             "lost_forecasts": sum(s["expected"] - s["forecasts"] for s in seen),
-            "stale_replaced": sum(s["stale_replaced"] for s in seen), "errors": dict(errors),
+            "stale_replaced": sum(s["stale_replaced"] for s in seen), "stale_at_s": sorted(t for s in seen for t in s["stale_at_s"]),
+            "errors": dict(errors),
             "reconnects": sum(s["reconnects"] for s in seen), "versions": [s["versions"] for s in seen],
             "latency_ms": {"p50": float(np.percentile(latency, 50)), "p99": float(np.percentile(latency, 99))},
             "actions": actions}  # fmt: skip
