@@ -83,10 +83,17 @@ def ros2_node(report: dict) -> list[str]:
             f"within {report['max_forecast_difference_deg']:.1g} deg of the WebSocket path"]
 
 
+def deploy(report: dict) -> list[str]:
+    runs = report["runs"]
+    return [f"{report['sessions']} sessions at 1 kHz", f"{sum(runs['deploy']['errors'].values())} errors",
+            f"{runs['deploy']['reconnects']} reconnects", f"p99 {report['goals']['p99_ratio_to_runs_around']:.2f} x the runs around it",
+            f"{runs['deploy']['stale_replaced']} of {runs['deploy']['expected_forecasts']} windows stale"]
+
+
 # A row (found by these words in its first cell) -> the figures its JSON says it must quote.
 ROWS = {"bundled model": bundled_model, "paper-sized model": paper_model, "streaming": one_session,
         "sessions one": sessions_per_machine, "behind HAProxy": replicas, "LSL bridge": lsl_bridge,
-        "ROS 2 node": ros2_node}
+        "ROS 2 node": ros2_node, "a deploy under load": deploy}
 
 
 def performance_rows(text: str) -> list[list[str]]:
