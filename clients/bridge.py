@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import bisect
 import json
+import time
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -137,6 +138,24 @@ class BridgeStats:
     seq_len: int = 0
     horizons_ms: list[float] = field(default_factory=list)
     model: str = ""
+
+
+class StopRule:
+    """When a bridge's loop ends: `duration_s` after it began, or `idle_stop_s` without a sample after the first."""
+
+    def __init__(self, duration_s: float | None, idle_stop_s: float | None):
+        self.duration_s, self.idle_stop_s = duration_s, idle_stop_s
+        self.begin = self.last_data = time.monotonic()
+        self.got_data = False
+
+    def data(self) -> None:
+        self.got_data, self.last_data = True, time.monotonic()
+
+    def reached(self) -> bool:
+        now = time.monotonic()
+        if self.duration_s is not None and now - self.begin >= self.duration_s:
+            return True
+        return self.idle_stop_s is not None and self.got_data and now - self.last_data >= self.idle_stop_s
 
 
 class ForwardingSession:

@@ -12,12 +12,11 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import time
 from dataclasses import dataclass
 
 import numpy as np
 
-from kneecast.clients.bridge import BridgeStats, ForwardingSession, MappingError
+from kneecast.clients.bridge import BridgeStats, ForwardingSession, MappingError, StopRule
 from kneecast.clients.stream import Prediction, StreamClient
 from kneecast.gait.alignment import Aligner, StreamSpec
 
@@ -138,14 +137,8 @@ class Bridge(ForwardingSession):
     async def pump(self, client: StreamClient, inputs: list[Input], aligner: Aligner, max_frames: int,
                    duration_s: float | None, idle_stop_s: float | None) -> None:
         """Pull, align, send: the bridge's one loop."""
-        begin = last_data = time.monotonic()
-        newest, got_data = -np.inf, False
-        while True:
-            now = time.monotonic()
-            if duration_s is not None and now - begin >= duration_s:
-                return
-            if idle_stop_s is not None and got_data and now - last_data >= idle_stop_s:
-                return
+        stop, newest = StopRule(duration_s, idle_stop_s), -np.inf
+        while not stop.reached():
             for k, entry in enumerate(inputs):
                 samples, stamps = entry.inlet.pull_chunk(timeout=0.0)
                 if not stamps:
@@ -155,7 +148,8 @@ class Bridge(ForwardingSession):
                 self.note(aligner.push(k, times, values))
                 if self.record:
                     self.stats.pulled[k].append((times, values))
-                newest, got_data, last_data = max(newest, float(times[-1])), True, now
+                newest = max(newest, float(times[-1]))
+                stop.data()
             await self.send(client, aligner.advance(), max_frames, newest)
             await asyncio.sleep(self.poll_s)
 

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from kneecast.clients.bridge import BridgeStats, ForwardingSession
+from kneecast.clients.bridge import BridgeStats, ForwardingSession, StopRule
 from kneecast.clients.stream import Prediction, StreamClient
 from kneecast.gait.alignment import Aligner, StreamSpec
 
@@ -223,14 +223,8 @@ class RosBridge(ForwardingSession):
     async def pump(self, client: StreamClient, endpoint: RosEndpoint, clocks: list[TopicClock], aligner: Aligner,
                    max_frames: int, duration_s: float | None, idle_stop_s: float | None) -> None:
         """Drain, place, align, send: the bridge's one loop."""
-        begin = last_data = time.monotonic()
-        newest, got_data = -np.inf, False
-        while True:
-            now = time.monotonic()
-            if duration_s is not None and now - begin >= duration_s:
-                return
-            if idle_stop_s is not None and got_data and now - last_data >= idle_stop_s:
-                return
+        stop, newest = StopRule(duration_s, idle_stop_s), -np.inf
+        while not stop.reached():
             batches: dict[int, list[tuple[float, np.ndarray]]] = {}
             while endpoint.inbox:
                 sample = endpoint.inbox.popleft()
@@ -244,7 +238,8 @@ class RosBridge(ForwardingSession):
                                 "before the first one skipped (is its clock another machine's?)")  # fmt: skip
                     continue
                 batches.setdefault(sample.topic, []).extend(clocks[sample.topic].place(sample, self.origin_ns))
-                newest, got_data, last_data = max(newest, sample.arrival_perf), True, now
+                newest = max(newest, sample.arrival_perf)
+                stop.data()
             for k, placed in batches.items():
                 if not placed:
                     continue
