@@ -105,17 +105,22 @@ def time_backend(backend, windows: np.ndarray, workers: int, seconds: float = TI
         backend.run(windows[len(alone) % len(windows)][None])
         alone.append(time.perf_counter() - t0)
     counts = [0] * workers
-    stop = time.perf_counter() + seconds
+    together = threading.Barrier(workers + 1)  # every worker starts at once, however late its thread began
 
     def work(i: int) -> None:
-        while time.perf_counter() < stop:
+        together.wait()
+        while True:  # one run at least: a thread that started late still counts in "every worker busy"
             backend.run(windows[counts[i] % len(windows)][None])
             counts[i] += 1
+            if time.perf_counter() >= stop:
+                return
 
-    began = time.perf_counter()
     threads = [threading.Thread(target=work, args=(i,)) for i in range(workers)]
     for t in threads:
         t.start()
+    began = time.perf_counter()
+    stop = began + seconds
+    together.wait()
     for t in threads:
         t.join()
     wall = time.perf_counter() - began
