@@ -191,7 +191,7 @@ def run(recording: str, url: str, *, lag_ms: float = 40.0, seconds: float | None
     rms = {name: float(np.sqrt(np.mean(error**2))) if len(error) else float("nan") for name, error in tracked.items()}
     period_ms = np.asarray(periods[1:]) * 1e3
     return {"recording": trial.name, "offline": offline, "actuator": "DephyActuator", "control_mode": mode,
-            "lag_ms": lag_ms, "horizon_ms": horizon * 1e3 / rate, "iterations": len(periods),
+            "lag_ms": lag_ms, "horizon_ms": horizon * 1e3 / rate, "frames": len(frames), "iterations": len(periods),
             "forecasts_received": link.received, "errors": link.errors,
             "commands_from_forecast": float(from_forecast[start:].mean()) if start < len(knee) else 0.0,
             "loop_period_ms": {"p50": float(np.median(period_ms)), "p99": float(np.percentile(period_ms, 99))},

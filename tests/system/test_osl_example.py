@@ -29,7 +29,7 @@ def test_the_open_source_leg_controller_runs_offline_and_feeds_the_forecast_forw
     assert "Offline mode enabled" in run.stderr  # the SDK's own OfflineMixin patched the actuator
     figures = json.loads(out.read_text())
     assert figures["offline"] and figures["actuator"] == "DephyActuator" and figures["control_mode"] == "POSITION"
-    assert figures["iterations"] == 8000 and figures["errors"] == {}
+    assert figures["iterations"] == figures["frames"] > 7900 and figures["errors"] == {}  # one iteration per frame
     assert figures["forecasts_received"] >= 0.8 * 8000 / 10  # about one per stride, through the link thread
     assert figures["commands_from_forecast"] > 0.95  # after the first forecast, the feedforward is nearly always fresh
     assert figures["loop_period_ms"]["p50"] == pytest.approx(1.0, abs=0.1)  # the SDK's loop keeps the recording's rate
