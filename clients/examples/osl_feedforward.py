@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 from opensourceleg.actuators.base import CONTROL_MODES
 from opensourceleg.actuators.dephy import DephyActuator
+from opensourceleg.logging import LOGGER, LogLevel
 from opensourceleg.sensors.base import SensorBase
 from opensourceleg.utilities import SoftRealtimeLoop
 
@@ -153,6 +154,9 @@ def run(recording: str, url: str, *, lag_ms: float = 40.0, seconds: float | None
         model: str | None = None, token: str | None = None, offline: bool = True, max_age_ms: float = 100.0,
         fmt: str | None = None, seed: int = 11) -> dict:
     """The controller over one recording; the figures of the run."""
+    # The SDK logs to ./logger_<time>.log at DEBUG by default, and its offline stubs log every call:
+    # 5 MB for 30 s at 1 kHz. INFO keeps the file to what a run says once.
+    LOGGER.set_file_level(LogLevel.INFO)
     trial = load_recording(recording, fmt=fmt, seconds=seconds, seed=seed)
     link = ForecastLink(url, stride, model, token)
     link.start()
