@@ -342,8 +342,8 @@ class Session:
         if self.served.preprocessing != other.preprocessing or (self.start.trajectory and old.pred_len != new.pred_len):
             return False
         try:
-            return other.horizon_indices(self.horizons_ms)[1].tolist() == self.horizon_index.tolist() and (
-                other.interval_half_widths(self.start.intervals, self.horizon_index) is not None)
+            other.interval_half_widths(self.start.intervals, self.horizon_index)  # refuses a coverage it did not calibrate
+            return other.horizon_indices(self.horizons_ms)[1].tolist() == self.horizon_index.tolist()
         except ProtocolError:
             return False
 
