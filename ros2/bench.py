@@ -5,11 +5,13 @@
 
 Figures:
 - forecasts received by the subscriber, and their rate against the stride's;
-- the WebSocket path: the same recording placed on the same clock offline (each sample at the time the
-  replay stamped it, sample-and-hold onto the model's ticks) and streamed to the same server as one
-  plain session from the node's first frame, paced a stride at a time; the largest difference between
+- the WebSocket path: the samples the node received, at the times it placed them, held offline onto the
+  model's ticks and streamed to the same server as one plain session from the node's first frame,
+  paced a stride at a time; the largest difference between
   its forecasts and the subscriber's at the same frames (over all, and over those whose window and
   horizons touch no hold run: a topic the node held differs by design), and between the frames;
+- where each topic's samples were placed against the times the replay gave them (stamped: exactly;
+  headerless: up to a tick late, never early);
 - the node's latency beyond the service's own (newest message in -> forecast published, less the
   service's `latency_ms.total`), and sensor time -> forecast at the subscriber (ROS clock).
 """
@@ -29,6 +31,7 @@ import numpy as np
 
 from kneecast.gait.alignment import align_offline
 from kneecast.lsl.bench import clean_forecasts
+from kneecast.lsl.bench import received as pulled_samples
 
 from .mapping import RADIANS_FIELDS, load_mapping
 from .node import NS, RosBridge, horizon_names
@@ -105,6 +108,12 @@ async def websocket_forecasts(url: str, channels: list[str], frames: np.ndarray,
     return got
 
 
+def placement_ms(topic, placed_s: np.ndarray, true_s: np.ndarray) -> dict:
+    """Placed minus true time of a topic's samples (the node's first n; the replay's are all of them)."""
+    late = (placed_s - true_s[: len(placed_s)]) * 1e3
+    return {"min": round(float(late.min()), 3), "max": round(float(late.max()), 3), "headerless": topic.headerless}
+
+
 def percentiles(values) -> dict:
     values = np.asarray(values, float)
     return {"p50": float(np.percentile(values, 50)), "p99": float(np.percentile(values, 99)), "n": int(len(values))}
@@ -157,7 +166,9 @@ def bench(recording: str = "synthetic", seconds: float = 20.0, model: str | None
         rate, first = stats.sample_rate_hz, stats.sent[0][0]
         sent = np.concatenate([f for _, f in stats.sent])
         _, topics = published_topics(recording, prefix=prefix, seconds=seconds, seed=seed, fmt=fmt)
-        reference = align_offline(reference_streams(topics, mapping, t0_ns, bridge.origin_ns), stats.specs, rate, first, len(sent))
+        truth = reference_streams(topics, mapping, t0_ns, bridge.origin_ns)
+        placed = pulled_samples(stats)  # every sample as the node placed it on its clock
+        reference = align_offline(placed, stats.specs, rate, first, len(sent))
         seqs = np.array([int(round((stamp - bridge.origin_ns) * rate / NS)) for stamp, *_ in received])
         ws = asyncio.run(websocket_forecasts(server.ws_url, stats.channels, reference, first, stride, stats.horizons_ms,
                                              mapping.model, set(seqs.tolist())))  # fmt: skip
@@ -177,6 +188,9 @@ def bench(recording: str = "synthetic", seconds: float = 20.0, model: str | None
         "events": [e if isinstance(e, dict) else e.__dict__ for e in stats.events], "notices": stats.notices,
         "errors": stats.errors,
         "max_frame_difference": float(np.abs(sent - reference).max()),
+        # how far each topic's samples were placed from the times the replay gave them (a headerless one
+        # is placed on the tick at or after its earliest arrival: later, never earlier)
+        "placed_late_ms": {t.topic: placement_ms(t, times, truth[k][0]) for k, (t, (times, _)) in enumerate(zip(mapping.topics, placed))},
         "compared_forecasts": len(common),
         "max_forecast_difference_deg": float(difference.max()) if len(common) else None,
         "clean_forecasts": int(clean.sum()),  # windows and horizons clear of any hold run (lsl.bench.clean_forecasts)

@@ -129,6 +129,8 @@ def _bench(args: argparse.Namespace) -> int:
           f"difference {figures['max_forecast_difference_deg']:.2e} deg over {figures['compared_forecasts']} forecasts, "
           f"{figures['max_forecast_difference_clean_deg']:.2e} deg over the {figures['clean_forecasts']} clear of hold runs; "
           f"largest frame difference {figures['max_frame_difference']:.2e}")
+    late = {t.rsplit("/", 2)[-2] if t.endswith("/imu") else t.rsplit("/", 1)[-1]: p for t, p in figures["placed_late_ms"].items()}
+    print("samples placed after the replay's times (ms, min..max): " + ", ".join(f"{t} {p['min']:g}..{p['max']:g}" for t, p in late.items()))
     lat = figures["node_latency_ms"]
     print(f"node latency beyond the service's own: p50 {lat['p50']:.2f} ms, p99 {lat['p99']:.2f} ms; sensor time -> "
           f"forecast at the subscriber p50 {figures['end_to_end_ms']['p50']:.2f} ms, p99 {figures['end_to_end_ms']['p99']:.2f} ms")

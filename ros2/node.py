@@ -9,9 +9,11 @@ and sends the frames it releases.
 The clock: ROS time in integer nanoseconds, less an origin (a whole second before the first sample),
 so that a sample stamped on a model tick is exactly on it. A stamped message (Imu, JointState) is at
 its `header.stamp`. A `Float32MultiArray` has no header: its samples are timed by count at the
-topic's `rate_hz`, starting at the model tick at or before the earliest arrival of its first
-messages (less their count's time), so delivery jitter never moves a sample; a message lost on the
-way shifts the rest by one period, and the count keeps its device's clock, not the stamped topics'.
+topic's `rate_hz`, starting at the model tick at or after the earliest arrival of its first
+messages (less their count's time), so delivery jitter never moves a sample. A sample cannot have
+been taken after it arrived, so placed so it is never earlier than it was taken (causal), at the cost
+of up to one tick; a message lost on the way shifts the rest by one period, and the count keeps its
+device's clock, not the stamped topics'.
 
 Each forecast goes out with `header.stamp` = the time of the last input frame it was computed from,
 one joint name per horizon (`knee_t+20ms`) and the knee angle in radians.
@@ -149,7 +151,7 @@ class TopicClock:
                 return []
             earliest = min(s.arrival_ns - s.stamp_ns * self.period_ns for s in self.pending) - origin_ns
             tick_ns = NS / self.model_rate_hz
-            self.start_ns = math.floor(earliest / tick_ns + 1e-9) * tick_ns
+            self.start_ns = math.ceil(earliest / tick_ns - 1e-9) * tick_ns  # never before it was taken: causal
             released, self.pending = self.pending, []
             return [(self.time_ns(s.stamp_ns) / NS, s.values) for s in released]
         return [(self.time_ns(sample.stamp_ns) / NS, sample.values)]

@@ -45,6 +45,8 @@ def test_the_loop_replay_node_service_subscriber_matches_the_websocket_path():
     assert figures["clean_forecasts"] >= 0.5 * figures["forecasts_received"]
     events = [(e.get("stream", e.get("type")), e.get("action"), e.get("seq"), e.get("frames")) for e in figures["events"]]
     assert figures["max_forecast_difference_clean_deg"] < 1e-3, (figures["max_frame_difference"], events[:20])
+    for topic, late in figures["placed_late_ms"].items():  # causal: no sample placed before the replay's time for it
+        assert late["min"] >= 0 and (late["headerless"] or late["max"] == 0), (topic, late)
     assert figures["node_latency_ms"]["n"] == figures["forecasts_received"] and figures["node_latency_ms"]["p99"] > 0
 
 
