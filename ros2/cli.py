@@ -126,8 +126,8 @@ def _bench(args: argparse.Namespace) -> int:
           f"{figures['forecasts_received']} forecasts received ({figures['forecast_rate_hz']:.1f} Hz at stride "
           f"{figures['stride']}; {figures['windows_replaced_as_stale']} windows replaced as stale), alignment/server events {len(figures['events'])}, notices {len(figures['notices'])}")
     print(f"against the WebSocket path (the recording aligned offline, streamed as one session): largest forecast "
-          f"difference {figures['max_forecast_difference_deg']:.2e} deg over {figures['compared_forecasts']} forecasts, "
-          f"{figures['max_forecast_difference_clean_deg']:.2e} deg over the {figures['clean_forecasts']} clear of hold runs; "
+          f"difference {figures['max_forecast_difference_deg'] or 0:.2e} deg over {figures['compared_forecasts']} forecasts, "
+          f"{figures['max_forecast_difference_clean_deg'] or 0:.2e} deg over the {figures['clean_forecasts']} clear of hold runs; "
           f"largest frame difference {figures['max_frame_difference']:.2e}")
     late = {t.rsplit("/", 2)[-2] if t.endswith("/imu") else t.rsplit("/", 1)[-1]: p for t, p in figures["placed_late_ms"].items()}
     print("samples placed after the replay's times (ms, min..max): " + ", ".join(f"{t} {p['min']:g}..{p['max']:g}" for t, p in late.items()))
