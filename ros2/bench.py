@@ -111,7 +111,7 @@ async def websocket_forecasts(url: str, channels: list[str], frames: np.ndarray,
 def placement_ms(topic, placed_s: np.ndarray, true_s: np.ndarray) -> dict:
     """Placed minus true time of a topic's samples (the node's first n; the replay's are all of them)."""
     late = (placed_s - true_s[: len(placed_s)]) * 1e3
-    return {"min": round(float(late.min()), 3), "max": round(float(late.max()), 3), "headerless": topic.headerless}
+    return {"min": round(float(late.min()), 3) + 0.0, "max": round(float(late.max()), 3) + 0.0, "headerless": topic.headerless}  # + 0.0: no -0
 
 
 def percentiles(values) -> dict:

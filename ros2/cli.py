@@ -125,7 +125,7 @@ def _bench(args: argparse.Namespace) -> int:
           f"{figures['model']} -> {figures['forecast_topic']}: {figures['frames_sent']} frames, "
           f"{figures['forecasts_received']} forecasts received ({figures['forecast_rate_hz']:.1f} Hz at stride "
           f"{figures['stride']}; {figures['windows_replaced_as_stale']} windows replaced as stale), alignment/server events {len(figures['events'])}, notices {len(figures['notices'])}")
-    print(f"against the WebSocket path (the recording aligned offline, streamed as one session): largest forecast "
+    print(f"against the WebSocket path (the node's samples held offline onto the ticks, streamed as one session): largest forecast "
           f"difference {figures['max_forecast_difference_deg'] or 0:.2e} deg over {figures['compared_forecasts']} forecasts, "
           f"{figures['max_forecast_difference_clean_deg'] or 0:.2e} deg over the {figures['clean_forecasts']} clear of hold runs; "
           f"largest frame difference {figures['max_frame_difference']:.2e}")
