@@ -208,6 +208,7 @@ def test_an_address_over_its_connection_budget_gets_429_before_parsing(server, h
         raw_socket(server, "127.0.0.3").close()
     except OSError as error:
         pytest.skip(f"no second loopback address to connect from: {error}")
+    time.sleep(1.5 / CONNECTION_RATE)  # the probe took a token: let it come back, so the loop starts on a full burst
     before = refused_by_budget(server)
     statuses, refusal = [], b""
     for _ in range(CONNECTION_BURST + 30):

@@ -43,7 +43,8 @@ class SessionUnderSignal:
     """One session on the real-time clock (10 frames every 10 ms, stride 10: a window per message)
     that sends a window only once the previous one is forecast, so that the freshest-window policy
     never replaces one: every window due before the signal must then be forecast, none excused.
-    Notes the next seq it would send at the moment the test signals the server."""
+    `next_seq` is the first frame not yet sent: the test reads it the moment it signals the server,
+    wherever the session is then (waiting, sleeping, or sending: a frame counts once its send returned)."""
 
     def __init__(self, url: str, frames: np.ndarray):
         self.client = StreamClient(url)
@@ -51,24 +52,24 @@ class SessionUnderSignal:
         self.forecast: set[int] = set()
         self.stale = 0
         self.codes: list[str] = []
-        self.sent_before_signal: int | None = None
+        self.next_seq = 0
+        self.sent_before_signal = 0
         self.seq_len = 0
         self.answered = asyncio.Event()
         self.ended = False
 
-    async def run(self, signalled: asyncio.Event) -> None:
+    async def run(self) -> None:
         await self.client.connect()
         self.seq_len = (await self.client.start(encoding="binary", stride=10)).seq_len
         receiving = asyncio.create_task(self.receive())
         t0 = time.perf_counter()
         for k in range(10_000):
+            self.next_seq = 10 * k
             sent = 10 * k - 1  # the last frame sent so far; the last window it completed ends at:
             last_window = sent - (sent - (self.seq_len - 1)) % 10
             while last_window >= self.seq_len - 1 and last_window not in self.forecast and not self.ended:
                 self.answered.clear()
                 await self.answered.wait()
-            if signalled.is_set() and self.sent_before_signal is None:
-                self.sent_before_signal = 10 * k
             if self.ended:
                 break
             delay = t0 + 0.01 * k - time.perf_counter()
@@ -110,11 +111,11 @@ def test_sigterm_under_load_delivers_in_flight_forecasts_and_closes_1001(server_
         sessions = [SessionUnderSignal(server.ws_url, frames) for _ in range(4)]
 
         async def main() -> float:
-            signalled = asyncio.Event()
-            running = [asyncio.create_task(s.run(signalled)) for s in sessions]
+            running = [asyncio.create_task(s.run()) for s in sessions]
             await asyncio.sleep(2.0)
-            os.kill(server.pid, signal.SIGTERM)  # between two sends of every session: this loop runs them all
-            signalled.set()
+            os.kill(server.pid, signal.SIGTERM)
+            for s in sessions:  # no await since the kill: no session has moved on
+                s.sent_before_signal = s.next_seq
             signalled_at = time.perf_counter()
             await asyncio.gather(*running)
             return signalled_at
