@@ -13,7 +13,7 @@ import numpy as np
 from pydantic import ValidationError
 
 from kneecast.clients.stream import KneecastError, bad_server_message
-from kneecast.protocol import ModelList, PredictResponse, SessionAccuracy, SessionList
+from kneecast.protocol import ModelList, PredictResponse, RepositoryModel, SessionAccuracy, SessionList
 
 
 @dataclass(frozen=True)
@@ -91,6 +91,22 @@ def models(url: str, *, token: str | None = None, timeout: float = 10.0) -> list
     if response.status_code >= 400:
         raise error_from_response(response)
     return [served.model_dump() for served in parse_body(ModelList, response).models]
+
+
+def load_model(url: str, name: str, version: int | None = None, *, token: str | None = None, timeout: float = 120.0) -> RepositoryModel:
+    """`POST /v2/repository/models/{name}/load`: the server verifies, warms and serves `version` (default:
+    the highest in its repository) beside what it serves; new sessions that pin no version take it.
+    Raises `KneecastError` with the server's code (`model_control_disabled`, `model_load_failed`, ...)."""
+    endpoint = f"{http_base(url)}/v2/repository/models/{name}/load"
+    headers = {"Authorization": f"Bearer {token}"} if token else {}
+    body = {"parameters": {"version": version}} if version is not None else {}
+    try:
+        response = httpx.post(endpoint, json=body, headers=headers, timeout=timeout)
+    except httpx.HTTPError as error:
+        raise KneecastError("connection_failed", f"POST {endpoint}: {error}") from error
+    if response.status_code >= 400:
+        raise error_from_response(response)
+    return parse_body(RepositoryModel, response)
 
 
 async def session_accuracy(url: str, session: str, *, token: str | None = None, timeout: float = 10.0) -> SessionAccuracy | None:

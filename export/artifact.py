@@ -1,20 +1,21 @@
-"""One checkpoint -> one model-repository folder: model.onnx, model.int8.onnx, manifest.json.
+"""One checkpoint -> one model-repository folder: model.onnx, model.int8.onnx, checkpoint.pt, manifest.json.
 
 Nothing is written that was not checked: the fp32 graph must match PyTorch eager on real evaluation
 windows within `tolerance_deg` or the export fails; the int8 variant's accuracy cost is measured on the
 same windows against the true future and recorded; the manifest is the typed model the service loads
-through, validated before it is written.
+through, validated before it is written. The checkpoint beside the graphs (less its training times, so
+a rebuilt model's folder is byte-identical) is what `kneecast adapt` fine-tunes for one wearer.
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
 import onnxruntime as ort
 
-from kneecast.export.manifest import build_manifest, write_manifest
+from kneecast.export.manifest import build_manifest, without_timings, write_manifest
 from kneecast.export.onnx_export import DEFAULT_OPSET, RawUnitsModel, eager_forecast, export_onnx, onnx_forecast
 from kneecast.export.quantize import StaticOptions, accuracy_delta, quantize_int8
 from kneecast.export.intervals import calibrate
@@ -22,6 +23,7 @@ from kneecast.training.evaluate import fitting_horizons, horizon_steps
 
 FP32_FILE = "model.onnx"
 INT8_FILE = "model.int8.onnx"
+CHECKPOINT_FILE = "checkpoint.pt"
 MIN_PARITY_WINDOWS = 256
 PARITY_TOLERANCE_DEG = 1e-3
 # The stated bound for the reduced precisions (bf16, int8) on an optional runtime: the worst MAE delta
@@ -46,6 +48,7 @@ class ExportWindows:
     val_windows: np.ndarray | None = None
     val_future_deg: np.ndarray | None = None
     val_people: list[str] | None = None
+    val_split: str = "val"  # "wearer": an adapted model's, calibrated on its wearer's held-out part (training.adapt)
 
 
 def windows_from_dataset(dataset, max_eval: int = 1024, max_calibration: int = 256) -> ExportWindows:
@@ -84,12 +87,16 @@ def export_checkpoint(
     tolerance_deg: float = PARITY_TOLERANCE_DEG,
     min_parity_windows: int = MIN_PARITY_WINDOWS,
     recipe: dict | None = None,
+    preprocessing: list[dict] | None = None,
+    adaptation: dict | None = None,
 ) -> dict:
     """Export `checkpoint` (training.checkpoint.Checkpoint) into `out_dir`; returns the manifest as written
     (JSON-ready data).
 
     `version` defaults to `out_dir`'s name (models/<name>/<version>/), `name` to the architecture;
-    `recipe` (how to rebuild this artifact) is recorded in the manifest when given."""
+    `recipe` (how to rebuild this artifact) is recorded in the manifest when given, and so are
+    `preprocessing` (default: what the checkpoint's data configuration asks for) and `adaptation`
+    (training.adapt)."""
     out_dir = Path(out_dir)
     if version is None:
         if not (out_dir.name.isascii() and out_dir.name.isdigit()):
@@ -147,11 +154,14 @@ def export_checkpoint(
     if windows.val_windows is not None:
         steps = {str(h): horizon_steps(h, schema.sample_rate_hz) for h in fitting_horizons(spec.pred_len, schema.sample_rate_hz)}
         intervals = calibrate(onnx_forecast(fp32_session, windows.val_windows), windows.val_future_deg, fp32,
-                              windows.eval_future_deg, steps, windows.val_people)
+                              windows.eval_future_deg, steps, windows.val_people, windows.val_split)
+    checkpoint_file = out_dir / CHECKPOINT_FILE
+    replace(checkpoint, data_summary=without_timings(checkpoint.data_summary)).save(checkpoint_file)
     manifest = build_manifest(
         name=name, version=version, checkpoint=checkpoint, parameters=count_parameters(model),
         config=jsonable(asdict(model.config)) if hasattr(model, "config") else {}, files=files, folder=out_dir,
         parity=parity, exporter=exporter_info, quantization=quantization, recipe=recipe, intervals=intervals,
+        checkpoint_file=checkpoint_file, preprocessing=preprocessing, adaptation=adaptation,
     )
     write_manifest(manifest, out_dir)
     return manifest.document()

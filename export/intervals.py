@@ -45,10 +45,10 @@ def scores(abs_error_deg: np.ndarray, widths: dict[str, list[float]], steps: dic
 
 
 def calibrate(val_forecast_deg: np.ndarray, val_future_deg: np.ndarray, test_forecast_deg: np.ndarray,
-              test_future_deg: np.ndarray, steps: dict[str, int], people: list[str] | None) -> dict:
+              test_future_deg: np.ndarray, steps: dict[str, int], people: list[str] | None, split: str = "val") -> dict:
     """The manifest's `intervals`: half widths from the validation windows, scored on the test windows."""
     val_errors = np.abs(np.asarray(val_forecast_deg, np.float64) - val_future_deg)
     widths = half_widths(val_errors)
-    return {"method": METHOD, "calibrated_on": {"split": "val", "people": people, "windows": int(len(val_errors))},
+    return {"method": METHOD, "calibrated_on": {"split": split, "people": people, "windows": int(len(val_errors))},
             "half_width_deg": widths,
             "test": {"windows": int(len(test_forecast_deg)), **scores(np.abs(np.asarray(test_forecast_deg, np.float64) - test_future_deg), widths, steps)}}

@@ -10,7 +10,7 @@ from pathlib import Path
 
 from kneecast.export.onnx_export import BATCH_DIM, INPUT_NAME, OUTPUT_NAME
 from kneecast.manifest import MANIFEST_FILE, FileEntry, Manifest, Target, Tensor, TensorIO, parse_manifest
-from kneecast.training.data import preprocessing
+from kneecast.training.data import preprocessing as data_preprocessing
 
 def build_manifest(
     *,
@@ -26,9 +26,14 @@ def build_manifest(
     quantization: dict | None,
     recipe: dict | None = None,
     intervals: dict | None = None,
+    checkpoint_file: Path | None = None,
+    preprocessing: list[dict] | None = None,
+    adaptation: dict | None = None,
 ) -> Manifest:
     """The manifest of one exported model (`checkpoint` is a training.checkpoint.Checkpoint); raises
-    kneecast.manifest.ManifestError naming the file and the field when it would not load."""
+    kneecast.manifest.ManifestError naming the file and the field when it would not load.
+    `preprocessing`: the transform specs the service applies to streamed input (default: those the
+    checkpoint's data configuration asks for)."""
     schema, spec = checkpoint.schema, checkpoint.spec
     target = schema.channels[schema.target_index]
     return parse_manifest(dict(
@@ -55,7 +60,7 @@ def build_manifest(
         ),
         files={variant: FileEntry.of(path, folder) for variant, path in files.items()},
         training_data=without_timings(checkpoint.data_summary),
-        preprocessing=preprocessing(checkpoint.data, schema) if checkpoint.data is not None else None,
+        preprocessing=preprocessing or (data_preprocessing(checkpoint.data, schema) if checkpoint.data is not None else None),
         metrics=checkpoint.metrics,
         parity=parity,
         opset=exporter["opset"],
@@ -63,6 +68,8 @@ def build_manifest(
         quantization=quantization,
         intervals=intervals,
         recipe=recipe,
+        checkpoint=FileEntry.of(checkpoint_file, folder) if checkpoint_file else None,
+        adaptation=adaptation,
     ), folder / MANIFEST_FILE)
 
 

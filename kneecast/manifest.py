@@ -6,7 +6,7 @@ generated from these models: `python -m kneecast.manifest` rewrites it, a test c
 
 Unknown keys: refused in every block the service acts on (top level, channels, target, io, files,
 parity, quantization, intervals, serving), so a misspelt `serving` key is an error, not a silently ignored
-setting; allowed in the descriptive records (`training_data`, `exporter`) and in the free-form
+setting; allowed in the descriptive records (`training_data`, `exporter`, `adaptation`) and in the free-form
 `config`, `metrics`, `recipe` and `preprocessing`. An optional field left out and one set to null mean
 the same, and `document()` writes neither.
 """
@@ -161,8 +161,8 @@ class Exporter(Record):
 
 
 class CalibratedOn(Strict):
-    split: Literal["val"]
-    people: list[str] | None  # the validation people (--protocol loso); None: the later part of each trial
+    split: Literal["val", "wearer"]  # wearer: an adapted model's, on the first half of its wearer's held-out part
+    people: list[str] | None  # the validation people (--protocol loso) or the wearer; None: the later part of each trial
     windows: int = Field(ge=1)
 
 
@@ -182,6 +182,20 @@ class Intervals(Strict):
     calibrated_on: CalibratedOn
     half_width_deg: dict[str, list[float]]
     test: IntervalScores
+
+
+class Adaptation(Record):
+    """How `kneecast adapt` (training/adapt.py) made this version from a base one: the base, the wearer's
+    recording and how it was split in time, and the MAE per reported horizon (ms -> deg) on the held-out
+    part of the base model, the adapted one and both floors. `forced`: published although worse than
+    the base at some horizon (`--force`)."""
+
+    base: dict[str, Any]  # name, version, the base's fp32 sha256
+    recording: dict[str, Any]  # files with sha256, the wearer, seconds adapted on and held out
+    base_mae: dict[str, float]
+    adapted_mae: dict[str, float]
+    floors_mae: dict[str, dict[str, float]]
+    forced: bool
 
 
 class Quantization(Strict):
@@ -229,6 +243,8 @@ class Manifest(Strict):
     exporter: Exporter
     quantization: Quantization | None = None
     intervals: Intervals | None = None  # absent from manifests exported before intervals were calibrated
+    checkpoint: FileEntry | None = None  # the PyTorch checkpoint `kneecast adapt` fine-tunes; the service never reads it
+    adaptation: Adaptation | None = None  # only in a version `kneecast adapt` wrote
     recipe: dict[str, Any] | None = None  # how to rebuild this artifact (the bundled model's recipe)
     serving: ServingPolicy | None = None
     preprocessing: list[dict[str, Any]] | None = None  # transform specs, interpreted by kneecast.gait.transforms

@@ -1,4 +1,4 @@
-"""`kneecast train`, `kneecast experiment`, `kneecast data align|inspect|fetch`. Heavy imports happen inside the handlers.
+"""`kneecast train`, `kneecast experiment`, `kneecast adapt`, `kneecast data align|inspect|fetch`. Heavy imports happen inside the handlers.
 
 Their data, window and training flags are generated from the config dataclasses (training/config.py
 and gait.windows.WindowSpec), so a default is stated once, in the dataclass.
@@ -7,7 +7,7 @@ and gait.windows.WindowSpec), so a default is stated once, in the dataclass.
 from __future__ import annotations
 
 # The pyproject extra each subcommand needs (kneecast/cli.py hides a command whose extra is missing).
-EXTRAS = {"train": "train", "experiment": "train", "data": "train"}
+EXTRAS = {"train": "train", "experiment": "train", "data": "train", "adapt": "train"}
 
 WINDOW_HELP = {"seq_len": "input frames per window", "label_len": "decoder overlap: the last label_len input frames",
                "pred_len": "future target frames forecast (steps of the schema's clock)"}
@@ -19,11 +19,12 @@ def _train(args) -> int:
     from dataclasses import replace
 
     from kneecast.gait.windows import WindowSpec
-    from kneecast.provenance import provenance
     from kneecast.training.config import DataConfig, TrainConfig, given
     from kneecast.training.data import load_trials
     from kneecast.training.evaluate import floor_table
     from kneecast.training.train import train_model
+
+    from kneecast.provenance import provenance
 
     data = replace(DataConfig(), **given(args, DataConfig))
     spec = replace(WindowSpec(), **given(args, WindowSpec))
@@ -48,7 +49,12 @@ def _train(args) -> int:
 
 def _experiment(args) -> int:
     from kneecast.gait.windows import WindowSpec
-    from kneecast.training.config import DataConfig, ExperimentConfig, TrainConfig, given
+    from kneecast.training.config import (
+        DataConfig,
+        ExperimentConfig,
+        TrainConfig,
+        given,
+    )
     from kneecast.training.experiment import run_experiment
 
     config = ExperimentConfig.tiny() if args.tiny else ExperimentConfig()
@@ -60,13 +66,83 @@ def _experiment(args) -> int:
     return 0
 
 
+def _adapt(args) -> int:
+    import json
+    import sys
+    import time
+    from dataclasses import replace
+    from pathlib import Path
+
+    from kneecast.gait.transforms import transform_trial
+    from kneecast.training.adapt import AdaptConfig, adapt, publish
+    from kneecast.training.checkpoint import Checkpoint
+    from kneecast.training.config import DataConfig, given
+    from kneecast.training.data import load_trials
+
+    from kneecast.provenance import provenance
+
+    started = time.perf_counter()
+    try:
+        manifest, checkpoint_path = base_version(Path(args.base))
+        base = Checkpoint.load(checkpoint_path)
+        data = replace(base.data or DataConfig(), **(given(args, DataConfig) | {"data": tuple(args.data), "emg_envelope": False}))
+        trials = load_trials(data)
+        if manifest.preprocessing:  # the base's own transforms, exactly as the service applies them to a stream
+            trials = [transform_trial(t, manifest.preprocessing) for t in trials]
+        adaptation = adapt(base, trials, replace(AdaptConfig(), **given(args, AdaptConfig)), args.subject)
+    except ValueError as error:  # the message names the file, the wearer or the missing seconds
+        raise SystemExit(f"kneecast adapt: {error}") from None
+    print(adaptation.table(), file=sys.stderr)
+    if not adaptation.improved_on_stop:
+        raise SystemExit("kneecast adapt: no epoch beat the base on the stop part (the last --stop-frac of the adaptation "
+                         "seconds); nothing written (a longer recording, or a higher --lr, may)")
+    try:
+        written = publish(adaptation, args.out, base_manifest=manifest, recording=[Path(p) for p in args.data], name=args.name,
+                          force=args.force, command="kneecast " + " ".join(sys.argv[1:]))
+    except ValueError as error:
+        raise SystemExit(f"kneecast adapt: {error}") from None
+    if args.publish:  # the server reads the version from its own repository: --out must be inside it
+        from kneecast.clients.http import load_model
+        from kneecast.clients.stream import KneecastError
+
+        try:
+            loaded = load_model(args.publish, written["name"], written["version"], token=args.auth_token)
+        except KneecastError as error:
+            raise SystemExit(f"kneecast adapt: written to {args.out}, but {args.publish} did not load it: {error}") from None
+        print(f"{args.publish}: serving {loaded.name} v{loaded.version} ({loaded.state})", file=sys.stderr)
+    print(json.dumps({"provenance": provenance(), "base": str(args.base), "out": str(args.out), "subject": adaptation.subject,
+                      "seconds": adaptation.seconds, "mae_deg": adaptation.mae, "forced": written["adaptation"]["forced"],
+                      "training": {k: adaptation.training[k] for k in ("best_run", "best_val_loss")} |
+                                  {"epochs": adaptation.training["runs"][0]["epochs"], "stopped": adaptation.training["runs"][0]["stopped"]},
+                      "elapsed_s": round(time.perf_counter() - started, 1)}, indent=1))
+    return 0
+
+
+def base_version(folder):
+    """A version folder's manifest and the checkpoint beside it, its sha256 checked against the manifest."""
+    from kneecast.manifest import MANIFEST_FILE, ManifestError, load_manifest, sha256_of
+
+    if not (folder / MANIFEST_FILE).is_file():
+        raise ValueError(f"{folder}: not a model version folder (no {MANIFEST_FILE}); give models/<name>/<version>")
+    try:
+        manifest = load_manifest(folder / MANIFEST_FILE)
+    except ManifestError as error:
+        raise ValueError(str(error)) from None
+    if manifest.checkpoint is None:
+        raise ValueError(f"{folder}: the manifest lists no checkpoint (exported before version folders kept one); "
+                         f"export the model again with `kneecast export CHECKPOINT --out {folder.parent}/<new version>`")
+    path = folder / manifest.checkpoint.path
+    if not path.is_file() or sha256_of(path) != manifest.checkpoint.sha256:
+        raise ValueError(f"{path}: missing, or not the checkpoint the manifest lists (sha256 differs)")
+    return manifest, path
+
+
 def _align(args) -> int:
     """Write what the model sees: each trial on the model's clock, through the loaders training uses."""
     from dataclasses import replace
     from pathlib import Path
 
     import numpy as np
-
     from kneecast.training.config import DataConfig, given
     from kneecast.training.data import load_trials
 
@@ -125,7 +201,13 @@ def _fetch(args) -> int:
 
 def register(subparsers) -> None:
     from kneecast.gait.windows import WindowSpec
-    from kneecast.training.config import DataConfig, ExperimentConfig, TrainConfig, add_flags
+    from kneecast.training.adapt import AdaptConfig
+    from kneecast.training.config import (
+        DataConfig,
+        ExperimentConfig,
+        TrainConfig,
+        add_flags,
+    )
     from kneecast.training.zoo import SERVED
 
     train = subparsers.add_parser("train", help="train one architecture by the paper's protocol",
@@ -153,6 +235,28 @@ def register(subparsers) -> None:
     add_flags(experiment.add_argument_group("windows"), defaults.spec, skip=("stride",), helps=WINDOW_HELP)
     add_flags(experiment.add_argument_group("training"), defaults.train, skip=("budget_min",))
     experiment.set_defaults(handler=_experiment)
+
+    adapt = subparsers.add_parser("adapt", help="fine-tune a model version on one wearer's recording",
+                                  description="Fine-tune models/<name>/<version> on the first --seconds of one wearer's "
+                                              "recording, score it against the base and both floors on the rest, and "
+                                              "write the adapted version (intervals recalibrated on the wearer) only "
+                                              "if it is no worse than the base at every horizon.")
+    adapt.add_argument("base", metavar="VERSION_DIR", help="the base model's version folder, models/<name>/<version>")
+    adapt.add_argument("--data", nargs="+", required=True, metavar="FILE|DIR", help="the wearer's recording files or directories")
+    adapt.add_argument("--out", required=True, help="models/<name>-<wearer>/<version>/ folder to write")
+    adapt.add_argument("--name", default=None, help="model name (default: OUT's parent folder name)")
+    adapt.add_argument("--subject", default=None, help="the wearer, when the recording holds several people")
+    adapt.add_argument("--publish", metavar="URL", help="then ask the server at URL to load the new version "
+                                                        "(POST /v2/repository/models/<name>/load; OUT must be in its "
+                                                        "repository and it must run with --model-control explicit or poll)")
+    adapt.add_argument("--auth-token", default=None, help="the server's --auth-token, for --publish")
+    adapt.add_argument("--force", action="store_true", help="write the adapted version even where it is worse than "
+                                                            "the base (the manifest records that)")
+    add_flags(adapt.add_argument_group("data"), DataConfig(), skip=("data", "subjects", "minutes", "data_seed", "protocol",
+                                                                     "subject", "val_subjects", "train_frac", "val_frac",
+                                                                     "emg_envelope", "train_stride", "eval_stride"))
+    add_flags(adapt.add_argument_group("adaptation"), AdaptConfig())
+    adapt.set_defaults(handler=_adapt)
 
     data = subparsers.add_parser("data", help="recordings as the model sees them",
                                  description="Tools for recordings, through the same loaders as training, evaluation "

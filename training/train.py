@@ -93,13 +93,15 @@ def _over_budget(config: TrainConfig, started: float, current: dict, runs: list)
 
 
 def fit(arch: str, dataset: Dataset, preset: str = "compact", config: TrainConfig = TrainConfig(),
-        state_path: str | Path | None = None) -> tuple[torch.nn.Module, dict]:
+        state_path: str | Path | None = None, init_state: dict | None = None) -> tuple[torch.nn.Module, dict]:
     """Train `arch` on `dataset` by the paper's protocol; returns the best run's module (eval mode, CPU)
     and a log {"runs": [...], "best_run", "best_val_loss", "seconds"}. Resumes from `state_path` when
-    it holds the state of the same arch/preset/config."""
+    it holds the state of the same arch/preset/config. `init_state`: weights every run starts from
+    instead of a seeded initialisation (fine-tuning: training.adapt), which then is the epoch 0 that
+    `keep_untrained` lets compete."""
     device = resolve_device(config.device)
     started = time.perf_counter()
-    signature = {"arch": arch, "preset": preset, "config": asdict(config) | {"progress": None, "device": None},
+    signature = {"arch": arch, "preset": preset, "config": asdict(config) | {"progress": None, "device": None}, "fine_tuned": init_state is not None,
                  "data": dataset.summary}
     state = {"signature": signature, "runs": [], "best": None, "current": None}
     state_path = Path(state_path) if state_path else None
@@ -119,7 +121,10 @@ def fit(arch: str, dataset: Dataset, preset: str = "compact", config: TrainConfi
             break  # the budget is spent: the runs done so far compete
         current = state["current"]
         torch.manual_seed(config.seed * 1000 + run)
-        model = build(arch, dataset.shape, preset=preset, **config.overrides).to(device)
+        model = build(arch, dataset.shape, preset=preset, **config.overrides)
+        if init_state is not None:
+            model.load_state_dict(init_state)
+        model = model.to(device)
         optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
         if current is None:
             current = {"epoch": 0, "best_val": float("inf"), "best_state": None, "bad_epochs": 0, "history": []}

@@ -9,6 +9,7 @@ architecture of the zoo exports.
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 import subprocess
 import sys
 
@@ -153,10 +154,13 @@ def test_int8_forecast_does_not_depend_on_batch_neighbours(exported, windows):
 
 
 def test_export_is_byte_for_byte_repeatable(exported, checkpoint, windows, tmp_path):
+    """Also from a retrained checkpoint, whose training took another number of seconds: the folder's
+    checkpoint.pt is kept without them."""
     out, _ = exported
     again = tmp_path / "tiny" / "1"
-    export_checkpoint(checkpoint, again, windows, name="tiny")
-    for name in ("model.onnx", "model.int8.onnx"):
+    training = {**checkpoint.data_summary["training"], "seconds": checkpoint.data_summary["training"]["seconds"] + 1.0}
+    export_checkpoint(replace(checkpoint, data_summary={**checkpoint.data_summary, "training": training}), again, windows, name="tiny")
+    for name in ("model.onnx", "model.int8.onnx", "checkpoint.pt"):
         assert (again / name).read_bytes() == (out / name).read_bytes(), name
     first, second = (json.loads((d / "manifest.json").read_text()) for d in (out, again))
     assert first == second

@@ -25,8 +25,6 @@ from pathlib import Path
 import torch
 
 from kneecast.export.artifact import export_checkpoint, windows_from_dataset
-from kneecast.export.manifest import write_manifest
-from kneecast.manifest import load_manifest, parse_manifest
 from kneecast.gait.transforms import emg_envelope, transform_trial
 from kneecast.gait.windows import WindowSpec
 from kneecast.training.config import DataConfig
@@ -37,12 +35,6 @@ from kneecast.training.zoo import FLOORS, build
 
 DATA = "data/biomechzoo"  # where `kneecast data fetch biomechzoo data/biomechzoo` (make model-biomechzoo) puts the files
 HORIZONS = (1, 10, 20, 40, 60, 80, 100)
-
-
-def add_preprocessing(folder: str | Path, specs: list[dict]) -> None:
-    """Record the transform specs in the manifest's `preprocessing` field, validated like any manifest."""
-    document = load_manifest(Path(folder) / "manifest.json").document() | {"preprocessing": specs}
-    write_manifest(parse_manifest(document), Path(folder))
 
 
 def main() -> None:
@@ -91,8 +83,7 @@ def main() -> None:
         "legs": "one trial per leg whose four EMG channels are connected (gait/c3d.py)",
     }
     manifest = export_checkpoint(checkpoint, args.out, windows_from_dataset(dataset), name=args.name,
-                                 recipe={"command": "python " + " ".join(sys.argv), "preprocessing": specs})
-    add_preprocessing(args.out, specs)
+                                 recipe={"command": "python " + " ".join(sys.argv), "preprocessing": specs}, preprocessing=specs)
     at = manifest["metrics"]["test"]["at"]
     print(json.dumps({h: round(v["mae"], 3) for h, v in at.items()}))
     floors = {}
