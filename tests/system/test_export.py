@@ -264,6 +264,9 @@ def test_bundled_model_is_what_the_default_recipe_builds():
     spec = WindowSpec(manifest["seq_len"], manifest["label_len"], manifest["pred_len"])
     shape = ModelShape(spec, n_channels=len(manifest["channels"]), target_index=manifest["config"]["target_index"])
     assert manifest["config"] == json.loads(json.dumps(asdict(build(recipe.arch, shape, preset=recipe.preset).config)))
+    for folder in (REPO / "models").glob("*/*"):  # every bundled version keeps the checkpoint `kneecast adapt` starts from
+        listed = json.loads((folder / "manifest.json").read_text())["checkpoint"]
+        assert Checkpoint.load(folder / listed["path"]).state_dict, folder
 
 
 def test_export_warns_about_a_model_worse_than_a_floor_and_strict_refuses(tmp_path, checkpoint):
