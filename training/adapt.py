@@ -13,7 +13,7 @@ The wearer's trials, in the order given, form one timeline, split in time (no wi
   the adapted model reads the same raw units; stop ends training (the base competes as epoch 0, so
   training never ends worse than the base there);
 - the decision: the base's, the adapted model's and both floors' MAE per reported horizon on the whole
-  held-out part, which no training step saw; the adapted version is written only if it is no worse
+  held-out part (at most SCORED_WINDOWS evenly spaced windows of it), which no training step saw; the adapted version is written only if it is no worse
   than the base at every horizon (`force` overrides, and the manifest records it);
 - the forecast intervals are recalibrated on the held-out part's first half and scored on its second.
 
@@ -30,13 +30,14 @@ from kneecast.gait.windows import Segment, WindowSet
 from kneecast.training.checkpoint import Checkpoint
 from kneecast.training.config import TrainConfig, option
 from kneecast.training.data import Dataset
-from kneecast.training.evaluate import evaluate, fitting_horizons
+from kneecast.training.evaluate import WORSE_TOLERANCE_DEG, evaluate, fitting_horizons
 from kneecast.training.train import fit
 from kneecast.training.zoo import FLOORS, build
 
 from kneecast.manifest import sha256_of
 
 MIN_SCORED_WINDOWS = 256  # the export's parity check needs this many on the held-out part's second half
+SCORED_WINDOWS = 4096  # the held-out MAE is taken on at most this many evenly spaced windows (every 1-20 ms of a minute)
 
 
 @dataclass(frozen=True)
@@ -77,8 +78,9 @@ class Adaptation:
 
     @property
     def worse_at(self) -> list[str]:
-        """Horizons where the adapted model's held-out MAE exceeds the base's."""
-        return [h for h, v in self.mae["adapted"].items() if v > self.mae["base"][h]]
+        """Horizons where the adapted model's held-out MAE exceeds the base's past float noise (at step 1
+        an anchored model is persistence, before and after)."""
+        return [h for h, v in self.mae["adapted"].items() if v > self.mae["base"][h] + WORSE_TOLERANCE_DEG]
 
     def table(self) -> str:
         names = list(self.mae)
@@ -159,7 +161,7 @@ def adapt(base: Checkpoint, trials: list, config: AdaptConfig = AdaptConfig(), s
     improved = min(history, key=lambda e: e["val_loss"])["epoch"] > 0
     horizons = fitting_horizons(spec.pred_len, rate)
     rows = {"base": base.build_model(), "adapted": model, **{f: build(f, dataset.shape) for f in FLOORS}}
-    scored = {name: evaluate(module, dataset, "test", horizons_ms=horizons)[0] for name, module in rows.items()}
+    scored = {name: evaluate(module, dataset, "test", horizons_ms=horizons, limit=SCORED_WINDOWS)[0] for name, module in rows.items()}
     mae = {name: {h: m["mae"] for h, m in metrics["at"].items()} for name, metrics in scored.items()}
     adapted = Checkpoint(arch=base.arch, preset=base.preset, overrides=dict(base.overrides), schema=base.schema, spec=spec,
                          normalizer=base.normalizer, state_dict=model.state_dict(),

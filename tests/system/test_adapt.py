@@ -91,7 +91,7 @@ def test_adapt_publishes_to_a_running_server_a_version_with_its_base_its_recordi
     files = adaptation.recording["files"]
     assert files and all(len(f["sha256"]) == 64 for f in files) and all(f["path"].startswith(wearer_tree.name + "/AB") for f in files)
     assert set(adaptation.adapted_mae) == set(adaptation.base_mae) == set(summary["mae_deg"]["base"])
-    assert all(adaptation.adapted_mae[h] <= adaptation.base_mae[h] for h in adaptation.base_mae)  # else it is not written
+    assert all(adaptation.adapted_mae[h] <= adaptation.base_mae[h] + 1e-4 for h in adaptation.base_mae)  # else it is not written
     assert not adaptation.forced and set(adaptation.floors_mae) == {"persistence", "constant-velocity"}
     assert manifest.intervals.calibrated_on.split == "wearer" and manifest.intervals.calibrated_on.people == ["AB07"]
     assert manifest.checkpoint is not None and Checkpoint.load(out / manifest.checkpoint.path).data_summary["subjects"] == ["AB07"]

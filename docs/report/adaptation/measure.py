@@ -6,8 +6,8 @@ Sets:
   generator seeds, level walking, `--minutes` each: adapt on the first 5 / 10 / 30 s, score on the rest.
   `--role validation` (seed 2) chooses the recipe; `--role test` (seed 1) is reported.
 - biomechzoo: base models/focalgatednet-biomechzoo/2; its validation or its test people (who never
-  trained it); each person holds 4-8 s of walking, so each adapts on its first trial and is scored on
-  its other trials.
+  trained it); each person holds 4-8 s of walking in two walks, a straight one and a turn, one or both
+  legs each: each adapts on its straight walk and is scored on its turn.
 
     python docs/report/adaptation/measure.py --set synthetic --role test --out docs/results/adaptation/synthetic-test.json
 """
@@ -50,8 +50,14 @@ def wearers(name: str, role: str, base: Checkpoint, manifest, args) -> list[tupl
     out = []
     for person in people:
         mine = sorted((t for t in trials if t.subject == person), key=lambda t: t.name)
-        out.append((person, mine, [len(mine[0].data) / mine[0].sample_rate_hz]))  # its first trial adapts
+        first = [t for t in mine if bout(t) == bout(mine[0])]  # its straight walk, each connected leg: adapts
+        out.append((person, mine, [sum(len(t.data) for t in first) / mine[0].sample_rate_hz]))
     return out
+
+
+def bout(trial) -> str:
+    """A biomechZoo walk without its leg: Straight_HC030A05_L and _R are one walk."""
+    return trial.name.rsplit("_", 1)[0]
 
 
 def main() -> None:
