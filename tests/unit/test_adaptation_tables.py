@@ -29,3 +29,10 @@ def test_each_test_run_used_the_shipped_recipe_and_says_where_it_came_from():
             provenance = report["provenance"]
             assert all(provenance.get(k) for k in ("cpu", "date", "commit", "command")), name
             assert not provenance["commit"].endswith("-dirty"), f"{name}-{role}: measured on uncommitted code"
+
+
+def test_the_end_to_end_run_is_the_command_with_the_shipped_defaults():
+    run = tables.load("cli-run")
+    provenance = run["provenance"]
+    assert provenance["command"].startswith("kneecast adapt ") and "--lr" not in provenance["command"]
+    assert not provenance["commit"].endswith("-dirty") and run["seconds"]["adapt"] == AdaptConfig.seconds
