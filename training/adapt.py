@@ -17,7 +17,7 @@ The wearer's trials, in the order given, form one timeline, split in time (no wi
   than the base at every horizon (`force` overrides, and the manifest records it);
 - the forecast intervals are recalibrated on the held-out part's first half and scored on its second.
 
-Public API: adapt(base, trials, config) -> Adaptation; publish(adaptation, out, ...) -> manifest.
+Public API: adapt(base, trials, AdaptConfig) -> Adaptation; publish(adaptation, out, ...) -> manifest.
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 from kneecast.gait.windows import Segment, WindowSet
 from kneecast.training.checkpoint import Checkpoint
-from kneecast.training.config import TrainConfig, option
+from kneecast.training.config import AdaptConfig
 from kneecast.training.data import Dataset
 from kneecast.training.evaluate import WORSE_TOLERANCE_DEG, evaluate, fitting_horizons
 from kneecast.training.train import fit
@@ -38,28 +38,6 @@ from kneecast.manifest import sha256_of
 
 MIN_SCORED_WINDOWS = 256  # the export's parity check needs this many on the held-out part's second half
 SCORED_WINDOWS = 4096  # the held-out MAE is taken on at most this many evenly spaced windows (every 1-20 ms of a minute)
-
-
-@dataclass(frozen=True)
-class AdaptConfig:
-    """The adaptation recipe: every weight from the base's at a tenth of training's first rate, for
-    about a minute on 2 cores. `seconds` of the wearer's timeline adapt; the rest is held out."""
-
-    seconds: float = option(30.0, "seconds of the wearer's recording (the first, in time) to adapt on; the rest is "
-                            "held out to decide on and to recalibrate the intervals")
-    stop_frac: float = option(0.2, "the last share of the adaptation seconds that stops training (the base competes)")
-    lr: float = option(1e-4, "learning rate of every weight (training's default is 1e-3)")
-    lr_decay: float = option(0.8, "multiplies the learning rate after every epoch")
-    epochs: int = option(20, "at most this many epochs")
-    patience: int = option(2, "epochs without improvement on the stop part before stopping")
-    budget_s: float = option(60.0, "wall-clock seconds of training: no epoch starts that would end past it")
-    max_train_windows: int = option(2048, "a fresh random subset of this many windows per epoch (0: all)")
-    seed: int = option(0, "training seed")
-
-    def train_config(self) -> TrainConfig:
-        return TrainConfig(epochs=self.epochs, lr=self.lr, lr_decay=self.lr_decay, patience=self.patience,
-                           budget_min=self.budget_s / 60.0, keep_untrained=True, seed=self.seed,
-                           max_train_windows=self.max_train_windows, max_val_windows=1024, device="cpu", progress=False)
 
 
 @dataclass

@@ -6,6 +6,8 @@ and gait.windows.WindowSpec), so a default is stated once, in the dataclass.
 
 from __future__ import annotations
 
+import argparse
+
 # The pyproject extra each subcommand needs (kneecast/cli.py hides a command whose extra is missing).
 EXTRAS = {"train": "train", "experiment": "train", "data": "train", "adapt": "train"}
 
@@ -74,12 +76,11 @@ def _adapt(args) -> int:
     from pathlib import Path
 
     from kneecast.gait.transforms import transform_trial
-    from kneecast.training.adapt import AdaptConfig, adapt, publish
-    from kneecast.training.checkpoint import Checkpoint
-    from kneecast.training.config import DataConfig, given
-    from kneecast.training.data import load_trials
-
     from kneecast.provenance import provenance
+    from kneecast.training.adapt import adapt, publish
+    from kneecast.training.checkpoint import Checkpoint
+    from kneecast.training.config import AdaptConfig, DataConfig, given
+    from kneecast.training.data import load_trials
 
     started = time.perf_counter()
     try:
@@ -201,8 +202,8 @@ def _fetch(args) -> int:
 
 def register(subparsers) -> None:
     from kneecast.gait.windows import WindowSpec
-    from kneecast.training.adapt import AdaptConfig
     from kneecast.training.config import (
+        AdaptConfig,
         DataConfig,
         ExperimentConfig,
         TrainConfig,
@@ -252,9 +253,11 @@ def register(subparsers) -> None:
     adapt.add_argument("--auth-token", default=None, help="the server's --auth-token, for --publish")
     adapt.add_argument("--force", action="store_true", help="write the adapted version even where it is worse than "
                                                             "the base (the manifest records that)")
-    add_flags(adapt.add_argument_group("data"), DataConfig(), skip=("data", "subjects", "minutes", "data_seed", "protocol",
-                                                                     "subject", "val_subjects", "train_frac", "val_frac",
-                                                                     "emg_envelope", "train_stride", "eval_stride"))
+    reading = adapt.add_argument_group("data (default: as the base model's training data was read)")
+    reading.add_argument("--format", default=argparse.SUPPRESS, help="FORMAT.json or a bundled name (biomechzoo, uci_lowerlimb)")
+    reading.add_argument("--schema", default=argparse.SUPPRESS, help="SCHEMA.json or a bundled name; must give the base's channels")
+    reading.add_argument("--knee-flexion", choices=("positive", "negative"), default=argparse.SUPPRESS,
+                         help="sign of knee flexion in the recordings")
     add_flags(adapt.add_argument_group("adaptation"), AdaptConfig())
     adapt.set_defaults(handler=_adapt)
 

@@ -114,6 +114,28 @@ class TrainConfig:
 
 
 @dataclass(frozen=True)
+class AdaptConfig:
+    """The adaptation recipe: every weight from the base's at a tenth of training's first rate, for
+    about a minute on 2 cores. `seconds` of the wearer's timeline adapt; the rest is held out."""
+
+    seconds: float = option(30.0, "seconds of the wearer's recording (the first, in time) to adapt on; the rest is "
+                            "held out to decide on and to recalibrate the intervals")
+    stop_frac: float = option(0.2, "the last share of the adaptation seconds that stops training (the base competes)")
+    lr: float = option(1e-4, "learning rate of every weight (training's default is 1e-3)")
+    lr_decay: float = option(0.8, "multiplies the learning rate after every epoch")
+    epochs: int = option(20, "at most this many epochs")
+    patience: int = option(2, "epochs without improvement on the stop part before stopping")
+    budget_s: float = option(60.0, "wall-clock seconds of training: no epoch starts that would end past it")
+    max_train_windows: int = option(2048, "a fresh random subset of this many windows per epoch (0: all)")
+    seed: int = option(0, "training seed")
+
+    def train_config(self) -> TrainConfig:
+        return TrainConfig(epochs=self.epochs, lr=self.lr, lr_decay=self.lr_decay, patience=self.patience,
+                           budget_min=self.budget_s / 60.0, keep_untrained=True, seed=self.seed,
+                           max_train_windows=self.max_train_windows, max_val_windows=1024, device="cpu", progress=False)
+
+
+@dataclass(frozen=True)
 class ExperimentConfig:
     # Every window can train (3200 random ones per epoch) and be scored: validation and test take up to
     # max_val_windows / test_windows of them, evenly spaced, so a long recording stays cheap and a short one's

@@ -20,7 +20,8 @@ from kneecast.export.artifact import export_checkpoint, windows_from_dataset
 from kneecast.gait.synth import generate_trials
 from kneecast.gait.windows import Segment, WindowSpec
 from kneecast.loadtest.server_process import ServerProcess
-from kneecast.training.adapt import AdaptConfig, adapt, cut_timeline, publish
+from kneecast.training.adapt import adapt, cut_timeline, publish
+from kneecast.training.config import AdaptConfig
 from kneecast.training.checkpoint import Checkpoint
 from kneecast.training.data import DataConfig, build_dataset
 from kneecast.training.train import TrainConfig, train_model

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import importlib.util
 
-from kneecast.training.adapt import AdaptConfig
+from kneecast.training.config import AdaptConfig
 from tests.common import REPO
 
 spec = importlib.util.spec_from_file_location("adaptation_tables", REPO / "docs" / "report" / "adaptation" / "tables.py")

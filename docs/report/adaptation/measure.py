@@ -27,7 +27,8 @@ from kneecast.gait.synth import generate_trials
 from kneecast.gait.transforms import transform_trial
 from kneecast.manifest import load_manifest
 from kneecast.provenance import provenance
-from kneecast.training.adapt import AdaptConfig, adapt
+from kneecast.training.adapt import adapt
+from kneecast.training.config import AdaptConfig
 from kneecast.training.checkpoint import Checkpoint
 from kneecast.training.data import load_trials
 
