@@ -37,6 +37,7 @@ import numpy as np
 
 TICK_EPS = 1e-9  # ticks within this many ticks of a sample time count as at it (float rounding of k / rate)
 SAME_INSTANT_S = 1e-12  # a sample this close to a tick is at it (k / rate and a sample's time round differently)
+SAME_INSTANT_ULPS = 4  # ... or this many float64 steps of the time: 1e-12 s is below one step past ~4500 s of a clock
 DUE_EPS = 1e-6  # ticks this close below a stream's next due sample count as at it (rounding of newest + period)
 
 
@@ -72,7 +73,8 @@ def sample_and_hold(ticks_s: np.ndarray, times: np.ndarray, values: np.ndarray) 
     A tick before the stream's first sample has no causal value: ValueError (callers start their clock
     at the latest first sample of all streams)."""
     ticks_s, times = np.asarray(ticks_s, np.float64), np.asarray(times, np.float64)
-    newest = times.searchsorted(ticks_s + SAME_INSTANT_S, side="right") - 1
+    same_instant = np.maximum(SAME_INSTANT_S, SAME_INSTANT_ULPS * np.spacing(np.abs(ticks_s)))
+    newest = times.searchsorted(ticks_s + same_instant, side="right") - 1
     if len(newest) and newest[0] < 0:
         raise ValueError(f"tick at {ticks_s[0]:.6f} s precedes the stream's first sample at {times[0]:.6f} s")
     return np.asarray(values)[newest]

@@ -231,3 +231,14 @@ def test_after_a_reset_a_late_stream_never_makes_a_tick_go_out_twice():
         take(aligner.advance())
     assert np.all(np.diff(seqs) > 0), "a tick was emitted twice"
     assert seqs[-1] >= 2980
+
+
+def test_a_clock_hours_from_its_origin_starts_on_the_tick_of_its_first_sample():
+    """LSL's clock is the machine's uptime: 13 h in, tick k / rate can round one float step below the
+    sample taken at that instant, below a fixed 1e-12 s tolerance; the aligner raised there once (in CI)."""
+    t0 = 48365.679000000004  # np.ceil(t0 * 1000 - 1e-9) / 1000 is 7.3e-12 s below it
+    assert np.ceil(t0 * RATE - 1e-9) / RATE < t0 - 1e-12
+    aligner = Aligner([StreamSpec("knee", RATE, 1)], RATE)
+    aligner.push(0, t0 + np.arange(50) / RATE, np.arange(50, dtype=np.float64)[:, None])
+    out = aligner.advance()
+    assert out.first_seq == 48365679 and out.frames[0, 0] == 0.0 and len(out.frames) >= 49
