@@ -55,17 +55,23 @@ def windows_from_dataset(dataset, max_eval: int = 1024, max_calibration: int = 2
     """Evenly spaced raw windows of a training.data.Dataset's test and validation splits (and calibration
     windows from its training split). The dataset stores normalised windows; undoing the normaliser
     recovers the raw units a client sends."""
-    mean, std = (np.asarray(v, np.float32) for v in (dataset.normalizer.mean, dataset.normalizer.std))
-
     def raw(windows, limit):
-        index = np.unique(np.linspace(0, len(windows) - 1, min(limit, len(windows))).astype(int))
-        x, y = windows.batch(index)
-        return (x * std + mean).astype(np.float32), dataset.to_degrees(y).astype(np.float32)
+        return raw_windows(windows, dataset.normalizer, dataset.schema.target_index, limit)
 
     eval_x, eval_y = raw(dataset.test, max_eval)
     calib_x, _ = raw(dataset.train, max_calibration)
     val_x, val_y = raw(dataset.val, max_eval) if len(dataset.val) else (None, None)
     return ExportWindows(eval_x, eval_y, calib_x, "test", val_x, val_y, dataset.summary.get("validation_people"))
+
+
+def raw_windows(windows, normalizer, target_index: int, limit: int) -> tuple[np.ndarray, np.ndarray]:
+    """Up to `limit` evenly spaced windows of a gait.windows.WindowSet in raw units (the normaliser
+    undone: what a client sends) with their true futures in degrees, both float32."""
+    index = np.unique(np.linspace(0, len(windows) - 1, min(limit, len(windows))).astype(int))
+    x, y = windows.batch(index)
+    mean, std = (np.asarray(v, np.float32) for v in (normalizer.mean, normalizer.std))
+    future = normalizer.invert_target(np.asarray(y, np.float64), target_index)
+    return (x * std + mean).astype(np.float32), future.astype(np.float32)
 
 
 def count_parameters(model) -> int:

@@ -26,15 +26,15 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
+
 from kneecast.gait.windows import Segment, WindowSet
+from kneecast.manifest import sha256_of
 from kneecast.training.checkpoint import Checkpoint
 from kneecast.training.config import AdaptConfig
 from kneecast.training.data import Dataset
 from kneecast.training.evaluate import WORSE_TOLERANCE_DEG, evaluate, fitting_horizons
 from kneecast.training.train import fit
 from kneecast.training.zoo import FLOORS, build
-
-from kneecast.manifest import sha256_of
 
 MIN_SCORED_WINDOWS = 256  # the export's parity check needs this many on the held-out part's second half
 SCORED_WINDOWS = 4096  # the held-out MAE is taken on at most this many evenly spaced windows (every 1-20 ms of a minute)
@@ -144,17 +144,10 @@ def adapt(base: Checkpoint, trials: list, config: AdaptConfig = AdaptConfig(), s
     adapted = Checkpoint(arch=base.arch, preset=base.preset, overrides=dict(base.overrides), schema=base.schema, spec=spec,
                          normalizer=base.normalizer, state_dict=model.state_dict(),
                          data_summary=summary | {"training": log}, metrics={"test": scored["adapted"]}, data=base.data)
-    raw = {name: raw_windows(windows, base) for name, windows in (("fit", sets[0]), ("calibrate", sets[2]), ("score", sets[3]))}
+    from kneecast.export.artifact import raw_windows
+
+    raw = {name: raw_windows(windows, base.normalizer, base.schema.target_index, 1024) for name, windows in (("fit", sets[0]), ("calibrate", sets[2]), ("score", sets[3]))}
     return Adaptation(base, adapted, subject, {"adapt": adapt_frames / rate, "held_out": held_out / rate}, mae, log, improved, raw)
-
-
-def raw_windows(windows: WindowSet, checkpoint: Checkpoint, limit: int = 1024) -> tuple[np.ndarray, np.ndarray]:
-    """Up to `limit` evenly spaced windows in raw units with their true futures in degrees."""
-    index = np.unique(np.linspace(0, len(windows) - 1, min(limit, len(windows))).astype(int))
-    x, y = windows.batch(index)
-    mean, std = (np.asarray(v, np.float32) for v in (checkpoint.normalizer.mean, checkpoint.normalizer.std))
-    future = checkpoint.normalizer.invert_target(np.asarray(y, np.float64), checkpoint.schema.target_index)
-    return (x * std + mean).astype(np.float32), future.astype(np.float32)
 
 
 def recording_files(paths: list[Path]) -> list[dict]:
